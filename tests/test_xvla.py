@@ -1,0 +1,188 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from xvla_jax import batch as _batch
+from xvla_jax.models import action_space, config, flow, xvla
+from model_fixtures import fake_batch
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = config.variant("tiny")
+    return cfg, xvla.create(cfg, seed=0)
+
+
+def test_compute_loss_returns_per_sample_loss_and_parts(tiny):
+    cfg, model = tiny
+    b = fake_batch(cfg, 3)
+    loss, parts = model.compute_loss(jax.random.key(0), b, train=True)
+    assert loss.shape == (3,)
+    assert set(parts) == {"position_loss", "rotate6d_loss", "gripper_loss"}
+    np.testing.assert_allclose(np.asarray(sum(parts.values())), np.asarray(loss), rtol=1e-5)
+    same, _ = model.compute_loss(jax.random.key(0), b, train=False)
+    again, _ = model.compute_loss(jax.random.key(0), b, train=False)
+    np.testing.assert_array_equal(np.asarray(same), np.asarray(again))
+
+
+def test_gripper_state_in_proprio_and_noisy_action_is_not_seen(tiny):
+    cfg, model = tiny
+    b = fake_batch(cfg, 2)
+    obs = b.observation
+    vl, aux = model.encode_observation(obs)
+    x = jax.random.normal(jax.random.key(0), (2, 30, 20))
+    t = jnp.array([0.3, 0.6])
+    out = model.denoise(obs, vl, aux, x, t)
+    obs2 = obs.replace(proprio=np.asarray(obs.proprio).copy())
+    obs2.proprio[:, [9, 19]] += 3.0
+    x2 = x.at[..., 9].add(2.0)
+    np.testing.assert_allclose(np.asarray(model.denoise(obs2, vl, aux, x2, t)), np.asarray(out), atol=1e-6)
+    obs3 = obs.replace(proprio=np.asarray(obs.proprio) + 1.0)
+    assert not np.allclose(np.asarray(model.denoise(obs3, vl, aux, x, t)), np.asarray(out))
+
+
+def test_missing_views_are_zero_features_whatever_their_pixels(tiny):
+    cfg, model = tiny
+    b = fake_batch(cfg, 2)
+    obs = b.observation.replace(image_mask=np.array([[True, True, False], [True, False, False]]))
+    vl, aux = model.encode_observation(obs)
+    n = model.encoder.tokens_per_image
+    aux = np.asarray(aux).reshape(2, cfg.num_views - 1, n, -1)
+    assert np.all(aux[0, 1] == 0) and np.all(aux[1] == 0) and np.any(aux[0, 0] != 0)
+    images = np.asarray(obs.images).copy()
+    images[0, 2] = 255 - images[0, 2]
+    _, aux2 = model.encode_observation(obs.replace(images=images))
+    np.testing.assert_array_equal(np.asarray(aux2).reshape(aux.shape), aux)
+
+
+def test_bad_observation_shapes_name_the_field(tiny):
+    cfg, model = tiny
+    b = fake_batch(cfg, 2)
+    with pytest.raises(ValueError, match="text_len"):
+        model.encode_observation(b.observation.replace(text_ids=np.zeros((2, 3), np.int32)))
+    with pytest.raises(ValueError, match="images"):
+        model.encode_observation(b.observation.replace(images=np.zeros((2, 3, 8, 8, 3), np.uint8)))
+
+
+def test_sample_actions_is_the_reference_recursion_and_deterministic(tiny):
+    cfg, model = tiny
+    obs = fake_batch(cfg, 2).observation
+    noise = jax.random.normal(jax.random.key(3), (2, 30, 20))
+    a = np.asarray(model.sample_actions(jax.random.key(0), obs, num_steps=4, noise=noise))
+    b = np.asarray(model.sample_actions(jax.random.key(99), obs, num_steps=4, noise=noise))
+    np.testing.assert_array_equal(a, b)
+    vl, aux = model.encode_observation(obs)
+    a_hat = jnp.zeros_like(noise)
+    for i in range(4, 0, -1):
+        t = i / 4
+        a_hat = model.denoise(obs, vl, aux, t * noise + (1 - t) * a_hat, jnp.full((2,), t))
+    expected = np.asarray(action_space.postprocess("ee6d", a_hat))
+    np.testing.assert_allclose(a, expected, rtol=1e-4, atol=1e-5)
+    assert np.all((a[..., [9, 19]] > 0) & (a[..., [9, 19]] < 1))
+    c = np.asarray(model.sample_actions(jax.random.key(5), obs, num_steps=4))
+    d = np.asarray(model.sample_actions(jax.random.key(5), obs, num_steps=4))
+    np.testing.assert_array_equal(c, d)
+
+
+def test_vl_encoder_runs_once_per_sampling_call(tiny, monkeypatch):
+    cfg, model = tiny
+    obs = fake_batch(cfg, 1).observation
+    calls = {"encode": 0, "transformer": 0}
+    enc, tf = type(model.encoder).encode, type(model.transformer).__call__
+
+    def count_enc(self, *a, **k):
+        calls["encode"] += 1
+        return enc(self, *a, **k)
+
+    def count_tf(self, *a, **k):
+        calls["transformer"] += 1
+        return tf(self, *a, **k)
+
+    def python_fori(lo, hi, body, init):
+        x = init
+        for i in range(lo, hi):
+            x = body(jnp.asarray(i), x)
+        return x
+
+    monkeypatch.setattr(type(model.encoder), "encode", count_enc)
+    monkeypatch.setattr(type(model.transformer), "__call__", count_tf)
+    monkeypatch.setattr(flow.jax.lax, "fori_loop", python_fori)
+    model.sample_actions(jax.random.key(0), obs, num_steps=6)
+    assert calls == {"encode": 1, "transformer": 6}
+
+
+def test_sample_actions_jits_with_a_static_step_count(tiny):
+    cfg, model = tiny
+    graphdef, state = nnx.split(model)
+    obs = fake_batch(cfg, 2).observation
+
+    @jax.jit
+    def run(state, obs, key):
+        return nnx.merge(graphdef, state).sample_actions(key, obs, num_steps=10)
+
+    out = run(state, jax.tree.map(jnp.asarray, obs), jax.random.key(0))
+    assert out.shape == (2, 30, 20) and np.all(np.isfinite(np.asarray(out)))
+
+
+def _synthetic_problem(rng: np.random.Generator, b: int, cfg):
+    """3 domains; the main image's colour and the domain set the goal; the chunk ramps from proprio to it."""
+    colour = rng.integers(0, 2, b)
+    dom = rng.integers(0, 3, b).astype(np.int32)
+    images = np.zeros((b, cfg.num_views, cfg.image_size, cfg.image_size, 3), np.uint8)
+    images[colour == 0, 0, ..., 0] = 220
+    images[colour == 1, 0, ..., 2] = 220
+    images[:, 0] += rng.integers(0, 20, images[:, 0].shape, dtype=np.uint8)
+    goal = np.zeros((b, 20), np.float32)
+    goal[:, 0] = np.where(colour == 0, 0.3, -0.3)
+    goal[:, 1] = 0.2 * (dom - 1)
+    goal[:, 3] = goal[:, 7] = 1.0  # identity rotation (row-major rot6d)
+    goal[:, 9] = (colour == 0).astype(np.float32)
+    proprio = goal * 0.0
+    proprio[:, 3] = proprio[:, 7] = 1.0
+    proprio[:, 2] = rng.uniform(-0.1, 0.1, b)
+    ramp = np.linspace(1 / 30, 1.0, 30)[None, :, None]
+    actions = proprio[:, None] + ramp * (goal - proprio)[:, None]
+    actions[..., 9] = goal[:, None, 9]
+    obs = _batch.Observation(images=images, image_mask=np.ones((b, cfg.num_views), bool),
+                             text_ids=np.zeros((b, cfg.text_len), np.int32), proprio=proprio, domain_id=dom)
+    return _batch.Batch(observation=obs, actions=actions.astype(np.float32),
+                        action_mask=np.ones(actions.shape, bool))
+
+
+def test_tiny_model_fits_a_multi_domain_problem():
+    cfg = config.variant("tiny", num_views=1, transformer=dict(dropout=0.0))
+    model = xvla.create(cfg, seed=0)
+    graphdef, params = nnx.split(model)
+    tx = optax.adam(3e-3)
+    opt = tx.init(params)
+
+    @jax.jit
+    def step(params, opt, batch, key):
+        def loss_fn(p):
+            loss, _ = nnx.merge(graphdef, p).compute_loss(key, batch, train=True)
+            return jnp.mean(loss)
+
+        loss, grads = jax.value_and_grad(loss_fn)(params)
+        updates, opt = tx.update(grads, opt, params)
+        return optax.apply_updates(params, updates), opt, loss
+
+    rng = np.random.default_rng(0)
+    losses = []
+    for i in range(300):
+        params, opt, loss = step(params, opt, _synthetic_problem(rng, 32, cfg), jax.random.key(i))
+        losses.append(float(loss))
+    assert np.mean(losses[-20:]) < np.mean(losses[:5]) / 20, (losses[:5], losses[-20:])
+
+    test = _synthetic_problem(np.random.default_rng(123), 64, cfg)
+    trained = nnx.merge(graphdef, params)
+    pred = np.asarray(jax.jit(lambda o, k: trained.sample_actions(k, o, num_steps=10))(test.observation,
+                                                                                         jax.random.key(7)))
+    # The goal-dependent dims (x from the image colour, y from the domain) against predicting their mean.
+    err = np.abs(pred[..., :2] - test.actions[..., :2]).mean()
+    baseline = np.abs(test.actions[..., :2] - test.actions[..., :2].mean(0)).mean()
+    assert err < baseline / 5, (err, baseline)
+    grip_ok = ((pred[..., 9] > 0.5) == (test.actions[..., 9] > 0.5)).mean()
+    assert grip_ok > 0.95

@@ -1,0 +1,156 @@
+"""Model configuration: frozen dataclasses, the size table, and abstract input shapes.
+
+Library code takes these dataclasses, never ml_collections; `XVLAConfig.from_dict` rejects unknown keys so a
+typo in a config file fails at start-up, not as a silently ignored field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+from xvla_jax import batch as _batch
+
+ACTION_MODES = ("ee6d", "auto")
+DTYPES = ("float32", "bfloat16")
+
+
+def _check_keys(cls, d: Mapping[str, Any], where: str) -> None:
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {unknown}; known keys are {sorted(known)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TransformerConfig:
+    """SoftPromptedTransformer sizes (REFERENCE §1.2; defaults = the released 0.9B policy)."""
+
+    hidden_size: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_domains: int = 30
+    len_soft_prompts: int = 32
+    dim_time: int = 32
+    max_len_seq: int = 512
+    dim_action: int = 20
+    dim_proprio: int = 20
+    num_actions: int = 30  # chunk length
+    vl_dim: int = 1024  # width of the VL encoder's tokens (Florence-2 projection_dim)
+    dropout: float = 0.1  # attention-probability, MLP hidden and MLP output dropout (reference: 0.1 each)
+    remat: bool = False  # rematerialize each block in the backward pass (memory for compute)
+
+    def __post_init__(self):
+        if self.hidden_size % self.num_heads:
+            raise ValueError(f"transformer.hidden_size={self.hidden_size} is not divisible by "
+                             f"num_heads={self.num_heads}")
+        if self.dim_time % 2:
+            raise ValueError(f"transformer.dim_time={self.dim_time} must be even (cos/sin halves)")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"transformer.dropout={self.dropout} must be in [0, 1)")
+
+    @property
+    def head_dim(self) -> int:
+        return self.hidden_size // self.num_heads
+
+    @property
+    def mlp_dim(self) -> int:
+        return int(self.hidden_size * self.mlp_ratio)
+
+
+@dataclasses.dataclass(frozen=True)
+class XVLAConfig:
+    """The whole policy: VL encoder + soft-prompted action transformer + action space."""
+
+    transformer: TransformerConfig = TransformerConfig()
+    # VL encoder: {"kind": <registry name>, **fields of that encoder's config}; see models/encoders.py.
+    encoder: Mapping[str, Any] = dataclasses.field(default_factory=lambda: {"kind": "patch_text", "size": "tiny"})
+    action_mode: str = "ee6d"  # "ee6d" (20-d, two arms) or "auto" (MSE on the first real_action_dim dims)
+    real_action_dim: int = 20  # auto mode only: the real dims before zero padding to dim_action
+    num_views: int = 3  # view 0 = main camera; 1.. = auxiliary (wrist) cameras
+    image_size: int = 224
+    text_len: int = 50
+    dtype: str = "float32"  # compute dtype; parameters stay float32
+
+    def __post_init__(self):
+        if self.action_mode not in ACTION_MODES:
+            raise ValueError(f"action_mode={self.action_mode!r}; expected one of {ACTION_MODES}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype={self.dtype!r}; expected one of {DTYPES}")
+        if self.action_mode == "ee6d" and self.transformer.dim_action != 20:
+            raise ValueError(f"action_mode='ee6d' needs transformer.dim_action=20, got {self.transformer.dim_action}")
+        if not 0 < self.real_action_dim <= self.transformer.dim_action:
+            raise ValueError(f"real_action_dim={self.real_action_dim} must be in 1..{self.transformer.dim_action}")
+        if self.num_views < 1:
+            raise ValueError(f"num_views={self.num_views} must be >= 1")
+        if "kind" not in self.encoder:
+            raise ValueError(f"encoder config needs a 'kind' key; got {dict(self.encoder)}")
+
+    # -- (de)serialization: the resolved config is stored in checkpoint metadata --
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["encoder"] = dict(self.encoder)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "XVLAConfig":
+        d = dict(d)
+        _check_keys(cls, d, "model")
+        if "transformer" in d and not isinstance(d["transformer"], TransformerConfig):
+            _check_keys(TransformerConfig, d["transformer"], "model.transformer")
+            d["transformer"] = TransformerConfig(**dict(d["transformer"]))
+        if "encoder" in d:
+            d["encoder"] = dict(d["encoder"])
+        return cls(**d)
+
+    def replace(self, **kw) -> "XVLAConfig":
+        return dataclasses.replace(self, **kw)
+
+    def inputs_spec(self, batch_size: int) -> _batch.Batch:
+        """Abstract batch shapes for this model."""
+        t = self.transformer
+        return _batch.batch_spec(batch_size, num_views=self.num_views, image_size=self.image_size,
+                                 text_len=self.text_len, proprio_dim=t.dim_proprio, chunk_len=t.num_actions,
+                                 action_dim=t.dim_action)
+
+
+# Size table. Only 0.9b is released (REFERENCE §1.4); the smaller ones are ours, for tests, demos and scaling.
+_TRANSFORMER_SIZES = {
+    "tiny": dict(hidden_size=32, depth=2, num_heads=2, num_domains=4, len_soft_prompts=4, max_len_seq=128),
+    "small": dict(hidden_size=256, depth=6, num_heads=4, num_domains=30, len_soft_prompts=32, max_len_seq=512),
+    "base": dict(hidden_size=768, depth=12, num_heads=12, num_domains=30, len_soft_prompts=32, max_len_seq=512),
+    "0.9b": dict(hidden_size=1024, depth=24, num_heads=16, num_domains=30, len_soft_prompts=32, max_len_seq=512),
+}
+_ENCODERS = {
+    "tiny": {"kind": "patch_text", "size": "tiny"},
+    "small": {"kind": "patch_text", "size": "small"},
+    "base": {"kind": "patch_text", "size": "base"},
+    "0.9b": {"kind": "florence2", "size": "large"},
+}
+_INPUTS = {
+    "tiny": dict(image_size=32, text_len=16),
+    "small": dict(image_size=64, text_len=50),
+    "base": dict(image_size=224, text_len=50),
+    "0.9b": dict(image_size=224, text_len=50),
+}
+VARIANTS = tuple(_TRANSFORMER_SIZES)
+
+
+def encoder_width(encoder: Mapping[str, Any]) -> int:
+    """Output width of an encoder config (lazy import: the encoder registry lives with the encoders)."""
+    from xvla_jax.models import encoders
+
+    return encoders.output_dim(encoder)
+
+
+def variant(name: str, **overrides) -> XVLAConfig:
+    """The named size with optional field overrides, e.g. `variant("tiny", action_mode="auto")`."""
+    if name not in _TRANSFORMER_SIZES:
+        raise ValueError(f"unknown model variant {name!r}; known: {list(_TRANSFORMER_SIZES)}")
+    encoder = dict(overrides.pop("encoder", _ENCODERS[name]))
+    tf = dict(_TRANSFORMER_SIZES[name], vl_dim=encoder_width(encoder))
+    tf.update(overrides.pop("transformer", {}))
+    kw = dict(_INPUTS[name])
+    kw.update(overrides)
+    return XVLAConfig.from_dict(dict(transformer=tf, encoder=encoder, **kw))

@@ -1,0 +1,43 @@
+"""Flow matching as the X-VLA code does it (REFERENCE §2), which differs from the paper's equations.
+
+- Interpolation `x_t = t·ε + (1−t)·A`: t = 1 is noise, t = 0 data (paper: `(1−t)A⁰ + tA`, t = 1 data).
+- The network predicts the clean chunk Â (x0-prediction) and is trained against A (paper: velocity A − A⁰).
+- t is stratified: one u ~ U(0, 1) per batch, `t_i = (u + i/b) mod (1 − 1e-5)` (paper: t ~ U(0, 1)).
+- Sampler: one x1 ~ N(0, I), Â = 0; for i = steps..1: t = i/steps, x_t = t·x1 + (1−t)·Â, Â = f(x_t, t).
+  The same x1 is reused at every step (a re-interpolation, not an Euler step on a re-estimated noise).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+T_MAX = 1.0 - 1e-5
+
+
+def stratified_time(rng: jax.Array, batch_size: int) -> jax.Array:
+    """`[b]` flow times covering [0, 1) evenly with one shared random offset."""
+    u = jax.random.uniform(rng, ())
+    return jnp.mod(u + jnp.arange(batch_size, dtype=jnp.float32) / batch_size, T_MAX)
+
+
+def interpolate(actions: jax.Array, noise: jax.Array, t: jax.Array) -> jax.Array:
+    """x_t = t·noise + (1−t)·actions, t `[b]` broadcast over `[b t a]`."""
+    t = t[:, None, None]
+    return t * noise + (1.0 - t) * actions
+
+
+def sample(denoise: Callable[[jax.Array, jax.Array], jax.Array], noise: jax.Array, num_steps: int) -> jax.Array:
+    """Run the fixed-noise sampler; `denoise(x_t [b t a], t [b]) -> Â [b t a]`. Static `num_steps`."""
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    b = noise.shape[0]
+
+    def body(k, a_hat):
+        t = (num_steps - k).astype(jnp.float32) / num_steps  # k = 0 → t = 1
+        x_t = t * noise + (1.0 - t) * a_hat
+        return denoise(x_t, jnp.full((b,), t, jnp.float32)).astype(noise.dtype)
+
+    return jax.lax.fori_loop(0, num_steps, body, jnp.zeros_like(noise))

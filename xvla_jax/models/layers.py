@@ -1,0 +1,225 @@
+"""Building blocks shared by the action transformer and the VL encoders.
+
+Conventions every module follows:
+- Parameters are float32 `nnx.Param`s with logical axis names in `out_sharding` ("embed", "mlp", "heads",
+  "kv", "vocab", "domain", "prompt", "seq", "layers", or None = never sharded). Modules never see a mesh.
+- Compute dtype is a constructor argument; parameters are cast to it at use, LayerNorm and softmax run in fp32.
+- Dropout is functional: `__call__(..., train, rng)` takes an explicit key, so a pure train step owns all
+  randomness and modules hold parameters only.
+- Linear kernels are `[in, out]` (torch `weight.T`); init = xavier-uniform, zero bias (the reference's
+  `basic_init`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+Axes = Sequence[str | None]
+xavier_uniform = nnx.initializers.xavier_uniform()
+zeros = nnx.initializers.zeros_init()
+
+
+def param(rngs: nnx.Rngs, init, shape: Sequence[int], axes: Axes) -> nnx.Param:
+    """A float32 parameter with logical axis names."""
+    if len(axes) != len(shape):
+        raise ValueError(f"param of shape {tuple(shape)} got {len(axes)} axis names {tuple(axes)}")
+    return nnx.Param(init(rngs.params(), tuple(shape), jnp.float32), out_sharding=tuple(axes))
+
+
+def dropout(x: jax.Array, rate: float, *, train: bool, rng: jax.Array | None) -> jax.Array:
+    """Inverted dropout; identity in eval mode or at rate 0."""
+    if not train or rate == 0.0:
+        return x
+    if rng is None:
+        raise ValueError("dropout in train mode needs an rng key (pass rng= to the model call)")
+    keep = jax.random.bernoulli(rng, 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
+
+
+def split_rng(rng: jax.Array | None, n: int) -> list[jax.Array | None]:
+    """n independent keys, or n Nones in eval mode."""
+    if rng is None:
+        return [None] * n
+    return list(jax.random.split(rng, n))
+
+
+class Linear(nnx.Module):
+    """y = x @ W + b with logical names on W `[in, out]`."""
+
+    def __init__(self, din: int, dout: int, *, axes: Axes = (None, None), use_bias: bool = True,
+                 dtype=jnp.float32, kernel_init=xavier_uniform, rngs: nnx.Rngs):
+        self.kernel = param(rngs, kernel_init, (din, dout), axes)
+        self.bias = param(rngs, zeros, (dout,), (axes[1],)) if use_bias else None
+        self.dtype = dtype
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = jnp.dot(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
+        if self.bias is not None:
+            y = y + self.bias[...].astype(self.dtype)
+        return y
+
+
+class LayerNorm(nnx.Module):
+    """LayerNorm with affine scale/bias, eps 1e-5 (torch default), statistics in float32."""
+
+    def __init__(self, dim: int, *, axis_name: str | None = "embed", eps: float = 1e-5, dtype=jnp.float32,
+                 rngs: nnx.Rngs):
+        self.scale = param(rngs, nnx.initializers.ones_init(), (dim,), (axis_name,))
+        self.bias = param(rngs, zeros, (dim,), (axis_name,))
+        self.eps = eps
+        self.dtype = dtype
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x32 = x.astype(jnp.float32)
+        mean = jnp.mean(x32, axis=-1, keepdims=True)
+        var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
+        y = (x32 - mean) * jax.lax.rsqrt(var + self.eps) * self.scale[...] + self.bias[...]
+        return y.astype(self.dtype)
+
+
+def dot_product_attention(q, k, v, *, dropout_rate: float, train: bool, rng) -> jax.Array:
+    """softmax(q k^T / sqrt(h)) v over `[b s n h]` tensors, fp32 softmax, no mask (as X-VLA)."""
+    scale = 1.0 / math.sqrt(q.shape[-1])
+    logits = jnp.einsum("bqnh,bknh->bnqk", q, k).astype(jnp.float32) * scale
+    probs = jax.nn.softmax(logits, axis=-1)
+    probs = dropout(probs, dropout_rate, train=train, rng=rng).astype(v.dtype)
+    return jnp.einsum("bnqk,bknh->bqnh", probs, v)
+
+
+class Attention(nnx.Module):
+    """Multi-head self-attention with a fused qkv kernel `[d, 3, n, h]` and output kernel `[n, h, d]`.
+
+    The fused layout keeps the reference's single `qkv` Linear (torch weight `[3d, d]`, split `(3, n, h)` on the
+    output dim) while letting tensor parallelism shard whole heads.
+    """
+
+    def __init__(self, dim: int, num_heads: int, *, attn_dropout: float = 0.0, dtype=jnp.float32,
+                 rngs: nnx.Rngs):
+        head_dim = dim // num_heads
+        # xavier on the torch-shaped [3d, d] matrix: fan_in = d, fan_out = 3d.
+        bound = math.sqrt(6.0 / (dim + 3 * dim))
+        qkv_init = lambda key, shape, dt: jax.random.uniform(key, shape, dt, -bound, bound)  # noqa: E731
+        self.qkv_kernel = param(rngs, qkv_init, (dim, 3, num_heads, head_dim), ("embed", None, "heads", "kv"))
+        self.qkv_bias = param(rngs, zeros, (3, num_heads, head_dim), (None, "heads", "kv"))
+        proj_bound = math.sqrt(6.0 / (2 * dim))
+        proj_init = lambda key, shape, dt: jax.random.uniform(key, shape, dt, -proj_bound, proj_bound)  # noqa: E731
+        self.out_kernel = param(rngs, proj_init, (num_heads, head_dim, dim), ("heads", "kv", "embed"))
+        self.out_bias = param(rngs, zeros, (dim,), ("embed",))
+        self.attn_dropout = attn_dropout
+        self.dtype = dtype
+
+    def __call__(self, x: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
+        dt = self.dtype
+        qkv = jnp.einsum("bsd,dcnh->bscnh", x.astype(dt), self.qkv_kernel[...].astype(dt))
+        qkv = qkv + self.qkv_bias[...].astype(dt)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        o = dot_product_attention(q, k, v, dropout_rate=self.attn_dropout, train=train, rng=rng)
+        return jnp.einsum("bsnh,nhd->bsd", o, self.out_kernel[...].astype(dt)) + self.out_bias[...].astype(dt)
+
+
+class Mlp(nnx.Module):
+    """fc1 → GELU → dropout → fc2 → dropout."""
+
+    def __init__(self, dim: int, hidden: int, *, dropout_rate: float = 0.0, approximate_gelu: bool = True,
+                 dtype=jnp.float32, rngs: nnx.Rngs):
+        self.fc1 = Linear(dim, hidden, axes=("embed", "mlp"), dtype=dtype, rngs=rngs)
+        self.fc2 = Linear(hidden, dim, axes=("mlp", "embed"), dtype=dtype, rngs=rngs)
+        self.dropout_rate = dropout_rate
+        self.approximate_gelu = approximate_gelu
+
+    def __call__(self, x: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
+        r1, r2 = split_rng(rng, 2)
+        h = jax.nn.gelu(self.fc1(x), approximate=self.approximate_gelu)
+        h = dropout(h, self.dropout_rate, train=train, rng=r1)
+        return dropout(self.fc2(h), self.dropout_rate, train=train, rng=r2)
+
+
+class PreLNBlock(nnx.Module):
+    """x + attn(LN1 x), then x + mlp(LN2 x): the X-VLA policy block (tanh-GELU, dropout 0.1)."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_dim: int, *, dropout_rate: float = 0.0, dtype=jnp.float32,
+                 rngs: nnx.Rngs):
+        self.norm1 = LayerNorm(dim, dtype=dtype, rngs=rngs)
+        self.attn = Attention(dim, num_heads, attn_dropout=dropout_rate, dtype=dtype, rngs=rngs)
+        self.norm2 = LayerNorm(dim, dtype=dtype, rngs=rngs)
+        self.mlp = Mlp(dim, mlp_dim, dropout_rate=dropout_rate, approximate_gelu=True, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
+        r1, r2 = split_rng(rng, 2)
+        x = x + self.attn(self.norm1(x), train=train, rng=r1)
+        return x + self.mlp(self.norm2(x), train=train, rng=r2)
+
+
+def timestep_embedding(t: jax.Array, dim: int, max_period: float = 100.0) -> jax.Array:
+    """Sinusoidal embedding of raw t in [0, 1]: `[cos(t f), sin(t f)]`, f = exp(-ln(max_period) i / half).
+
+    Matches the reference (`transformer.py` timestep_embedding): cos first, max_period 100, t not scaled.
+    """
+    half = dim // 2
+    freqs = jnp.exp(-math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / half)
+    args = t.astype(jnp.float32)[:, None] * freqs[None]
+    return jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
+
+
+class StackedBlocks(nnx.Module):
+    """`depth` identical blocks with parameters stacked on a leading "layers" axis, applied with `lax.scan`.
+
+    One block is compiled regardless of depth; `remat` recomputes each block's activations in the backward pass.
+    """
+
+    def __init__(self, make_block, depth: int, *, remat: bool = False, rngs: nnx.Rngs):
+        @nnx.split_rngs(splits=depth)
+        @nnx.vmap(in_axes=0, out_axes=0, transform_metadata={nnx.PARTITION_NAME: "layers"})
+        def create(r):
+            return make_block(r)
+
+        self.blocks = create(rngs)
+        self.depth = depth
+        self.remat = remat
+
+    def __call__(self, x: jax.Array, *, train: bool = False, rng=None, constrain=None) -> jax.Array:
+        graphdef, state = nnx.split(self.blocks)
+        keys = jax.random.split(rng, self.depth) if (train and rng is not None) else None
+
+        def body(h, xs):
+            layer_state, key = xs
+            block = nnx.merge(graphdef, layer_state)
+            h = block(h, train=train, rng=key)
+            if constrain is not None:
+                h = constrain(h)
+            return h, None
+
+        if self.remat:
+            body = jax.checkpoint(body, prevent_cse=False)
+        x, _ = jax.lax.scan(body, x, (state, keys))
+        return x
+
+
+def constrain(x: jax.Array, logical_axes: Axes) -> jax.Array:
+    """Activation sharding hint by logical names; a no-op unless the caller set a mesh and logical rules.
+
+    The trainer traces the model under `jax.set_mesh(mesh)` and `nnx.logical_axis_rules(rules)`; the model only
+    names axes ("batch", "seq", "embed"), so it runs unchanged on one device.
+    """
+    from flax.core import spmd as _spmd
+
+    rules = _spmd.get_logical_axis_rules()
+    mesh = jax.sharding.get_abstract_mesh()
+    if not rules or mesh is None or mesh.empty:
+        return x
+    table = dict(rules)
+    spec = []
+    for name in logical_axes:
+        axes = table.get(name) if name is not None else None
+        if axes is None:
+            spec.append(None)
+            continue
+        axes = (axes,) if isinstance(axes, str) else tuple(axes)
+        axes = tuple(a for a in axes if a in mesh.axis_names)
+        spec.append(axes if len(axes) > 1 else (axes[0] if axes else None))
+    return jax.lax.with_sharding_constraint(x, jax.sharding.PartitionSpec(*spec))

@@ -1,0 +1,137 @@
+"""XVLA: a VL encoder + the soft-prompted action transformer, trained by flow matching.
+
+API in the style of openpi:
+    loss, metrics = model.compute_loss(rng, batch, train=True)      # per-sample loss [b], metrics of [b]
+    actions = model.sample_actions(rng, observation, num_steps=10)   # [b t a], gripper probabilities in ee6d
+
+Images arrive as uint8 `[b v h w 3]` already resized (data pipeline / policy); the model scales them to [0, 1]
+and applies ImageNet mean/std on device (the reference's CLIPImageProcessor). The VL encoder runs once per
+`sample_actions` call, not once per denoising step.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from xvla_jax import batch as _batch
+from xvla_jax.models import action_space, encoders, flow, layers
+from xvla_jax.models import config as _config
+from xvla_jax.models import transformer as _transformer
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def compute_dtype(cfg: _config.XVLAConfig):
+    return jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
+
+
+def normalize_images(images: jax.Array, dtype=jnp.float32) -> jax.Array:
+    """uint8 `[... h w 3]` → ImageNet-normalized float."""
+    x = images.astype(jnp.float32) / 255.0
+    x = (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
+    return x.astype(dtype)
+
+
+class XVLA(nnx.Module):
+    def __init__(self, cfg: _config.XVLAConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        dtype = compute_dtype(cfg)
+        self.encoder = encoders.build(cfg.encoder, image_size=cfg.image_size, text_len=cfg.text_len, dtype=dtype,
+                                      rngs=rngs)
+        if self.encoder.output_dim != cfg.transformer.vl_dim:
+            raise ValueError(f"encoder emits {self.encoder.output_dim}-d tokens but transformer.vl_dim="
+                             f"{cfg.transformer.vl_dim}")
+        self.transformer = _transformer.SoftPromptedTransformer(cfg.transformer, dtype=dtype, rngs=rngs)
+        self.dtype = dtype
+
+    # -- shared pieces --
+    def _check(self, obs: _batch.Observation) -> None:
+        cfg = self.cfg
+        exp = (cfg.num_views, cfg.image_size, cfg.image_size, 3)
+        if tuple(obs.images.shape[1:]) != exp:
+            raise ValueError(f"observation.images has shape {tuple(obs.images.shape)}, expected (b, {exp[0]}, "
+                             f"{exp[1]}, {exp[2]}, 3) (model.num_views, model.image_size)")
+        if obs.text_ids.shape[1] != cfg.text_len:
+            raise ValueError(f"observation.text_ids has length {obs.text_ids.shape[1]}, expected model.text_len="
+                             f"{cfg.text_len}")
+        if obs.proprio.shape[-1] != cfg.transformer.dim_proprio:
+            raise ValueError(f"observation.proprio has dim {obs.proprio.shape[-1]}, expected "
+                             f"{cfg.transformer.dim_proprio}")
+
+    def encode_observation(self, obs: _batch.Observation, *, train: bool = False, rng=None):
+        """→ (vlm_features `[b s d]`, aux tokens `[b s_aux d]`)."""
+        self._check(obs)
+        r1, r2 = layers.split_rng(rng, 2)
+        images = normalize_images(obs.images, self.dtype)
+        mask = obs.image_mask.astype(bool)
+        vl = self.encoder.encode(images[:, 0], obs.text_ids, mask[:, 0], train=train, rng=r1)
+        if self.cfg.num_views > 1:
+            aux = self.encoder.encode_aux(images[:, 1:], mask[:, 1:], train=train, rng=r2)
+        else:
+            aux = jnp.zeros((images.shape[0], 0, self.encoder.output_dim), vl.dtype)
+        return vl, aux
+
+    def denoise(self, obs: _batch.Observation, vl, aux, x_t, t, *, train: bool = False, rng=None) -> jax.Array:
+        """One network evaluation: Â = f(x_t, t | observation)."""
+        noisy, proprio = action_space.preprocess(self.cfg.action_mode, x_t, obs.proprio.astype(jnp.float32))
+        return self.transformer(domain_id=obs.domain_id, vlm_features=vl, aux_visual_inputs=aux, noisy_action=noisy,
+                                proprio=proprio, t=t, train=train, rng=rng)
+
+    # -- public API --
+    def compute_loss(self, rng: jax.Array, batch: _batch.Batch, *, train: bool = True):
+        """Flow-matching loss per sample `[b]` and a dict of per-sample loss parts."""
+        obs = batch.observation
+        r_t, r_noise, r_enc, r_tf = jax.random.split(rng, 4)
+        actions = batch.actions.astype(jnp.float32)
+        b = actions.shape[0]
+        t = flow.stratified_time(r_t, b)
+        noise = jax.random.normal(r_noise, actions.shape, jnp.float32)
+        x_t = flow.interpolate(actions, noise, t)
+        vl, aux = self.encode_observation(obs, train=train, rng=r_enc if train else None)
+        pred = self.denoise(obs, vl, aux, x_t, t, train=train, rng=r_tf if train else None)
+        loss, parts = action_space.loss(self.cfg.action_mode, pred, actions, batch.action_mask,
+                                        real_dim=self.cfg.real_action_dim)
+        return loss, parts
+
+    def sample_actions(self, rng: jax.Array, obs: _batch.Observation, *, num_steps: int = 10,
+                       noise: jax.Array | None = None) -> jax.Array:
+        """Sampled chunk `[b t a]` (gripper channels as probabilities in ee6d mode)."""
+        tc = self.cfg.transformer
+        if noise is None:
+            noise = jax.random.normal(rng, (obs.batch_size, tc.num_actions, tc.dim_action), jnp.float32)
+        vl, aux = self.encode_observation(obs, train=False)
+        out = flow.sample(lambda x_t, t: self.denoise(obs, vl, aux, x_t, t, train=False), noise, num_steps)
+        return action_space.postprocess(self.cfg.action_mode, out)
+
+
+def create(cfg: _config.XVLAConfig, seed: int = 0) -> XVLA:
+    """A concrete model on the default device (sharded placement is the training code's job)."""
+    with nnx.use_eager_sharding(False):
+        return XVLA(cfg, rngs=nnx.Rngs(seed))
+
+
+def abstract(cfg: _config.XVLAConfig) -> XVLA:
+    """The model with `ShapeDtypeStruct` leaves: shapes and metadata, no memory."""
+    with nnx.use_eager_sharding(False):
+        return nnx.eval_shape(lambda: XVLA(cfg, rngs=nnx.Rngs(0)))
+
+
+def param_counts(model: nnx.Module, depth: int = 2) -> dict[str, int]:
+    """Parameter counts by module path prefix (up to `depth` levels) plus "total"."""
+    import numpy as np
+
+    counts: dict[str, int] = {}
+    total = 0
+    for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.Param)):
+        keys = [str(getattr(k, "key", getattr(k, "name", k))) for k in path]
+        keys = [k for k in keys if k not in ("value",)]
+        n = int(np.prod(leaf.shape))
+        total += n
+        for d in range(1, min(depth, len(keys)) + 1):
+            name = ".".join(keys[:d])
+            counts[name] = counts.get(name, 0) + n
+    counts["total"] = total
+    return counts
