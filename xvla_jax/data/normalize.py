@@ -1,0 +1,84 @@
+"""Normalize / unnormalize actions and proprio with per-domain stats (optional; the reference uses raw values).
+
+Stats dicts come from `data.stats` (`{"actions": {"mean", "std", "min", "max", "q01", "q99"}, "proprio": ...}`).
+`mask` selects the dims that are normalized: ee6d leaves the gripper dims (9, 19; BCE targets) and any padded
+dims untouched. Inverse of `normalize` for the policy: `unnormalize`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from xvla_jax.actions import ee6d as _ee6d
+
+MODES = ("mean_std", "bounds")
+_STD_EPS = 1e-6
+
+
+def default_mask(action_mode: str, real_action_dim: int = 20) -> np.ndarray:
+    """Dims to normalize: ee6d = all but the grippers; auto = the real dims."""
+    m = np.zeros(_ee6d.DIM, bool)
+    if action_mode == "ee6d":
+        m[:] = True
+        m[list(_ee6d.GRIP_IDX)] = False
+    else:
+        m[:real_action_dim] = True
+    return m
+
+
+def _mode(mode) -> str:
+    if mode is True:  # DomainSpec.normalize=True
+        return "mean_std"
+    if mode not in MODES:
+        raise ValueError(f"normalization mode {mode!r}; expected one of {MODES} (or True = 'mean_std')")
+    return mode
+
+
+def _arrays(stats: Mapping[str, object], keys) -> list[np.ndarray]:
+    missing = [k for k in keys if k not in stats]
+    if missing:
+        raise KeyError(
+            f"normalization stats are missing {missing}; got {sorted(stats)} (recompute with "
+            f"`python -m xvla_jax.data.stats`)"
+        )
+    return [np.asarray(stats[k], dtype=np.float32) for k in keys]
+
+
+def normalize(
+    x: np.ndarray, stats: Mapping[str, object], mask: np.ndarray | None = None, mode: str = "mean_std"
+) -> np.ndarray:
+    """`x [..., d]` -> normalized float32; mean_std: (x-mean)/std; bounds: q01..q99 -> [-1, 1] clipped."""
+    x = np.asarray(x, dtype=np.float32)
+    mode = _mode(mode)
+    if mode == "mean_std":
+        mean, std = _arrays(stats, ("mean", "std"))
+        y = (x - mean) / np.maximum(std, _STD_EPS)
+    elif mode == "bounds":
+        lo, hi = _arrays(stats, ("q01", "q99"))
+        y = np.clip(2.0 * (x - lo) / np.maximum(hi - lo, _STD_EPS) - 1.0, -1.0, 1.0)
+    else:
+        raise ValueError(f"normalization mode {mode!r}; expected one of {MODES}")
+    if mask is not None:
+        y = np.where(np.asarray(mask, bool), y, x)
+    return y.astype(np.float32)
+
+
+def unnormalize(
+    y: np.ndarray, stats: Mapping[str, object], mask: np.ndarray | None = None, mode: str = "mean_std"
+) -> np.ndarray:
+    """Inverse of `normalize` (bounds mode is exact only inside [q01, q99])."""
+    y = np.asarray(y, dtype=np.float32)
+    mode = _mode(mode)
+    if mode == "mean_std":
+        mean, std = _arrays(stats, ("mean", "std"))
+        x = y * np.maximum(std, _STD_EPS) + mean
+    elif mode == "bounds":
+        lo, hi = _arrays(stats, ("q01", "q99"))
+        x = (y + 1.0) / 2.0 * np.maximum(hi - lo, _STD_EPS) + lo
+    else:
+        raise ValueError(f"normalization mode {mode!r}; expected one of {MODES}")
+    if mask is not None:
+        x = np.where(np.asarray(mask, bool), x, y)
+    return x.astype(np.float32)
