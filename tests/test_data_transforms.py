@@ -150,6 +150,9 @@ def test_tokenizer_json_and_bart_files(tmp_path):
     bt = tokenizer.Tokenizer(str(tmp_path / "bart"), text_len=8)
     assert bt.pad_id == 1
     np.testing.assert_array_equal(bt.encode("pick"), [0, 9, 10, 2, 1, 1, 1, 1])
+    # Like HF BartTokenizer(truncation=True, max_length=n): the text is cut, `</s>` stays the last id.
+    short = tokenizer.Tokenizer(str(tmp_path / "bart"), text_len=4)
+    np.testing.assert_array_equal(short.encode("pick pick pick"), [0, 9, 10, 2])
     with pytest.raises(FileNotFoundError, match="vocab.json"):
         tokenizer.Tokenizer(str(tmp_path / "nothing"))
 

@@ -43,7 +43,9 @@ class Tokenizer:
                 f"tokenizer.json, or a directory with vocab.json + merges.txt"
             )
         self._tok.no_padding()
-        self._tok.no_truncation()
+        # Truncate like HF `BartTokenizer(truncation=True, max_length=text_len)`: the text is cut and the
+        # post-processor's specials (`<s> ... </s>`) are kept, so a long instruction still ends in `</s>`.
+        self._tok.enable_truncation(text_len)
         if pad_id is None:
             pad_id = next((self._tok.token_to_id(t) for t in _PAD_TOKENS if self._tok.token_to_id(t) is not None), 0)
         self.pad_id = int(pad_id)
@@ -55,7 +57,7 @@ class Tokenizer:
     def encode(self, text: str | bytes) -> np.ndarray:
         if isinstance(text, bytes):
             text = text.decode("utf-8")
-        ids = self._tok.encode(text).ids[: self.text_len]
+        ids = self._tok.encode(text).ids[: self.text_len]  # (already truncated; slice guards odd processors)
         out = np.full((self.text_len,), self.pad_id, np.int32)
         out[: len(ids)] = ids
         return out
