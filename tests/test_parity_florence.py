@@ -1,0 +1,245 @@
+"""Parity with `transformers`' native Florence-2 (fp32, eval): DaViT per stage, projected image tokens, BART encoder.
+
+The torch model is built offline from config dicts with random weights, its state dict is ported through the
+converter's LeRobot-layout rules (native key names under `model.vlm.`), and both sides run the same inputs at
+224x224 and at a non-square size. Needs the `parity` extra (torch==2.13.0, transformers>=5.4,<5.6).
+"""
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="parity tests need the 'parity' extra: pip install -e '.[parity]'")
+transformers = pytest.importorskip("transformers", minversion="5.4",
+                                   reason="parity tests need transformers>=5.4 (native Florence-2)")
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from xvla_jax.models import weights
+from xvla_jax.models.florence import config as fconfig
+from xvla_jax.models.florence import encoder as fenc
+
+pytestmark = pytest.mark.parity
+ATOL = 1e-4
+TEXT_LEN = 12
+
+VISION = dict(embed_dim=[16, 32, 48, 64], depths=[1, 1, 2, 1], num_heads=[2, 2, 4, 4], num_groups=[2, 4, 4, 8],
+              window_size=12, projection_dim=32, drop_path_rate=0.1, max_position_embeddings=50,
+              max_temporal_embeddings=100)
+TEXT = dict(model_type="bart", vocab_size=300, d_model=32, encoder_layers=2, decoder_layers=1,
+            encoder_attention_heads=4, decoder_attention_heads=4, encoder_ffn_dim=64, decoder_ffn_dim=64,
+            max_position_embeddings=128, dropout=0.1, attention_dropout=0.1, activation_dropout=0.1,
+            activation_function="gelu", scale_embedding=False)
+
+
+@pytest.fixture(scope="module")
+def models():
+    torch.manual_seed(0)
+    torch.set_num_threads(2)
+    cfg = transformers.Florence2Config(vision_config=dict(VISION), text_config=dict(TEXT))
+    tm = transformers.Florence2Model(cfg).eval()
+    with torch.no_grad():  # perturb everything so that a swapped weight/bias or scale/shift cannot hide
+        for name, p in tm.named_parameters():
+            if "norm" in name and name.endswith("weight"):
+                p.copy_(1 + 0.1 * torch.randn_like(p))
+            elif name.endswith("bias"):
+                p.copy_(0.05 * torch.randn_like(p))
+    # The converter's LeRobot layout: XVLAModel.vlm = Florence2Model without the text decoder, prefix "model.vlm.".
+    sd = {f"model.vlm.{k}": v.detach().numpy() for k, v in tm.state_dict().items()
+          if not k.startswith("language_model.decoder.")}
+    fields = fconfig.from_hf_florence_config({"vision_config": cfg.vision_config.to_dict(),
+                                              "text_config": cfg.text_config.to_dict()})
+    fcfg = fconfig.config_from_dict(fields)
+    assert fcfg.embed_dim == (16, 32, 48, 64) and fcfg.max_position_embeddings == 128 and fcfg.window_size == 12
+    with nnx.use_eager_sharding(False):
+        abstract = nnx.eval_shape(lambda: fenc.Encoder(fcfg, image_size=224, text_len=TEXT_LEN, rngs=nnx.Rngs(0)))
+    graphdef, state = nnx.split(abstract)
+    shapes = weights.param_shapes(nnx.to_pure_dict(state))
+    rules = weights.florence_rules(fcfg, "lerobot", "model.vlm.")
+    mm = "model.vlm.multi_modal_projector."
+    params = weights.to_params(sd, rules, shapes, ignore={f"{mm}visual_temporal_embed.pos_idx_to_embed": (None, 64)})
+    nnx.replace_by_pure_dict(state, jax.tree.map(jnp.asarray, params))
+    return tm, nnx.merge(graphdef, state)
+
+
+@pytest.fixture(scope="module")
+def run_jax():
+    @jax.jit
+    def run(enc, img, ids):
+        _, stages = enc.vision(img, return_stages=True)
+        return stages, enc.image_features(img), enc.encode(img, ids, jnp.ones((img.shape[0],), bool))
+
+    return run
+
+
+@pytest.mark.parametrize("hw", [(224, 224), (192, 256)])
+def test_florence2_matches_transformers(models, run_jax, hw):
+    tm, enc = models
+    h, w = hw
+    r = np.random.default_rng(h)
+    pix = r.standard_normal((2, 3, h, w)).astype(np.float32)
+    ids = r.integers(0, TEXT["vocab_size"], (2, TEXT_LEN)).astype(np.int64)
+    with torch.no_grad():
+        x = torch.from_numpy(pix)
+        ref_stages = []
+        for conv, block in zip(tm.vision_tower.convs, tm.vision_tower.blocks):
+            x = conv(x)
+            for layer in block:
+                x = layer(x)
+            ref_stages.append(x.permute(0, 2, 3, 1).numpy())
+        ref_img = tm.get_image_features(torch.from_numpy(pix)).pooler_output
+        embeds = torch.cat([ref_img, tm.get_input_embeddings()(torch.from_numpy(ids))], dim=1)
+        ref_enc = tm.language_model.encoder(inputs_embeds=embeds,
+                                            attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long))[0]
+    stages, img, out = run_jax(enc, jnp.asarray(pix.transpose(0, 2, 3, 1)), jnp.asarray(ids, jnp.int32))
+    grids = fconfig.stage_grids(enc.cfg, hw)
+    print(hw, "max abs diff: stages", [float(np.abs(np.asarray(g) - r).max()) for g, r in zip(stages, ref_stages)],
+          "image", float(np.abs(np.asarray(img) - ref_img.numpy()).max()),
+          "bart", float(np.abs(np.asarray(out) - ref_enc.numpy()).max()))
+    for i, (got, ref) in enumerate(zip(stages, ref_stages)):
+        assert got.shape == ref.shape == (2, *grids[i], VISION["embed_dim"][i])
+        np.testing.assert_allclose(np.asarray(got), ref, atol=ATOL, rtol=0, err_msg=f"DaViT stage {i} at {hw}")
+    n = fconfig.tokens_per_image(enc.cfg, hw)
+    assert img.shape == tuple(ref_img.shape) == (2, n, 32)
+    np.testing.assert_allclose(np.asarray(img), ref_img.numpy(), atol=ATOL, rtol=0, err_msg=f"image tokens {hw}")
+    assert out.shape == tuple(ref_enc.shape) == (2, n + TEXT_LEN, 32)
+    np.testing.assert_allclose(np.asarray(out), ref_enc.numpy(), atol=ATOL, rtol=0, err_msg=f"BART encoder {hw}")
+
+
+def test_temporal_buffer_matches_our_constant(models):
+    tm, _ = models
+    buf = tm.multi_modal_projector.visual_temporal_embed.pos_idx_to_embed.numpy()
+    np.testing.assert_allclose(buf, weights.temporal_table(*buf.shape), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(fenc.temporal_embedding(buf.shape[1])), buf[0])
+
+
+def test_drop_path_rates_match(models):
+    tm, enc = models
+    ours = fconfig.drop_path_rates(enc.cfg)
+    for i, block in enumerate(tm.vision_tower.blocks):
+        for j, unit in enumerate(block):
+            for k, sub in enumerate((unit.spatial_block, unit.channel_block)):
+                ref = getattr(sub.drop_path1, "drop_prob", 0.0)
+                assert ours[i][j][k] == pytest.approx(ref, abs=1e-7), (i, j, k)
+
+
+# -- the whole policy: native Florence-2 + a PyTorch SoftPromptedTransformer (REFERENCE §1.2), LeRobot layout -------
+
+class _TorchDomainLinear(torch.nn.Module):
+    def __init__(self, din, dout, k):
+        super().__init__()
+        self.din, self.dout = din, dout
+        self.fc = torch.nn.Embedding(k, din * dout)
+        self.bias = torch.nn.Embedding(k, dout)
+
+    def forward(self, x, d):
+        return x @ self.fc(d).view(-1, self.din, self.dout) + self.bias(d)[:, None]
+
+
+class _TorchBlock(torch.nn.Module):
+    def __init__(self, d, heads):
+        super().__init__()
+        self.heads = heads
+        self.norm1, self.norm2 = torch.nn.LayerNorm(d), torch.nn.LayerNorm(d)
+        self.attn = torch.nn.Module()
+        self.attn.qkv, self.attn.proj = torch.nn.Linear(d, 3 * d), torch.nn.Linear(d, d)
+        self.mlp = torch.nn.Module()
+        self.mlp.fc1, self.mlp.fc2 = torch.nn.Linear(d, 4 * d), torch.nn.Linear(4 * d, d)
+
+    def forward(self, x):
+        b, s, d = x.shape
+        q, k, v = self.attn.qkv(self.norm1(x)).reshape(b, s, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        a = torch.nn.functional.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, s, d)
+        x = x + self.attn.proj(a)
+        h = torch.nn.functional.gelu(self.mlp.fc1(self.norm2(x)), approximate="tanh")
+        return x + self.mlp.fc2(h)
+
+
+class _TorchSoftPromptedTransformer(torch.nn.Module):
+    def __init__(self, t):
+        super().__init__()
+        d, k = t.hidden_size, t.num_domains
+        self.t = t
+        self.blocks = torch.nn.ModuleList(_TorchBlock(d, t.num_heads) for _ in range(t.depth))
+        self.vlm_proj, self.aux_visual_proj = torch.nn.Linear(t.vl_dim, d), torch.nn.Linear(t.vl_dim, d)
+        self.pos_emb = torch.nn.Parameter(0.02 * torch.randn(1, t.max_len_seq, d))
+        self.norm = torch.nn.LayerNorm(d)
+        self.action_encoder = _TorchDomainLinear(t.dim_action + t.dim_time + t.dim_proprio, d, k)
+        self.action_decoder = _TorchDomainLinear(d, t.dim_action, k)
+        self.soft_prompt_hub = torch.nn.Embedding(k, t.len_soft_prompts * d)
+
+    def forward(self, domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t):
+        b, n = action_with_noise.shape[:2]
+        half = self.t.dim_time // 2
+        freqs = torch.exp(-np.log(100.0) * torch.arange(half, dtype=torch.float32) / half)
+        temb = torch.cat([torch.cos(t[:, None] * freqs), torch.sin(t[:, None] * freqs)], -1)
+        tok = torch.cat([action_with_noise, proprio[:, None].expand(b, n, -1), temb[:, None].expand(b, n, -1)], -1)
+        x = torch.cat([self.action_encoder(tok, domain_id), self.vlm_proj(vlm_features),
+                       self.aux_visual_proj(aux_visual_inputs)], 1)
+        x = x + self.pos_emb[:, :x.shape[1]]
+        x = torch.cat([x, self.soft_prompt_hub(domain_id).view(b, self.t.len_soft_prompts, -1)], 1)
+        for blk in self.blocks:
+            x = blk(x)
+        return self.action_decoder(self.norm(x[:, :n]), domain_id)
+
+
+def test_whole_policy_matches_torch_after_conversion(models):
+    """LeRobot-layout state dict (native Florence-2 + transformer) → converter → XVLA.sample_actions == torch."""
+    from xvla_jax import batch as _batch
+    from xvla_jax import convert
+    from xvla_jax.models import config as _config
+    from xvla_jax.models import xvla
+
+    tm, enc = models
+    fields = {k: (list(v) if isinstance(v, tuple) else v) for k, v in enc.cfg.to_dict().items()}
+    cfg = _config.variant("tiny", encoder={"kind": "florence2", **fields}, image_size=64, text_len=TEXT_LEN,
+                          num_views=2)
+    torch.manual_seed(1)
+    tt = _TorchSoftPromptedTransformer(cfg.transformer).eval()
+    with torch.no_grad():
+        for name, p in tt.named_parameters():
+            if "norm" in name:
+                p.copy_((1.0 if name.endswith("weight") else 0.0) + 0.1 * torch.randn_like(p))
+            elif name.endswith("bias") or name.endswith("bias.weight"):
+                p.copy_(0.05 * torch.randn_like(p))
+    sd = {f"model.vlm.{k}": v.numpy() for k, v in tm.state_dict().items() if not k.startswith("language_model.decoder.")}
+    sd.update({f"model.transformer.{k}": v.detach().numpy() for k, v in tt.state_dict().items()})
+    params, how = convert.convert_tensors(sd, cfg)
+    assert how == {"layout": "lerobot", "prefix": "model."}
+    graphdef, state = nnx.split(xvla.abstract(cfg))
+    nnx.replace_by_pure_dict(state, jax.tree.map(jnp.asarray, params))
+    model = nnx.merge(graphdef, state)
+
+    r = np.random.default_rng(7)
+    b, tc = 2, cfg.transformer
+    images = r.integers(0, 256, (b, 2, 64, 64, 3), dtype=np.uint8)
+    mask = np.array([[True, True], [True, False]])
+    ids = r.integers(0, TEXT["vocab_size"], (b, TEXT_LEN)).astype(np.int32)
+    proprio = r.standard_normal((b, 20)).astype(np.float32)
+    domain = np.array([3, 1], np.int32)
+    noise = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
+    obs = _batch.Observation(images=jnp.asarray(images), image_mask=jnp.asarray(mask), text_ids=jnp.asarray(ids),
+                             proprio=jnp.asarray(proprio), domain_id=jnp.asarray(domain))
+    got = jax.jit(lambda m, o, x: m.sample_actions(jax.random.key(0), o, num_steps=2, noise=x))(model, obs, noise)
+
+    with torch.no_grad():  # LeRobot XVLAModel.forward_vlm + generate_actions, ee6d pre/post-processing
+        mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+        pix = torch.from_numpy(((images / 255.0 - mean) / std).astype(np.float32)).permute(0, 1, 4, 2, 3)
+        feats = tm.get_image_features(pix.flatten(0, 1)).pooler_output
+        feats = feats * torch.from_numpy(mask.reshape(-1, 1, 1).astype(np.float32))
+        feats = feats.view(b, 2, *feats.shape[1:])
+        merged = torch.cat([feats[:, 0], tm.get_input_embeddings()(torch.from_numpy(ids).long())], 1)
+        vl = tm.language_model.encoder(inputs_embeds=merged, attention_mask=torch.ones(merged.shape[:2]).long())[0]
+        aux = feats[:, 1:].reshape(b, -1, feats.shape[-1])
+        x1, a_hat = torch.from_numpy(noise), torch.zeros(b, tc.num_actions, 20)
+        prop = torch.from_numpy(proprio).clone()
+        prop[:, [9, 19]] = 0
+        for i in (2, 1):
+            t = torch.full((b,), i / 2)
+            x_t = x1 * t[:, None, None] + a_hat * (1 - t[:, None, None])
+            x_t[..., [9, 19]] = 0
+            a_hat = tt(torch.from_numpy(domain).long(), vl, aux, x_t, prop, t)
+        a_hat[..., [9, 19]] = torch.sigmoid(a_hat[..., [9, 19]])
+    print("whole policy max abs diff", float(np.abs(np.asarray(got) - a_hat.numpy()).max()))
+    np.testing.assert_allclose(np.asarray(got), a_hat.numpy(), atol=ATOL, rtol=0)

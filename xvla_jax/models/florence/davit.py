@@ -1,0 +1,206 @@
+"""DaViT, the Florence-2 vision tower (REFERENCE §1.3), on NHWC activations.
+
+Per stage: a conv embedding (stage 0: conv then LayerNorm; later stages: LayerNorm then conv), then `depth` units
+of (spatial block, channel block). Each block is
+    x += dwconv3x3(x); x += drop_path(attn(LN x)); x += dwconv3x3(x); x += drop_path(mlp(LN x))
+with window attention (zero-padded `window_size`² windows, pad tokens NOT masked, scale head_dim^-0.5) in the
+spatial block and grouped channel attention (q scaled by N^-0.5, N = spatial tokens) in the channel block.
+Exact (erf) GELU. The units of one stage are stacked on a "layers" axis and applied with `lax.scan`.
+
+Kernel layouts (for the converter): convs `[kh, kw, in, out]`, depthwise `[3, 3, 1, C]` with
+feature_group_count=C, attention qkv `[C, 3, n, h]` (torch `[3C, C]` split `(3, n, h)`), output `[n, h, C]`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from xvla_jax.models import layers
+from xvla_jax.models.florence import config as _config
+
+_normal = nnx.initializers.normal(0.02)
+
+
+def drop_path(x: jax.Array, rate, *, train: bool, rng: jax.Array | None) -> jax.Array:
+    """Stochastic depth: zero whole samples with probability `rate` (may be traced), scale survivors."""
+    if not train or rng is None:
+        return x
+    keep = jax.random.uniform(rng, (x.shape[0],) + (1,) * (x.ndim - 1)) >= rate
+    return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
+
+
+class Conv(nnx.Module):
+    """2-D convolution on NHWC with torch-style symmetric padding; kernel `[k, k, in/groups, out]`."""
+
+    def __init__(self, cin: int, cout: int, kernel: int, *, stride: int = 1, padding: int = 0, groups: int = 1,
+                 dtype=jnp.float32, rngs: nnx.Rngs):
+        self.kernel = layers.param(rngs, _normal, (kernel, kernel, cin // groups, cout), (None, None, None, "embed"))
+        self.bias = layers.param(rngs, layers.zeros, (cout,), ("embed",))
+        self.stride, self.padding, self.groups = stride, padding, groups
+        self.dtype = dtype
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        p = self.padding
+        y = jax.lax.conv_general_dilated(
+            x.astype(self.dtype), self.kernel[...].astype(self.dtype), (self.stride, self.stride), ((p, p), (p, p)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=self.groups)
+        return y + self.bias[...].astype(self.dtype)
+
+
+class ConvEmbed(nnx.Module):
+    """Patch embedding of one stage; `prenorm` puts the LayerNorm (over C_in) before the conv."""
+
+    def __init__(self, cin: int, cout: int, kernel: int, stride: int, padding: int, prenorm: bool, *, dtype,
+                 rngs: nnx.Rngs):
+        self.proj = Conv(cin, cout, kernel, stride=stride, padding=padding, dtype=dtype, rngs=rngs)
+        self.norm = layers.LayerNorm(cin if prenorm else cout, dtype=dtype, rngs=rngs)
+        self.prenorm = prenorm
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if self.prenorm:
+            return self.proj(self.norm(x))
+        return self.norm(self.proj(x))
+
+
+class WindowAttention(nnx.Module):
+    """Multi-head attention inside non-overlapping windows; H, W zero-padded right/bottom, no mask.
+
+    Same numbers as padding the input: a zero pad token's q, k, v are just the qkv bias, so qkv is computed on the
+    real tokens and the padded q/k/v slots are filled with the bias; the output projection runs on the cropped map.
+    That skips the pad tokens' matmuls (at 224 px, large: 576 vs 196 tokens per stage-2 map).
+    """
+
+    def __init__(self, dim: int, num_heads: int, window: int, *, dtype, rngs: nnx.Rngs):
+        self.attn = layers.Attention(dim, num_heads, dtype=dtype, rngs=rngs)  # parameters only (fused layout)
+        self.window = window
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        b, h, w, _ = x.shape
+        ws, a = self.window, self.attn
+        dt = a.dtype
+        qkv = jnp.einsum("bxyd,dcnk->bxycnk", x.astype(dt), a.qkv_kernel[...].astype(dt))
+        qkv = jnp.pad(qkv, ((0, 0), (0, -h % ws), (0, -w % ws), (0, 0), (0, 0), (0, 0)))
+        qkv = qkv + a.qkv_bias[...].astype(dt)
+        hp, wp, n, hd = qkv.shape[1], qkv.shape[2], qkv.shape[4], qkv.shape[5]
+        win = qkv.reshape(b, hp // ws, ws, wp // ws, ws, 3, n, hd).transpose(0, 1, 3, 2, 4, 5, 6, 7)
+        win = win.reshape(-1, ws * ws, 3, n, hd)
+        o = layers.dot_product_attention(win[:, :, 0], win[:, :, 1], win[:, :, 2], dropout_rate=0.0, train=False,
+                                         rng=None)  # [windows, ws*ws, n, hd]
+        o = o.reshape(b, hp // ws, wp // ws, ws, ws, n, hd).transpose(0, 1, 3, 2, 4, 5, 6).reshape(b, hp, wp, n, hd)
+        o = o[:, :h, :w]
+        return jnp.einsum("bxynk,nkd->bxyd", o, a.out_kernel[...].astype(dt)) + a.out_bias[...].astype(dt)
+
+
+class ChannelAttention(nnx.Module):
+    """Grouped channel attention: per group, a `[C/g, C/g]` softmax((q N^-0.5)ᵀ k) mixing channels."""
+
+    def __init__(self, dim: int, groups: int, *, dtype, rngs: nnx.Rngs):
+        # Same parameter layout as layers.Attention (groups in the "heads" slot) so the converter shares transforms.
+        gd = dim // groups
+        self.qkv_kernel = layers.param(rngs, _normal, (dim, 3, groups, gd), ("embed", None, "heads", "kv"))
+        self.qkv_bias = layers.param(rngs, layers.zeros, (3, groups, gd), (None, "heads", "kv"))
+        self.out_kernel = layers.param(rngs, _normal, (groups, gd, dim), ("heads", "kv", "embed"))
+        self.out_bias = layers.param(rngs, layers.zeros, (dim,), ("embed",))
+        self.dtype = dtype
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        b, h, w, c = x.shape
+        n = h * w
+        dt = self.dtype
+        x = x.reshape(b, n, c).astype(dt)
+        qkv = jnp.einsum("bsd,dcgk->bscgk", x, self.qkv_kernel[...].astype(dt)) + self.qkv_bias[...].astype(dt)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # [b n g k]
+        logits = jnp.einsum("bsgi,bsgj->bgij", q * (float(n) ** -0.5), k).astype(jnp.float32)
+        probs = jax.nn.softmax(logits, axis=-1).astype(dt)
+        o = jnp.einsum("bgij,bsgj->bsgi", probs, v)
+        y = jnp.einsum("bsgi,gid->bsd", o, self.out_kernel[...].astype(dt)) + self.out_bias[...].astype(dt)
+        return y.reshape(b, h, w, c)
+
+
+class Block(nnx.Module):
+    """Spatial (window attention) or channel (channel attention) block with depthwise-conv residuals."""
+
+    def __init__(self, dim: int, mixer: nnx.Module, mlp_ratio: float, *, dtype, rngs: nnx.Rngs):
+        self.conv1 = Conv(dim, dim, 3, padding=1, groups=dim, dtype=dtype, rngs=rngs)
+        self.norm1 = layers.LayerNorm(dim, dtype=dtype, rngs=rngs)
+        self.attn = mixer
+        self.conv2 = Conv(dim, dim, 3, padding=1, groups=dim, dtype=dtype, rngs=rngs)
+        self.norm2 = layers.LayerNorm(dim, dtype=dtype, rngs=rngs)
+        self.ffn = layers.Mlp(dim, int(dim * mlp_ratio), approximate_gelu=False, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x: jax.Array, rate, *, train: bool, rng) -> jax.Array:
+        r1, r2 = layers.split_rng(rng, 2)
+        x = x + self.conv1(x)
+        x = x + drop_path(self.attn(self.norm1(x)), rate, train=train, rng=r1)
+        x = x + self.conv2(x)
+        return x + drop_path(self.ffn(self.norm2(x)), rate, train=train, rng=r2)
+
+
+class Unit(nnx.Module):
+    def __init__(self, dim: int, heads: int, groups: int, window: int, mlp_ratio: float, *, dtype, rngs: nnx.Rngs):
+        self.spatial = Block(dim, WindowAttention(dim, heads, window, dtype=dtype, rngs=rngs), mlp_ratio,
+                             dtype=dtype, rngs=rngs)
+        self.channel = Block(dim, ChannelAttention(dim, groups, dtype=dtype, rngs=rngs), mlp_ratio, dtype=dtype,
+                             rngs=rngs)
+
+    def __call__(self, x: jax.Array, rates: jax.Array, *, train: bool, rng) -> jax.Array:
+        r1, r2 = layers.split_rng(rng, 2)
+        x = self.spatial(x, rates[0], train=train, rng=r1)
+        return self.channel(x, rates[1], train=train, rng=r2)
+
+
+class Stage(nnx.Module):
+    """`depth` units with parameters stacked on a leading "layers" axis, applied with `lax.scan`."""
+
+    def __init__(self, make_unit, depth: int, rates: list[tuple[float, float]], *, rngs: nnx.Rngs):
+        @nnx.split_rngs(splits=depth)
+        @nnx.vmap(in_axes=0, out_axes=0, transform_metadata={nnx.PARTITION_NAME: "layers"})
+        def create(r):
+            return make_unit(r)
+
+        self.units = create(rngs)
+        self.depth = depth
+        self.rates = tuple(tuple(float(x) for x in r) for r in rates)
+
+    def __call__(self, x: jax.Array, *, train: bool, rng) -> jax.Array:
+        graphdef, state = nnx.split(self.units)
+        keys = jax.random.split(rng, self.depth) if (train and rng is not None) else None
+        rates = jnp.asarray(self.rates, jnp.float32)
+
+        def body(h, xs):
+            unit_state, rate, key = xs
+            return nnx.merge(graphdef, unit_state)(h, rate, train=train, rng=key), None
+
+        x, _ = jax.lax.scan(body, x, (state, rates, keys))
+        return x
+
+
+class DaViT(nnx.Module):
+    """Image `[b h w 3]` → final-stage feature map `[b h' w' C]` (no head, no final norm: X-VLA deletes them)."""
+
+    def __init__(self, cfg: _config.FlorenceConfig, *, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.num_stages = len(cfg.embed_dim)
+        rates = _config.drop_path_rates(cfg)
+        cin = 3
+        for i, c in enumerate(cfg.embed_dim):
+            setattr(self, f"embed{i}", ConvEmbed(cin, c, cfg.patch_size[i], cfg.patch_stride[i], cfg.patch_padding[i],
+                                                 cfg.patch_prenorm[i], dtype=dtype, rngs=rngs))
+            make = (lambda r, c=c, i=i: Unit(c, cfg.num_heads[i], cfg.num_groups[i], cfg.window_size, cfg.mlp_ratio,
+                                             dtype=dtype, rngs=r))
+            setattr(self, f"stage{i}", Stage(make, cfg.depths[i], rates[i], rngs=rngs))
+            cin = c
+        self.drop_path_rate = cfg.drop_path_rate
+
+    def __call__(self, x: jax.Array, *, train: bool = False, rng=None, return_stages: bool = False):
+        """With `return_stages`, also returns each stage's output map (for parity tests)."""
+        if train and rng is None and self.drop_path_rate > 0:
+            raise ValueError("DaViT in train mode with drop_path_rate > 0 needs an rng key (pass rng=)")
+        keys = layers.split_rng(rng if train else None, self.num_stages)
+        stages = []
+        for i in range(self.num_stages):
+            x = getattr(self, f"embed{i}")(x)
+            x = getattr(self, f"stage{i}")(x, train=train, rng=keys[i])
+            stages.append(x)
+        return (x, stages) if return_stages else x
