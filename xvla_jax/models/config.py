@@ -39,7 +39,7 @@ class TransformerConfig:
     num_actions: int = 30  # chunk length
     vl_dim: int = 1024  # width of the VL encoder's tokens (Florence-2 projection_dim)
     dropout: float = 0.1  # attention-probability, MLP hidden and MLP output dropout (reference: 0.1 each)
-    remat: bool = False  # rematerialize each block in the backward pass (memory for compute)
+    remat: bool = False  # rematerialize each block (action transformer and VL encoder) in the backward pass
 
     def __post_init__(self):
         if self.hidden_size % self.num_heads:

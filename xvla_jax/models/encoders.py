@@ -60,9 +60,13 @@ def tokens_per_image(cfg: Mapping[str, Any], image_size: int) -> int:
     return _module(kind).tokens_per_image(_module(kind).config_from_dict(fields), image_size)
 
 
-def build(cfg: Mapping[str, Any], *, image_size: int, text_len: int, dtype, rngs: nnx.Rngs) -> VLEncoder:
-    """Construct the encoder named by `cfg["kind"]`."""
+def build(cfg: Mapping[str, Any], *, image_size: int, text_len: int, dtype, remat: bool = False,
+          rngs: nnx.Rngs) -> VLEncoder:
+    """Construct the encoder named by `cfg["kind"]`; `remat` reaches encoders that support rematerialization."""
+    import inspect
+
     kind, fields = _split(cfg)
     mod = _module(kind)
+    extra = {"remat": remat} if "remat" in inspect.signature(mod.Encoder.__init__).parameters else {}
     return mod.Encoder(mod.config_from_dict(fields), image_size=image_size, text_len=text_len, dtype=dtype,
-                       rngs=rngs)
+                       rngs=rngs, **extra)

@@ -40,7 +40,7 @@ class XVLA(nnx.Module):
         self.cfg = cfg
         dtype = compute_dtype(cfg)
         self.encoder = encoders.build(cfg.encoder, image_size=cfg.image_size, text_len=cfg.text_len, dtype=dtype,
-                                      rngs=rngs)
+                                      remat=cfg.transformer.remat, rngs=rngs)
         if self.encoder.output_dim != cfg.transformer.vl_dim:
             raise ValueError(f"encoder emits {self.encoder.output_dim}-d tokens but transformer.vl_dim="
                              f"{cfg.transformer.vl_dim}")
