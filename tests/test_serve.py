@@ -1,0 +1,230 @@
+"""Action server: the original X-VLA `/act` protocol end to end over loopback HTTP, and malformed requests."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import urllib.request
+
+import numpy as np
+import pytest
+from PIL import Image
+from policy_fixtures import tiny_ckpt, tiny_policy  # noqa: F401
+
+from xvla_jax.serving import client as _client
+from xvla_jax.serving import json_numpy as _jn
+from xvla_jax.serving import server as _server
+
+
+def json_numpy_dumps(o: np.ndarray) -> str:
+    """`json_numpy.dumps` (package v2.1, `default`): the bytes the original clients send."""
+    data = o.data if o.flags["C_CONTIGUOUS"] else o.tobytes()
+    return json.dumps({"__numpy__": base64.b64encode(data).decode(), "dtype": np.lib.format.dtype_to_descr(o.dtype),
+                       "shape": o.shape})
+
+
+def libero_query(obs: dict, goal: str) -> dict:
+    """`evaluation/libero/libero_client.py: ClientModel._format_query`, first call (proprio from the robot)."""
+    main_view = np.flip(np.flip(obs["agentview_image"], 0), 1)
+    wrist_view = obs["robot0_eye_in_hand_image"]
+    proprio = np.concatenate([obs["robo_pos"], obs["robo_ori"], np.array([0.0])], axis=-1)
+    proprio = np.concatenate([proprio, np.zeros_like(proprio)], axis=-1)
+    return {"proprio": json_numpy_dumps(proprio), "language_instruction": goal,
+            "image0": json_numpy_dumps(main_view), "image1": json_numpy_dumps(wrist_view), "domain_id": 3, "steps": 10}
+
+
+def libero_obs(seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    return {"agentview_image": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
+            "robot0_eye_in_hand_image": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
+            "robo_pos": rng.normal(size=3), "robo_ori": np.array([1.0, 0, 0, 0, 1, 0])}
+
+
+@pytest.fixture(scope="module")
+def server(tiny_policy):
+    app = _server.create_app(tiny_policy)
+    with _server.BackgroundServer(app) as s:
+        yield s
+
+
+def _post(url: str, body: bytes) -> tuple[int, dict]:
+    req = urllib.request.Request(url + "/act", data=body, method="POST", headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=60) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+def test_json_numpy_wire_format_matches_package():
+    for a in (np.arange(12, dtype=np.uint8).reshape(2, 2, 3), np.linspace(0, 1, 20), np.array(2.5, np.float32),
+              np.arange(6, dtype=">i4").reshape(3, 2).T):
+        s = json_numpy_dumps(a)
+        assert json.loads(_client.dumps_array(a)) == json.loads(s)
+        assert json.loads(_jn.dumps(a)) == json.loads(s)
+        for form in (s, json.loads(s)):
+            b = _jn.decode(form, "x")
+            assert b.dtype == a.dtype and b.shape == a.shape
+            np.testing.assert_array_equal(b, a)
+    np.testing.assert_array_equal(_jn.decode([[1, 2], [3, 4]], "x"), [[1, 2], [3, 4]])
+
+
+def test_health_and_metadata(server, tiny_policy):
+    c = _client.Client(server.host, server.port)
+    assert c.health() == {"status": "ok"}
+    meta = c.metadata()
+    assert meta["chunk_len"] == 30 and meta["action_dim"] == 20 and meta["num_params"] > 0
+    assert meta["domains"]["libero"]["domain_id"] == 3
+    assert meta["steps"] == {"default": 10, "min": 1, "max": 100}
+
+
+def test_libero_client_request(server, tiny_policy):
+    requests = pytest.importorskip("requests")
+    obs, goal = libero_obs(0), "put the bowl on the plate"
+    payload = libero_query(obs, goal)
+    tiny_policy.reseed(11)
+    resp = requests.post(server.url + "/act", json=payload, timeout=60)  # exactly the LIBERO client's call
+    resp.raise_for_status()
+    data = resp.json()
+    assert list(data) == ["action"]
+    action = np.array(data["action"])
+    assert action.shape == (30, 20) and np.all(np.isfinite(action))
+    assert "sample;dur=" in resp.headers["Server-Timing"]
+    # the LIBERO client's post-processing runs on it
+    assert action.ndim == 2 and action.shape[1] >= 10 and action[-1, :9].shape == (9,)
+    # = the policy on the same inputs and noise stream
+    tiny_policy.reseed(11)
+    want = tiny_policy.predict({"images": [np.flip(np.flip(obs["agentview_image"], 0), 1),
+                                           obs["robot0_eye_in_hand_image"]],
+                                "instruction": goal, "domain": 3,
+                                "proprio": np.r_[obs["robo_pos"], obs["robo_ori"], 0.0, np.zeros(10)]})
+    np.testing.assert_allclose(action, want, atol=1e-6)
+
+
+def _png(img: np.ndarray) -> np.ndarray:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")
+    return np.frombuffer(buf.getvalue(), np.uint8)
+
+
+def test_encoded_image_bytes(server, tiny_policy):
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
+    base = {"proprio": json_numpy_dumps(np.zeros(20)), "language_instruction": "open the top drawer",
+            "domain_id": "libero", "steps": 2}
+    c = _client.Client(server.host, server.port)
+    tiny_policy.reseed(3)
+    a_png, _ = c.post_act({**base, "image0": json_numpy_dumps(_png(img))})
+    tiny_policy.reseed(3)
+    a_arr, _ = c.post_act({**base, "image0": json_numpy_dumps(img)})
+    np.testing.assert_array_equal(a_png, a_arr)  # PNG is lossless and decodes to RGB
+    obs, steps = _server.parse_act_request({**base, "image0": json_numpy_dumps(_png(img))}, encoded_bgr=True)
+    np.testing.assert_array_equal(obs["images"][0], img[..., ::-1])  # the original server's cv2 behaviour
+    assert steps == 2
+
+
+def _valid() -> dict:
+    return libero_query(libero_obs(2), "open the top drawer")
+
+
+def _big_png(w: int, h: int) -> np.ndarray:
+    return _png(np.zeros((h, w, 3), np.uint8))
+
+
+def _bad_b64(payload):
+    return {**payload, "proprio": json.dumps({"__numpy__": "%%%not-base64", "dtype": "<f8", "shape": [20]})}
+
+
+MALFORMED = [  # (name, body builder, status, message fragment)
+    ("not json", lambda: b"{not json", 400, "not valid JSON"),
+    ("not an object", lambda: b"[1, 2, 3]", 400, "must be a JSON object"),
+    ("empty body", lambda: b"", 400, "not valid JSON"),
+    ("deep nesting", lambda: b"[" * 100_000 + b"]" * 100_000, 400, "not valid JSON"),
+    ("not utf-8", lambda: b'{"a": "\xff\xfe"}', 400, "not valid JSON"),
+    ("missing image0", lambda: {k: v for k, v in _valid().items() if k != "image0"}, 400, "missing fields ['image0']"),
+    ("missing proprio", lambda: {k: v for k, v in _valid().items() if k != "proprio"}, 400, "'proprio'"),
+    ("missing domain", lambda: {k: v for k, v in _valid().items() if k != "domain_id"}, 400, "'domain_id'"),
+    ("bad base64", lambda: _bad_b64(_valid()), 400, "not valid base64"),
+    ("proprio not json", lambda: {**_valid(), "proprio": "{oops"}, 400, "proprio: not a json-numpy string"),
+    ("proprio shape", lambda: {**_valid(), "proprio": json_numpy_dumps(np.zeros(5))}, 400, "proprio: expected shape"),
+    ("proprio nan", lambda: {**_valid(), "proprio": json_numpy_dumps(np.full(20, np.nan))}, 400, "NaN"),
+    ("object dtype", lambda: {**_valid(), "proprio": json.dumps({"__numpy__": "AAAA", "dtype": "|O", "shape": [1]})},
+     400, "not supported"),
+    ("bytes vs shape", lambda: {**_valid(), "image0": json.dumps({"__numpy__": "AAAA", "dtype": "|u1",
+                                                                  "shape": [8, 8, 3]})}, 400, "do not fit shape"),
+    ("float image", lambda: {**_valid(), "image0": json_numpy_dumps(np.zeros((8, 8, 3), np.float32))}, 400,
+     "image0: expected uint8"),
+    ("image channels", lambda: {**_valid(), "image1": json_numpy_dumps(np.zeros((8, 8, 5), np.uint8))}, 400,
+     "image1: expected an image of shape"),
+    ("garbage bytes", lambda: {**_valid(), "image1": json_numpy_dumps(np.frombuffer(b"garbage!", np.uint8))}, 400,
+     "not a PNG/JPEG"),
+    ("image path", lambda: {**_valid(), "image0": "/etc/passwd"}, 400, "not a json-numpy string"),
+    ("image null", lambda: {**_valid(), "image0": None}, 400, "view 0"),
+    ("pixel range", lambda: {**_valid(), "image0": [[[0, 0, 300]]]}, 400, "0..255"),
+    ("unknown domain", lambda: {**_valid(), "domain_id": 99}, 400, "unknown domain 99"),
+    ("domain type", lambda: {**_valid(), "domain_id": [3]}, 400, "domain_id: expected an integer"),
+    ("steps zero", lambda: {**_valid(), "steps": 0}, 400, "out of range 1..100"),
+    ("steps large", lambda: {**_valid(), "steps": 101}, 400, "out of range 1..100"),
+    ("steps text", lambda: {**_valid(), "steps": "ten"}, 400, "steps: expected an integer"),
+    ("steps bool", lambda: {**_valid(), "steps": True}, 400, "steps: expected an integer"),
+    ("instruction type", lambda: {**_valid(), "language_instruction": ["a"]}, 400, "expected a string"),
+    ("huge declared array", lambda: {**_valid(), "image0": json.dumps({"__numpy__": "AAAA", "dtype": "|u1",
+                                                                       "shape": [5000, 5000, 3]})}, 413, "over the limit"),
+    ("too many pixels", lambda: {**_valid(), "image0": json_numpy_dumps(np.zeros((4097, 2, 3), np.uint8))}, 413,
+     "larger than 4096 px"),
+    ("huge encoded", lambda: {**_valid(), "image0": json_numpy_dumps(_big_png(5000, 4))}, 413, "larger than 4096 px"),
+]
+
+
+def test_malformed_requests_get_4xx_and_server_survives(server):
+    for name, build, status, fragment in MALFORMED:
+        body = build()
+        code, data = _post(server.url, body if isinstance(body, bytes) else json.dumps(body).encode())
+        assert code == status, (name, code, data)
+        assert fragment in data["error"], (name, data)
+    c = _client.Client(server.host, server.port)
+    assert c.health() == {"status": "ok"}
+    action, _ = c.post_act(_valid())
+    assert action.shape == (30, 20)
+    req = urllib.request.Request(server.url + "/act", method="GET")
+    with pytest.raises(urllib.error.HTTPError) as e:
+        urllib.request.urlopen(req, timeout=10)
+    assert e.value.code == 405
+
+
+def test_body_limit_and_client_errors(tiny_policy):
+    app = _server.create_app(tiny_policy, limits=_server.Limits(max_body_bytes=2000), warmup_steps=())
+    with _server.BackgroundServer(app) as s:
+        code, data = _post(s.url, json.dumps(_valid()).encode())
+        assert code == 413 and "over the limit of 2000" in data["error"]
+        c = _client.Client(s.host, s.port)
+        with pytest.raises(_client.ClientError, match="HTTP 413") as e:
+            c.act([np.zeros((8, 8, 3), np.uint8)] * 2, "x" * 3000, np.zeros(20), 3)
+        assert e.value.status == 413
+        assert c.health() == {"status": "ok"}
+
+
+def test_concurrent_requests_are_serialized(server):
+    import concurrent.futures
+
+    c = _client.Client(server.host, server.port)
+    with concurrent.futures.ThreadPoolExecutor(4) as ex:
+        outs = list(ex.map(lambda i: c.post_act(libero_query(libero_obs(i), "open the top drawer"))[0], range(6)))
+    assert all(o.shape == (30, 20) and np.all(np.isfinite(o)) for o in outs)
+
+
+def test_cli_entry_point(tiny_ckpt, tmp_path, monkeypatch):
+    from xvla_jax import serve
+
+    calls = []
+    monkeypatch.setattr(_server, "serve", lambda app, host, port, log_level: calls.append((app, host, port)))
+    info = tmp_path / "info" / "info.json"
+    assert serve.main(["--checkpoint", tiny_ckpt[0], "--port", "8123", "--warmup-steps", "--info-file", str(info),
+                       "--log-level", "warning"]) == 0
+    (app, host, port), = calls
+    assert (host, port) == ("127.0.0.1", 8123)
+    assert json.loads(info.read_text()) == {"host": "127.0.0.1", "port": 8123}
+    assert {r.path for r in app.routes} >= {"/act", "/health", "/metadata"}
+    with pytest.raises(SystemExit):
+        serve.parse_args([])  # --checkpoint is required

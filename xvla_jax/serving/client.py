@@ -1,0 +1,88 @@
+"""A light client for the X-VLA `POST /act` protocol: numpy + the standard library only (copy it anywhere).
+
+    client = Client("127.0.0.1", 8010)
+    actions = client.act([agentview, wrist], "put the bowl on the plate", proprio, domain_id=3)   # [30, 20]
+
+`act_payload` builds the request exactly as the original LIBERO client (`evaluation/libero/libero_client.py:
+ClientModel._format_query`) does: every array field is a json-numpy *string* (`json_numpy.dumps(arr)`), the
+rest plain JSON. Imports nothing from xvla_jax, so the wire format is re-implemented here (10 lines).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import urllib.error
+import urllib.request
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+
+class ClientError(RuntimeError):
+    """The server answered with an error status; `status` and the server's `message`."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(f"HTTP {status}: {message}")
+        self.status, self.message = status, message
+
+
+def dumps_array(a: np.ndarray) -> str:
+    """`json_numpy.dumps(a)`: {"__numpy__": base64 of the C-order bytes, "dtype": numpy descr, "shape": [...]}."""
+    a = np.asarray(a)
+    descr = np.lib.format.dtype_to_descr(a.dtype)
+    data = base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()
+    return json.dumps({"__numpy__": data, "dtype": descr, "shape": list(a.shape)})
+
+
+def act_payload(images: Sequence[np.ndarray | bytes], instruction: str, proprio: np.ndarray, domain_id: int,
+                steps: int = 10) -> dict[str, Any]:
+    """The `/act` JSON body: `image0..` (uint8 HWC RGB arrays or encoded PNG/JPEG bytes), proprio, instruction."""
+    if not 1 <= len(images) <= 3:
+        raise ValueError(f"X-VLA takes 1 to 3 images (image0..image2), got {len(images)}")
+    payload: dict[str, Any] = {"proprio": dumps_array(np.asarray(proprio)), "language_instruction": instruction}
+    for i, img in enumerate(images):
+        arr = np.frombuffer(img, np.uint8) if isinstance(img, (bytes, bytearray)) else np.asarray(img)
+        payload[f"image{i}"] = dumps_array(arr)
+    payload["domain_id"] = int(domain_id)
+    payload["steps"] = int(steps)
+    return payload
+
+
+class Client:
+    """HTTP client of one action server."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 8010, *, timeout: float = 60.0):
+        self.base = f"http://{host}:{port}"
+        self.timeout = timeout
+
+    def _request(self, path: str, body: bytes | None = None) -> tuple[Any, dict[str, str]]:
+        req = urllib.request.Request(self.base + path, data=body, method="POST" if body is not None else "GET",
+                                     headers={"Content-Type": "application/json"} if body is not None else {})
+        try:
+            with urllib.request.urlopen(req, timeout=self.timeout) as resp:
+                return json.loads(resp.read()), {k.lower(): v for k, v in resp.headers.items()}
+        except urllib.error.HTTPError as e:
+            raw = e.read()
+            try:
+                msg = json.loads(raw).get("error", raw.decode(errors="replace"))
+            except (ValueError, AttributeError):
+                msg = raw.decode(errors="replace")
+            raise ClientError(e.code, msg) from None
+
+    def post_act(self, payload: dict[str, Any]) -> tuple[np.ndarray, dict[str, str]]:
+        """POST a ready payload → (actions [t, a], response headers with lower-case names)."""
+        data, headers = self._request("/act", json.dumps(payload).encode())
+        return np.asarray(data["action"], dtype=np.float32), headers
+
+    def act(self, images: Sequence[np.ndarray | bytes], instruction: str, proprio: np.ndarray, domain_id: int,
+            steps: int = 10) -> np.ndarray:
+        """Actions `[chunk_len, action_dim]` for one observation."""
+        return self.post_act(act_payload(images, instruction, proprio, domain_id, steps))[0]
+
+    def health(self) -> dict[str, Any]:
+        return self._request("/health")[0]
+
+    def metadata(self) -> dict[str, Any]:
+        return self._request("/metadata")[0]

@@ -1,0 +1,296 @@
+"""HTTP action server speaking the original X-VLA protocol (`models/modeling_xvla.py: XVLA._build_app`).
+
+    python -m xvla_jax.serve --checkpoint runs/demo --port 8010
+
+`POST /act` takes the original JSON payload and answers `{"action": [[...] x chunk_len]}`:
+
+    proprio               json-numpy string (or object / list) of the 20-d aligned state (or the domain's raw one)
+    language_instruction  string
+    image0 [image1 image2] json-numpy uint8 [h, w, 3] RGB, or 1-D uint8 encoded PNG/JPEG bytes
+    domain_id             int (a registry name also works)
+    steps                 int, optional, default 10, 1..100
+
+Differences from the original, all on malformed input: errors are 400 (413 when over a size limit) with
+`{"error": <what and where>}` instead of a generic "Request failed"; image fields holding a file path are refused;
+encoded bytes are decoded to RGB (the original's `cv2.imdecode` fed BGR; `encoded_bgr=True` reproduces that).
+`GET /health` and `GET /metadata` are additions. One compiled policy serves all requests under a lock (the
+decode runs outside it); each request's latency is logged and returned in a `Server-Timing` header.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import io
+import json
+import logging
+import socket
+import threading
+import time
+from typing import Any, Self
+
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+
+from xvla_jax import policy as _policy
+from xvla_jax.data import images as _images
+from xvla_jax.serving import json_numpy as _jn
+
+log = logging.getLogger(__name__)
+
+IMAGE_KEYS = ("image0", "image1", "image2")
+
+
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """Request limits; over a size limit → 413, other violations → 400."""
+
+    max_body_bytes: int = 160 << 20  # three 32 MB images in base64 plus JSON
+    max_drain_bytes: int = 64 << 20  # an oversized body is read (and dropped) up to this much more, then cut
+    max_image_bytes: int = 32 << 20  # one decoded image array, or one encoded image
+    max_image_side: int = 4096  # pixels, height or width
+    max_proprio_bytes: int = 1 << 16
+    max_instruction_chars: int = 8192
+    min_steps: int = 1
+    max_steps: int = 100
+    default_steps: int = 10  # every official client sends 10
+
+
+class RequestError(Exception):
+    """A request the server refuses; `status` is the HTTP code."""
+
+    def __init__(self, message: str, status: int = 400):
+        super().__init__(message)
+        self.status = status
+
+
+def _image(value: Any, key: str, limits: Limits, encoded_bgr: bool) -> np.ndarray:
+    """One image field → uint8 [h, w, 3] RGB."""
+    try:
+        a = _jn.decode(value, key, max_bytes=limits.max_image_bytes)
+    except _jn.WireFormatError as e:
+        raise RequestError(str(e), 413 if "over the limit" in str(e) else 400) from None
+    if a.ndim == 1:  # encoded PNG/JPEG bytes
+        if a.dtype != np.uint8:
+            raise RequestError(f"{key}: a 1-D image must be uint8 encoded bytes, got {a.dtype}")
+        return _decode_bytes(a.tobytes(), key, limits, encoded_bgr)
+    if a.dtype.kind in "iu" and a.dtype != np.uint8:  # lists arrive as int64
+        if a.size and (a.min() < 0 or a.max() > 255):
+            raise RequestError(f"{key}: integer pixel values must be in 0..255, got {a.min()}..{a.max()}")
+        a = a.astype(np.uint8)
+    if a.dtype != np.uint8:
+        raise RequestError(f"{key}: expected uint8 pixels, got {a.dtype} (send json_numpy of a uint8 HWC array)")
+    if a.ndim == 2:  # grayscale: the original's processor converts to RGB
+        a = np.repeat(a[..., None], 3, axis=-1)
+    if a.ndim != 3 or a.shape[-1] not in (3, 4) or 0 in a.shape:
+        raise RequestError(f"{key}: expected an image of shape [h, w, 3], got {list(a.shape)}")
+    if max(a.shape[:2]) > limits.max_image_side:
+        raise RequestError(f"{key}: image {a.shape[1]}x{a.shape[0]} is larger than {limits.max_image_side} px", 413)
+    return np.ascontiguousarray(a[..., :3])
+
+
+def _decode_bytes(data: bytes, key: str, limits: Limits, encoded_bgr: bool) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as probe:  # header only: refuse huge images before decoding them
+            w, h = probe.size
+    except (UnidentifiedImageError, OSError, ValueError) as e:
+        raise RequestError(f"{key}: {len(data)} bytes are not a PNG/JPEG image ({e})") from None
+    if max(w, h) > limits.max_image_side:
+        raise RequestError(f"{key}: encoded image {w}x{h} is larger than {limits.max_image_side} px", 413)
+    try:
+        rgb = np.asarray(_images.decode(data, key), dtype=np.uint8)
+    except ValueError as e:
+        raise RequestError(str(e)) from None
+    return np.ascontiguousarray(rgb[..., ::-1]) if encoded_bgr else rgb
+
+
+def _int_field(payload: dict, key: str, default: int | None = None) -> int:
+    if key not in payload:
+        if default is None:
+            raise RequestError(f"missing field {key!r}")
+        return default
+    v = payload[key]
+    if isinstance(v, bool):
+        raise RequestError(f"{key}: expected an integer, got {v!r}")
+    if isinstance(v, float) and v.is_integer():
+        return int(v)
+    if isinstance(v, str) and v.strip().lstrip("-").isdigit():
+        return int(v)
+    if not isinstance(v, int):
+        raise RequestError(f"{key}: expected an integer, got {type(v).__name__} {str(v)[:40]!r}")
+    return v
+
+
+def parse_act_request(payload: Any, limits: Limits = Limits(), *, encoded_bgr: bool = False
+                      ) -> tuple[dict[str, Any], int]:
+    """The `/act` JSON payload → (policy observation dict, steps); `RequestError` on anything malformed."""
+    if not isinstance(payload, dict):
+        raise RequestError(f"request body must be a JSON object, got {type(payload).__name__}")
+    missing = [k for k in ("proprio", "language_instruction", "image0", "domain_id") if k not in payload]
+    if missing:
+        raise RequestError(f"missing fields {missing}; the payload needs proprio, language_instruction, image0 "
+                           f"(+ image1, image2), domain_id, and optionally steps")
+    text = payload["language_instruction"]
+    if not isinstance(text, str):
+        raise RequestError(f"language_instruction: expected a string, got {type(text).__name__}")
+    if len(text) > limits.max_instruction_chars:
+        raise RequestError(f"language_instruction: {len(text)} characters, over {limits.max_instruction_chars}", 413)
+    steps = _int_field(payload, "steps", limits.default_steps)
+    if not limits.min_steps <= steps <= limits.max_steps:
+        raise RequestError(f"steps={steps} is out of range {limits.min_steps}..{limits.max_steps}")
+    domain = payload["domain_id"]
+    if not isinstance(domain, str):
+        domain = _int_field(payload, "domain_id")
+    try:
+        proprio = _jn.decode(payload["proprio"], "proprio", max_bytes=limits.max_proprio_bytes)
+    except _jn.WireFormatError as e:
+        raise RequestError(str(e)) from None
+    if proprio.dtype.kind not in "biuf":
+        raise RequestError(f"proprio: expected numbers, got {proprio.dtype}")
+    images = [_image(payload[k], k, limits, encoded_bgr) if payload.get(k) is not None else None
+              for k in IMAGE_KEYS]
+    while images and images[-1] is None:
+        images.pop()
+    obs = {"images": images, "instruction": text, "proprio": proprio.astype(np.float64), "domain": domain}
+    return obs, steps
+
+
+def _error(message: str, status: int) -> JSONResponse:
+    return JSONResponse({"error": message}, status_code=status)
+
+
+def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr: bool = False,
+               warmup_steps: tuple[int, ...] = (10,)) -> FastAPI:
+    """FastAPI app serving `policy`; compiles (and runs once) the sampler for `warmup_steps` before returning."""
+    for n in warmup_steps:
+        policy.warmup(n)
+    lock = threading.Lock()  # one compiled model; JAX calls and the policy's rng stream are serialized
+    meta = {**policy.metadata(), "steps": {"default": limits.default_steps, "min": limits.min_steps,
+                                           "max": limits.max_steps},
+            "limits": dataclasses.asdict(limits), "protocol": "X-VLA POST /act (json-numpy fields)"}
+    app = FastAPI(title="xvla_jax action server")
+
+    def act(body: bytes) -> JSONResponse:
+        t0 = time.perf_counter()
+        try:
+            payload = json.loads(body)
+        except (ValueError, RecursionError) as e:  # UnicodeDecodeError is a ValueError
+            raise RequestError(f"request body is not valid JSON ({type(e).__name__}: {str(e)[:200]})") from None
+        obs, steps = parse_act_request(payload, limits, encoded_bgr=encoded_bgr)
+        t1 = time.perf_counter()
+        with lock:
+            try:
+                actions = policy.predict(obs, num_steps=steps)
+            except _policy.PolicyInputError as e:
+                raise RequestError(str(e)) from None
+            timings = dict(policy.last_timings)
+        if not np.all(np.isfinite(actions)):  # a broken checkpoint, not a bad request; JSON cannot carry NaN
+            raise RequestError("the model produced non-finite actions (NaN/Inf); check the checkpoint", 500)
+        total = 1e3 * (time.perf_counter() - t0)
+        log.info("POST /act domain=%s steps=%d views=%d -> %s in %.1f ms (decode %.1f, preprocess %.1f, "
+                 "sample %.1f)", obs["domain"], steps, sum(i is not None for i in obs["images"]),
+                 list(actions.shape), total, 1e3 * (t1 - t0), timings["preprocess_ms"], timings["sample_ms"])
+        header = (f"decode;dur={1e3 * (t1 - t0):.2f}, preprocess;dur={timings['preprocess_ms']:.2f}, "
+                  f"sample;dur={timings['sample_ms']:.2f}, total;dur={total:.2f}")
+        return JSONResponse({"action": actions.tolist()}, headers={"Server-Timing": header})
+
+    @app.post("/act")
+    async def act_endpoint(request: Request):
+        t0 = time.perf_counter()
+        try:
+            body = await _read_body(request, limits)
+            return await run_in_threadpool(act, body)
+        except RequestError as e:
+            log.warning("POST /act -> %d in %.1f ms: %s", e.status, 1e3 * (time.perf_counter() - t0), e)
+            return _error(str(e), e.status)
+        except Exception as e:
+            log.exception("POST /act failed")
+            return _error(f"internal error: {type(e).__name__}: {e}", 500)
+
+    @app.get("/health")
+    def health():
+        return {"status": "ok"}
+
+    @app.get("/metadata")
+    def metadata():
+        return meta
+
+    return app
+
+
+async def _read_body(request: Request, limits: Limits) -> bytes:
+    """The body, or a 413 once it passes `max_body_bytes`. The rest is read and dropped (up to `max_drain_bytes`)
+    before answering, so the client sees the 413 instead of a connection reset in the middle of its upload."""
+    n = request.headers.get("content-length")
+    declared = int(n) if n is not None and n.isdigit() else None
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size <= limits.max_body_bytes:
+            chunks.append(chunk)
+        elif size > limits.max_body_bytes + limits.max_drain_bytes:
+            break
+    if size > limits.max_body_bytes or (declared is not None and declared > limits.max_body_bytes):
+        raise RequestError(f"request body is {max(size, declared or 0)} bytes, over the limit of "
+                           f"{limits.max_body_bytes}", 413)
+    return b"".join(chunks)
+
+
+def serve(app: FastAPI, host: str = "127.0.0.1", port: int = 8010, log_level: str = "info") -> None:
+    """Run the app in the foreground (blocks until interrupted)."""
+    import uvicorn
+
+    uvicorn.run(app, host=host, port=port, log_level=log_level)
+
+
+class BackgroundServer:
+    """Runs an app on a loopback port in a thread (tests, benchmarks): `with BackgroundServer(app) as s: s.url`."""
+
+    def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int = 0, *, start_timeout: float = 30.0,
+                 log_level: str = "warning"):
+        import uvicorn
+
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.bind((host, port))  # bound here, so the port is known and cannot be taken in between
+        self.host, self.port = self._sock.getsockname()[:2]
+        self._server = uvicorn.Server(uvicorn.Config(app, log_level=log_level, lifespan="off"))
+        self._thread = threading.Thread(target=self._run, name=f"xvla-server-{self.port}", daemon=True)
+        self._timeout = start_timeout
+        self._error: BaseException | None = None
+
+    def _run(self):
+        try:
+            asyncio.run(self._server.serve(sockets=[self._sock]))
+        except BaseException as e:  # noqa: BLE001 - reported by __enter__/stop
+            self._error = e
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    def start(self) -> Self:
+        self._thread.start()
+        deadline = time.monotonic() + self._timeout
+        while not self._server.started:
+            if not self._thread.is_alive() or time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError(f"server on {self.url} did not start within {self._timeout}s: {self._error!r}")
+            time.sleep(0.02)
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        self._server.should_exit = True
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        self._sock.close()
+
+    def __enter__(self) -> Self:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
