@@ -35,7 +35,7 @@ SIZES = {
     "tiny": dict(width=32, patch_size=8, vision_depth=1, vision_heads=2, output_dim=32, text_depth=1, text_heads=2),
     "small": dict(width=128, patch_size=8, vision_depth=2, vision_heads=4, output_dim=256, text_depth=2,
                   text_heads=4, vocab_size=51289),
-    "base": dict(width=384, patch_size=16, vision_depth=4, vision_heads=6, output_dim=768, text_depth=4,
+    "base": dict(width=384, patch_size=32, vision_depth=4, vision_heads=6, output_dim=768, text_depth=4,
                  text_heads=12, vocab_size=51289),
 }
 

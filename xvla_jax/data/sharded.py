@@ -1,0 +1,105 @@
+"""Data shards that make the input stream independent of the number of processes.
+
+The global batch is the concatenation of `num_shards` shard batches (each `global_batch / num_shards` samples,
+shard `s` reading episodes `[s::num_shards]` of every domain with its own seeds). A process owns a contiguous
+range of shards, so 1 process × 8 devices, 2 processes × 4 devices and 4 processes × 2 devices see the same
+global batches in the same row order, and a checkpoint written by one topology resumes on another (the state of
+every shard is saved, see `gather_state`). `num_shards` must be a multiple of the process count.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+
+def owned_shards(num_shards: int, process_index: int, process_count: int) -> list[int]:
+    if num_shards < 1 or num_shards % process_count:
+        raise ValueError(f"data.num_shards={num_shards} must be a positive multiple of the process count "
+                         f"({process_count}) so that every process owns the same number of shards")
+    per = num_shards // process_count
+    return list(range(process_index * per, (process_index + 1) * per))
+
+
+def _concat(batches: list[Any]) -> Any:
+    import jax
+
+    if len(batches) == 1:
+        return batches[0]
+    return jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *batches)
+
+
+def _encode(state: Any) -> Any:
+    # Grain states are JSON-able dicts; some iterators (fake data) use bytes: keep both exactly.
+    if isinstance(state, bytes):
+        return {"__bytes__": base64.b64encode(state).decode()}
+    return state
+
+
+def _decode(state: Any) -> Any:
+    if isinstance(state, dict) and set(state) == {"__bytes__"}:
+        return base64.b64decode(state["__bytes__"])
+    return state
+
+
+class ShardedIterator(Iterator):
+    """Yields the concatenation of this process's shard batches; state covers the owned shards."""
+
+    def __init__(self, make_shard: Callable[[int, int], Any], *, num_shards: int, process_index: int = 0,
+                 process_count: int = 1):
+        """`make_shard(shard_index, num_shards)` builds one shard's iterator of local shard batches."""
+        self.num_shards = num_shards
+        self.shards = owned_shards(num_shards, process_index, process_count)
+        self._its = {s: make_shard(s, num_shards) for s in self.shards}
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        return _concat([next(self._its[s]) for s in self.shards])
+
+    def get_state(self) -> dict:
+        return {"num_shards": self.num_shards, "shards": {str(s): _encode(self._its[s].get_state())
+                                                          for s in self.shards}}
+
+    def set_state(self, state: dict) -> None:
+        if isinstance(state, (bytes, str)):
+            state = json.loads(state)
+        saved = int(state.get("num_shards", -1))
+        if saved != self.num_shards:
+            raise ValueError(f"the checkpoint's data stream has num_shards={saved} but this run uses data.num_shards="
+                             f"{self.num_shards}; set --config.data.num_shards={saved} to resume it exactly")
+        missing = [s for s in self.shards if str(s) not in state["shards"]]
+        if missing:
+            raise ValueError(f"the checkpoint's data state lacks shards {missing} (has {sorted(state['shards'])})")
+        for s in self.shards:
+            self._its[s].set_state(_decode(state["shards"][str(s)]))
+
+    def close(self) -> None:
+        for it in self._its.values():
+            if hasattr(it, "close"):
+                it.close()
+
+
+def gather_state(it: ShardedIterator) -> dict:
+    """The state of all shards of all processes (a collective: every process must call it)."""
+    import jax
+
+    local = it.get_state()
+    if jax.process_count() == 1:
+        return local
+    from jax.experimental import multihost_utils
+
+    blob = np.frombuffer(json.dumps(local).encode(), np.uint8)
+    sizes = np.asarray(multihost_utils.process_allgather(np.array([blob.size], np.int64))).reshape(-1)
+    padded = np.zeros((int(sizes.max()),), np.uint8)
+    padded[: blob.size] = blob
+    allb = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(sizes), -1)
+    merged = {"num_shards": local["num_shards"], "shards": {}}
+    for row, n in zip(allb, sizes):
+        part = json.loads(bytes(row[: int(n)]).decode())
+        merged["shards"].update(part["shards"])
+    return merged
