@@ -1,11 +1,13 @@
 """Input-pipeline throughput: 3 views at 224 px from JPEG- and PNG-encoded RLDS, with/without augmentation.
 
-    python benchmarks/data_throughput.py [--json] [--batches 20] [--batch-size 32] [--workers 0]
+    python benchmarks/data_throughput.py [--json] [--batches 20] [--batch-size 32] [--workers 0] [--repeats 1]
 
 Writes a temporary 3-camera RLDS dataset with textured 224x224 images (smooth noise + pixel noise, so the
 encoded sizes are photo-like, ~20-40 KB JPEG), then times `make_train_iterator` after a warm-up. "per core"
 divides by the CPU time the process actually used (threads and worker processes included), which is the
-honest figure on a shared machine; `cores` is CPU-seconds / wall-seconds. With `--json` the last line is
+honest figure on a shared machine; `cores` is CPU-seconds / wall-seconds. `--repeats N` times each variant N times
+(fresh iterator each) and reports the median run (min..max printed alongside): on a busy host single runs
+swing by +-20%. With `--json` the last line is
 `{"samples_per_s": ..., "samples_per_s_per_core": ..., "cores": ..., "variants": {...}}` for the JPEG +
 augmentation (training) variant.
 """
@@ -113,6 +115,7 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=0, help="grain mp_prefetch workers (0 = in-process)")
     p.add_argument("--episodes", type=int, default=24)
     p.add_argument("--steps", type=int, default=40)
+    p.add_argument("--repeats", type=int, default=1, help="runs per variant; the median run is reported")
     a = p.parse_args(argv)
     if a.workers:
         from absl import flags
@@ -130,12 +133,22 @@ def main(argv=None):
                 flush=True,
             )
             for jitter in (True, False):
-                r = measure(dom, jitter=jitter, batches=a.batches, batch_size=a.batch_size, workers=a.workers)
+                runs = [
+                    measure(dom, jitter=jitter, batches=a.batches, batch_size=a.batch_size, workers=a.workers)
+                    for _ in range(max(a.repeats, 1))
+                ]
+                runs.sort(key=lambda r: r["samples_per_cpu_s"])
+                r = runs[(len(runs) - 1) // 2]
                 key = f"{fmt}_{'aug' if jitter else 'noaug'}"
                 res[key] = r
+                spread = (
+                    f"  [{runs[0]['samples_per_cpu_s']:.1f}..{runs[-1]['samples_per_cpu_s']:.1f} over {len(runs)} runs]"
+                    if len(runs) > 1
+                    else ""
+                )
                 print(
                     f"{key:12s} {r['samples_per_s']:8.1f} samples/s  {r['samples_per_cpu_s']:8.1f} samples/CPU-s  "
-                    f"({r['cores']:.2f} cores busy)",
+                    f"({r['cores']:.2f} cores busy){spread}",
                     flush=True,
                 )
     finally:
@@ -148,6 +161,7 @@ def main(argv=None):
         "host_cpus": len(os.sched_getaffinity(0)),
         "batch_size": a.batch_size,
         "workers": a.workers,
+        "repeats": max(a.repeats, 1),
         "variants": {k: {kk: round(vv, 1) for kk, vv in v.items()} for k, v in res.items()},
     }
     if a.json:

@@ -288,3 +288,56 @@ def test_epoch_shuffle_and_describe(synth_cfg):
     assert d["synth_euler"]["standardize_kwargs"] == {"gripper_invert": True} and d["synth_euler"]["normalize"] is None
     assert d["synth_joint"]["action_mode"] == "auto" and d["synth_joint"]["real_action_dim"] == 7
     assert sum(v["weight"] for v in d.values()) == pytest.approx(1.0)
+
+
+def test_record_parser_equals_tfds_parser(synth_cfg):
+    import gc
+
+    for spec in synth_cfg.domains:
+        r = rlds.DomainReader(spec)
+        assert r._fast
+        for i in range(len(r)):
+            rec = r._src[i]
+            got, got_meta = r._parse(rec)
+            want, want_meta = r._parse_tfds(rec)
+            assert got.keys() == want.keys() and got_meta.keys() == want_meta.keys(), spec.name
+            for k in want:
+                g, w = got[k], want[k]
+                if k in {"observation/" + c for c in spec.cameras}:
+                    assert len(g) == len(w) and all(isinstance(x, bytes) for x in g)
+                    assert list(g) == list(w), f"{spec.name} episode {i} key {k}"
+                else:
+                    assert g.dtype == w.dtype and g.shape == w.shape, f"{spec.name} key {k}"
+                    np.testing.assert_array_equal(g, w, err_msg=f"{spec.name} episode {i} key {k}")
+            for k, w in want_meta.items():
+                np.testing.assert_array_equal(got_meta[k], w)
+        # the image sequence outlives the record and the parsed message
+        del rec, got_meta, want, want_meta
+        cams = {c: got["observation/" + c] for c in spec.cameras}
+        del got
+        gc.collect()
+        ep = r.read(len(r) - 1)
+        for c in spec.cameras:
+            assert list(cams[c]) == list(ep.images[c]) and len(ep.images[c]) == len(ep.t)
+
+
+def test_record_parser_routes_ragged_records_to_tfds(synth_cfg, monkeypatch):
+    from tensorflow_datasets.proto import tf_example_pb2
+
+    r = rlds.DomainReader(synth_cfg.domains[0])
+    ex = tf_example_pb2.Example.FromString(r._src[0])
+    ex.features.feature["steps/extra/ragged_row_lengths_0"].int64_list.value.append(1)
+    monkeypatch.setattr(r, "_parse_tfds", lambda rec: ("tfds", rec))
+    assert r._parse(ex.SerializeToString())[0] == "tfds"
+    assert r._parse(r._src[0])[0] != "tfds"
+
+
+def test_tune_malloc(monkeypatch):
+    import sys
+
+    monkeypatch.setattr(rlds, "_MALLOC_TUNED", False)
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "1000000")
+    assert rlds.tune_malloc() is False  # the user's own malloc settings win
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_")
+    if sys.platform.startswith("linux"):
+        assert rlds.tune_malloc() is True and rlds.tune_malloc() is True

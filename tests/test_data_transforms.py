@@ -1,5 +1,6 @@
 """Pure per-element transforms: resampling (REFERENCE §3.5), standardizations, normalization, images, text."""
 
+import collections
 import json
 import os
 
@@ -132,6 +133,157 @@ def test_images_resize_and_jitter():
         images.preprocess(b"not an image", 32, where="dataset 'x' episode 3")
     with pytest.raises(ValueError, match="expected uint8"):
         images.preprocess(np.zeros((8, 8, 3), np.float32), 8)
+
+
+def _reference_jitter(img, rng, strength):
+    """torchvision ColorJitter(b, c, s, 0) on a PIL image, spelled out with PIL's ImageEnhance (the reference)."""
+    from PIL import ImageEnhance
+
+    factors = [rng.uniform(max(0.0, 1 - x), 1 + x) for x in strength]
+    enhancers = (ImageEnhance.Brightness, ImageEnhance.Contrast, ImageEnhance.Color)
+    for i in rng.permutation(3):
+        img = enhancers[i](img).enhance(factors[i])
+    return img
+
+
+def _test_images(rng):
+    yield rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)  # full range: clipping at 0 and 255
+    yield np.clip(rng.normal(128, 90, (24, 24, 3)), 0, 255).astype(np.uint8)  # many saturated pixels
+    yield np.full((5, 7, 3), 201, np.uint8)  # constant
+    yield np.zeros((3, 3, 3), np.uint8)
+    yield np.full((1, 1, 3), 255, np.uint8)
+    low = rng.normal(size=(4, 4, 3))
+    yield np.clip(128 + 40 * np.kron(low, np.ones((8, 8, 1))) + rng.normal(0, 8, (32, 32, 3)), 0, 255).astype(np.uint8)
+
+
+def test_jitter_ops_bit_identical_to_imageenhance():
+    from PIL import Image, ImageEnhance, ImageStat
+
+    rng = np.random.default_rng(0)
+    ref = {
+        images.brightness: ImageEnhance.Brightness,
+        images.contrast: ImageEnhance.Contrast,
+        images.saturation: ImageEnhance.Color,
+    }
+    for a in _test_images(rng):
+        pil = Image.fromarray(a)
+        gray = pil.convert("L")
+        assert images._l_mean(pil) == int(ImageStat.Stat(gray).mean[0] + 0.5)
+        for factor in (0.0, 0.5, 0.8, 0.93, 1.0, 1.07, 1.2, 1.9, 3.0, *rng.uniform(0.8, 1.2, 8)):
+            for op, enh in ref.items():
+                got, want = np.asarray(op(pil, factor)), np.asarray(enh(pil).enhance(factor))
+                np.testing.assert_array_equal(got, want, err_msg=f"{op.__name__} factor {factor} shape {a.shape}")
+    for base in (0, 1, 77, 128, 254, 255):  # the table is PIL's own blend, value by value
+        for factor in (0.0, 0.8, 1.0, 1.2, 2.5):
+            want = [
+                np.asarray(Image.blend(Image.new("L", (1, 1), base), Image.new("L", (1, 1), v), factor))[0, 0]
+                for v in range(256)
+            ]
+            assert images.blend_table(base, factor) == [int(x) for x in want]
+
+
+def test_color_jitter_equals_torchvision_pil_reference_on_fixed_seeds():
+    from PIL import Image
+
+    rng = np.random.default_rng(1)
+    for k, a in enumerate(list(_test_images(rng)) * 8):
+        pil = Image.fromarray(a)
+        for strength in (images.JITTER, (0.9, 0.9, 0.9), (0.2, 0.0, 0.5)):
+            seed = 1000 * k + int(10 * strength[0])
+            got = images.color_jitter(pil, np.random.default_rng(seed), strength)
+            want = _reference_jitter(pil, np.random.default_rng(seed), strength)
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=f"image {k} strength {strength}")
+    # and through preprocess (decode -> resize -> jitter) on a PNG, as the pipeline calls it
+    a = rng.integers(0, 256, (40, 30, 3), dtype=np.uint8)
+    got = images.preprocess(images.encode(a, "png"), 32, rng=np.random.default_rng(5))
+    want = _reference_jitter(
+        Image.fromarray(a).resize((32, 32), Image.BICUBIC), np.random.default_rng(5), images.JITTER
+    )
+    np.testing.assert_array_equal(got, np.asarray(want))
+    with pytest.raises(ValueError, match="RGB"):
+        images.color_jitter(Image.fromarray(a).convert("L"), np.random.default_rng(0))
+
+
+def test_color_jitter_factor_ranges_and_random_order(monkeypatch):
+    calls = []
+    ops = tuple((lambda img, f, i=i: calls.append((i, f)) or img) for i in range(3))
+    monkeypatch.setattr(images, "_OPS", ops)
+    from PIL import Image
+
+    img = Image.new("RGB", (2, 2))
+    rng = np.random.default_rng(0)
+    orders = collections.Counter()
+    for _ in range(600):
+        calls.clear()
+        images.color_jitter(img, rng)
+        assert sorted(i for i, _ in calls) == [0, 1, 2]  # each op once (hue = 0 is skipped)
+        orders[tuple(i for i, _ in calls)] += 1
+        assert all(0.8 <= f <= 1.2 for _, f in calls)
+    assert len(orders) == 6 and min(orders.values()) > 60  # all 3! orders, roughly uniform
+    fs = []
+    for _ in range(2000):
+        calls.clear()
+        images.color_jitter(img, rng)
+        fs += [f for _, f in calls]
+    assert abs(np.mean(fs) - 1.0) < 0.01 and np.min(fs) < 0.802 and np.max(fs) > 1.198
+
+
+def _png_chunk(kind: bytes, payload: bytes) -> bytes:
+    import struct
+    import zlib
+
+    return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
+
+
+@pytest.mark.parametrize("inflate", ["isal", "pil"])
+def test_png_fast_decode_identical_to_pil_and_falls_back(inflate, monkeypatch):
+    import io
+
+    if inflate == "isal":
+        assert images._inflate is not None, "isal (a dependency) is not installed"
+    else:  # without isal the fast path hands PIL the deflate stream itself
+        monkeypatch.setattr(images, "_inflate", None)
+
+    from PIL import Image, PngImagePlugin
+
+    def pil(data):
+        return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+
+    def png(a, **kw):
+        buf = io.BytesIO()
+        (a if isinstance(a, Image.Image) else Image.fromarray(a)).save(buf, format="PNG", **kw)
+        return buf.getvalue()
+
+    rng = np.random.default_rng(0)
+    rgb = lambda h, w: rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Comment", "an ancillary chunk before IDAT")
+    fast = [
+        png(rgb(h, w), compress_level=c)
+        for h, w, c in ((1, 1, 6), (7, 300, 1), (224, 224, 1), (224, 224, 9), (480, 640, 0), (31, 17, 6))
+    ]  # several IDATs too
+    fast += [png(rgb(20, 20), pnginfo=info), png(rgb(9, 9), transparency=(1, 2, 3))]  # tEXt, tRNS
+    for data in fast:
+        assert images._png_rgb8(data) is not None
+        np.testing.assert_array_equal(np.asarray(images.decode(data)), pil(data))
+    good = fast[2]
+    slow = [
+        png(rng.integers(0, 256, (9, 9, 4), dtype=np.uint8)),  # RGBA
+        png(rng.integers(0, 256, (9, 9), dtype=np.uint8)),  # L
+        png(Image.fromarray(rng.integers(0, 60000, (9, 9)).astype(np.uint16))),  # 16-bit gray
+        png(Image.fromarray(rgb(9, 9)).convert("P")),  # palette
+        good[:33] + _png_chunk(b"ZZZZ", b"") + good[33:],  # unknown critical chunk: PIL decides
+        images.encode(rgb(9, 9), "jpeg"),
+    ]
+    for data in slow[:4] + slow[5:]:
+        assert images._png_rgb8(data) is None
+        np.testing.assert_array_equal(np.asarray(images.decode(data)), pil(data))
+    assert images._png_rgb8(slow[4]) is None
+    bad_header = good[:29] + bytes([good[29] ^ 1]) + good[30:]  # IHDR checksum
+    assert images._png_rgb8(bad_header) is None
+    for data in (good[: len(good) // 2], good[:60] + bytes(200) + good[260:], bad_header):
+        with pytest.raises(ValueError, match="dataset 'x' episode 1: cannot decode image bytes"):
+            images.decode(data, where="dataset 'x' episode 1")
 
 
 def test_tokenizer_json_and_bart_files(tmp_path):

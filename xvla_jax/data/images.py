@@ -1,20 +1,34 @@
-"""Image preprocessing shared by the pipeline and serving (REFERENCE §4.3), PIL only.
+"""Image preprocessing shared by the pipeline and serving (REFERENCE §4.3), with PIL.
 
 Resize to `size x size` bicubic (aspect not kept), then in training ColorJitter(brightness=0.2,
 contrast=0.2, saturation=0.2, hue=0) per view with torchvision's semantics (factors ~ U[0.8, 1.2], the three
 ops in a random order, PIL ImageEnhance = torchvision's PIL path). Outputs stay uint8 HWC RGB; ImageNet
 normalization happens on device in the model.
+
+Speed (bit-identical to ImageEnhance): brightness and contrast blend every pixel with a *constant* (0, resp. the
+rounded mean of the "L" image), so their result is a per-value function: a 256-entry table computed by
+`Image.blend` itself on a 256-pixel ramp, applied with `Image.point`. Saturation blends with the pixel's own gray
+value, which no per-value table covers, and stays `ImageEnhance.Color`. 8-bit RGB PNGs (`_png_rgb8`): inflated in
+one call by ISA-L (`isal`), then unfiltered by PIL's own PNG decoder: the same pixels as `Image.open` at about half
+the cost; anything else takes `Image.open`.
 """
 
 from __future__ import annotations
 
 import io
+import struct
+import zlib
 
 import numpy as np
 from PIL import Image, ImageEnhance
 
+try:  # ISA-L inflate: ~2x zlib on PNG data (optional: without it PIL inflates)
+    from isal.isal_zlib import decompress as _inflate
+    from isal.isal_zlib import error as _InflateError
+except ImportError:  # pragma: no cover - isal is a declared dependency
+    _inflate, _InflateError = None, zlib.error
+
 JITTER = (0.2, 0.2, 0.2)  # brightness, contrast, saturation (hue 0)
-_ENHANCERS = (ImageEnhance.Brightness, ImageEnhance.Contrast, ImageEnhance.Color)
 
 
 def _to_pil(img: np.ndarray | Image.Image, where: str = "image") -> Image.Image:
@@ -26,9 +40,58 @@ def _to_pil(img: np.ndarray | Image.Image, where: str = "image") -> Image.Image:
     return Image.fromarray(a)
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_rgb8(data: bytes) -> Image.Image | None:
+    """8-bit RGB non-interlaced PNG (what datasets hold) -> RGB image via PIL's own PNG ("zip") pixel decoder.
+
+    Same decoder and pixels as `Image.open`, minus its per-chunk Python machinery; None for any other PNG
+    (palette, alpha, gray, 16-bit, interlaced, malformed chunk layout) so the caller falls back to PIL.
+    """
+    if not data.startswith(_PNG_SIGNATURE) or len(data) < 33 or data[8:16] != b"\x00\x00\x00\rIHDR":
+        return None
+    w, h, depth, color, _, _, interlace = struct.unpack_from(">IIBBBBB", data, 16)
+    if depth != 8 or color != 2 or interlace != 0 or w * h > (Image.MAX_IMAGE_PIXELS or w * h):
+        return None
+    if zlib.crc32(data[12:29]) != struct.unpack_from(">I", data, 29)[0]:
+        return None  # PIL reports the broken header
+    view, idat, pos, n = memoryview(data), [], 33, len(data)
+    while pos + 8 <= n:
+        length, kind = struct.unpack_from(">I4s", data, pos)
+        if pos + 12 + length > n:
+            return None
+        if kind == b"IDAT":
+            idat.append(view[pos + 8 : pos + 8 + length])
+        elif kind == b"IEND":
+            break
+        elif kind[:1].isupper():
+            return None  # a critical chunk other than IDAT/IEND (PLTE, a second IHDR, ...): let PIL judge
+        pos += 12 + length
+    else:
+        return None
+    if not idat:
+        return None
+    stream = b"".join(idat)
+    if _inflate is not None:
+        # PIL's decoder inflates row by row (~1 ms for a 224 px view, nearly all of its time); inflate in one
+        # call with ISA-L, then hand PIL the same filtered rows as *stored* deflate blocks: it only unfilters.
+        try:
+            rows = _inflate(stream)
+        except (_InflateError, ValueError):
+            return None  # corrupt stream: PIL's path raises its own error
+        if len(rows) != h * (1 + 3 * w):
+            return None
+        stream = zlib.compress(rows, 0)
+    return Image.frombytes("RGB", (w, h), stream, "zip", "RGB", 0)
+
+
 def decode(data: bytes, where: str = "image") -> Image.Image:
     """PNG/JPEG bytes -> RGB PIL image."""
     try:
+        img = _png_rgb8(data)
+        if img is not None:
+            return img
         img = Image.open(io.BytesIO(data))
         img.load()
     except Exception as e:  # PIL raises several types for corrupt data
@@ -44,11 +107,59 @@ def resize(img: np.ndarray | Image.Image, size: int = 224, where: str = "image")
     return img
 
 
+_RAMP = Image.frombytes("L", (256, 1), bytes(range(256)))
+_ARANGE = np.arange(256, dtype=np.int64)
+
+
+def blend_table(base: int, factor: float) -> list[int]:
+    """`Image.blend(constant base, img, factor)` as a table over the 256 values of img (exact: PIL computes it)."""
+    return list(Image.blend(Image.new("L", (256, 1), base), _RAMP, factor).tobytes())
+
+
+def _l_mean(img: Image.Image) -> int:
+    """`int(ImageStat.Stat(img.convert("L")).mean[0] + 0.5)`, the gray level ImageEnhance.Contrast blends with."""
+    h = np.asarray(img.convert("L").histogram(), np.int64)
+    return int(float(h @ _ARANGE) / int(h.sum()) + 0.5)
+
+
+def _point(img: Image.Image, table: list[int]) -> Image.Image:
+    """`img.point(table * bands)`, minus `Image.point`'s per-call `round()` over the 768 integer entries."""
+    lut = table * len(img.getbands())
+    try:
+        return img._new(img.im.point(lut, None))
+    except (AttributeError, TypeError):  # a Pillow without these internals: the public call, same pixels
+        return img.point(lut)
+
+
+def brightness(img: Image.Image, factor: float) -> Image.Image:
+    """= ImageEnhance.Brightness(img).enhance(factor) (torchvision adjust_brightness on PIL)."""
+    return _point(img, blend_table(0, factor))
+
+
+def contrast(img: Image.Image, factor: float) -> Image.Image:
+    """= ImageEnhance.Contrast(img).enhance(factor) (torchvision adjust_contrast on PIL)."""
+    return _point(img, blend_table(_l_mean(img), factor))
+
+
+def saturation(img: Image.Image, factor: float) -> Image.Image:
+    """= ImageEnhance.Color(img).enhance(factor) (torchvision adjust_saturation on PIL)."""
+    return ImageEnhance.Color(img).enhance(factor)
+
+
+_OPS = (brightness, contrast, saturation)
+
+
 def color_jitter(img: Image.Image, rng: np.random.Generator, strength=JITTER) -> Image.Image:
-    """torchvision ColorJitter(b, c, s, 0): each factor ~ U[1-x, 1+x], applied in a random order."""
+    """torchvision ColorJitter(b, c, s, 0): each factor ~ U[1-x, 1+x], applied in a random order.
+
+    torchvision draws `randperm(4)` and skips hue (factor None); the order of the other three is uniform, as
+    here. The factor 1.0 (strength 0) is an exact identity, as in PIL.
+    """
+    if img.mode != "RGB":
+        raise ValueError(f"color_jitter: expected an RGB image, got mode {img.mode!r}")
     factors = [rng.uniform(max(0.0, 1 - x), 1 + x) for x in strength]
     for i in rng.permutation(3):
-        img = _ENHANCERS[i](img).enhance(factors[i])
+        img = _OPS[i](img, factors[i])
     return img
 
 

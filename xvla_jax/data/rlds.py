@@ -1,7 +1,8 @@
 """RLDS episodes from TFDS array_record files (no TensorFlow): open, validate, standardize.
 
-One TFDS record = one episode, parsed in one go with tfds' numpy Example parser (images stay encoded until a
-frame is actually used; raw-tensor cameras fall back to tfds' per-step decoding). Every
+One TFDS record = one episode, parsed in one go (`DomainReader._parse`: tfds' numpy conversion for the
+low-dimensional features; images stay encoded in the parsed proto and only the frames used are copied out and
+decoded; raw-tensor cameras fall back to tfds' per-step decoding). Every
 problem raises an error naming the dataset, split, episode, key and expected vs got; bad *data* (empty or
 one-step episodes, NaN/Inf with `on_bad_values="skip"`) raises `BadEpisode`, which the pipeline skips and
 counts in `COUNTERS` (per process: each grain worker counts its own; `data.stats` records exact totals).
@@ -10,10 +11,12 @@ counts in `COUNTERS` (per process: each grain worker counts its own; `data.stats
 from __future__ import annotations
 
 import collections
+import ctypes
 import dataclasses
 import math
 import os
 import re
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -23,6 +26,34 @@ from xvla_jax.data import resample as _resample
 from xvla_jax.data import standardize as _standardize
 
 COUNTERS: collections.Counter = collections.Counter()  # (domain, reason) -> count, this process only
+
+
+_MALLOC_TUNED = False
+
+
+def tune_malloc() -> bool:
+    """Keep glibc from handing every episode-sized buffer back to the kernel (once per process; idempotent).
+
+    One record is a whole episode (10+ MB with PNG cameras); reading and parsing it allocates a few buffers that
+    size. glibc serves such blocks with fresh mmap pages and unmaps them on free (or trims the heap), so every
+    read page-faults its way through zeroed memory: about as much kernel time as the decompression itself.
+    Serving them from the heap and trimming only above 256 MB removes that; the cost is up to that much freed
+    memory kept per process. Skipped when the user tunes malloc via MALLOC_MMAP_THRESHOLD_/MALLOC_TRIM_THRESHOLD_
+    or on a libc without `mallopt` (musl, macOS). Returns whether it applied the settings.
+    """
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED:
+        return True
+    if os.environ.get("MALLOC_MMAP_THRESHOLD_") or os.environ.get("MALLOC_TRIM_THRESHOLD_"):
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    # 32 MiB is glibc's largest allowed mmap threshold on 64-bit hosts
+    _MALLOC_TUNED = bool(mallopt(m_mmap_threshold, 32 << 20)) & bool(mallopt(m_trim_threshold, 256 << 20))
+    return _MALLOC_TUNED
 
 
 class BadEpisode(Exception):
@@ -44,7 +75,7 @@ class Episode:
     t: np.ndarray  # [T] seconds
     traj: np.ndarray  # [T, 20] aligned trajectory (ee6d or zero-padded auto)
     proprio: np.ndarray | None  # [T, 20] from `proprio_key`, or None (= trajectory point 0)
-    images: dict[str, list[Any]]  # camera -> T encoded images (bytes) or uint8 arrays
+    images: dict[str, Sequence[Any]]  # camera -> T encoded images (bytes; a lazy sequence) or uint8 arrays
     text: str
     frames: np.ndarray  # candidate (moving) frame indices
     num_static: int  # candidate frames dropped as static
@@ -104,6 +135,8 @@ class DomainReader:
     def _open(self):
         import tensorflow_datasets as tfds
 
+        tune_malloc()  # here, not at import: runs in every grain worker process too
+
         vdir = resolve_version_dir(self.spec)
         try:
             builder = tfds.builder_from_directory(vdir)
@@ -116,10 +149,13 @@ class DomainReader:
         self._check_files(list(builder.info.splits[self.split].shard_lengths))
         self._fast = all(self._image_features.values())
         try:
-            if self._fast:  # raw records + tfds' numpy Example parser: stacked [T, ...] arrays, ~50x faster
+            if self._fast:  # raw records + `_parse`: stacked [T, ...] arrays, ~50x faster than per-step decoding
                 from tensorflow_datasets.core import decode, example_parser
 
-                self._parser = example_parser.ExampleParserNp(builder.info.features.get_serialized_info())
+                serialized = builder.info.features.get_serialized_info()
+                self._parser = example_parser.ExampleParserNp(serialized)
+                self._specs = {k: (np.dtype(v.np_dtype), tuple(v.shape)) for k, v in _flatten(serialized).items()}
+                self._image_keys = frozenset("steps/observation/" + c for c in self.spec.cameras)
                 self._src = builder.as_data_source(self.split, deserialize_method=decode.DeserializeMethod.RAW_BYTES)
             else:  # raw-tensor cameras: tfds' lazy per-step decoding
                 self._src = builder.as_data_source(self.split)
@@ -203,16 +239,7 @@ class DomainReader:
             if self._fast and not rec:
                 raise ValueError("empty record")
             if self._fast:
-                ex = self._parser.parse_example(rec)
-                steps = ex.get("steps", {})
-                flat = {}
-
-                def walk(d, pre=""):
-                    for k, v in d.items():
-                        walk(v, pre + k + "/") if isinstance(v, dict) else flat.__setitem__(pre + k, v)
-
-                walk(steps)
-                return flat, ex.get("episode_metadata", {})
+                return self._parse(rec)
             steps = rec["steps"]
             rows = [steps[j] for j in range(len(steps))]
             flat = {}
@@ -229,6 +256,57 @@ class DomainReader:
                 f"{self.where}: episode {i}: cannot read the record from {self._files}: "
                 f"{type(e).__name__}: {e} (file truncated or corrupt?)"
             ) from e
+
+    def _parse(self, rec: bytes) -> tuple[dict[str, Any], dict[str, Any]]:
+        """tfds' `ExampleParserNp` for plain features, except that camera images are not copied out.
+
+        The parser copies all T x cameras encoded images (most of a record) into a numpy object array, yet a
+        read uses `frames_per_episode` of them: here they stay a sequence over the parsed proto, and indexing
+        it copies out one image. Other features get exactly tfds' conversion (`np.array(values, dtype)`,
+        reshaped to the spec, `.item()` for scalars); records with ragged (nested variable-length) features
+        go through tfds' parser.
+        """
+        from tensorflow_datasets.proto import tf_example_pb2
+
+        fmap = tf_example_pb2.Example.FromString(rec).features.feature
+        if any("/ragged_" in k for k in fmap):
+            return self._parse_tfds(rec)
+        flat: dict[str, Any] = {}
+        meta: dict[str, Any] = {}
+        for key, (dtype, shape) in self._specs.items():
+            if key not in fmap:
+                continue
+            feat = fmap[key]
+            kind = feat.WhichOneof("kind")
+            if kind is None:
+                raise AttributeError(f"cannot convert {key!r} from proto to NumPy (no value list)")
+            values = getattr(feat, kind).value
+            if key in self._image_keys:
+                val = values
+            else:
+                arr = np.array(values, dtype=dtype)
+                val = arr.item() if not shape else arr.reshape([-1 if d is None else d for d in shape])
+            if key.startswith("steps/"):
+                flat[key[len("steps/") :]] = val
+            elif key.startswith("episode_metadata/"):
+                *parents, leaf = key.split("/")[1:]
+                d = meta
+                for p in parents:
+                    d = d.setdefault(p, {})
+                d[leaf] = val
+        return flat, meta
+
+    def _parse_tfds(self, rec: bytes) -> tuple[dict[str, Any], dict[str, Any]]:
+        """The same through tfds' numpy parser (images copied into object arrays; handles ragged features)."""
+        ex = self._parser.parse_example(rec)
+        flat: dict[str, Any] = {}
+
+        def walk(d, pre=""):
+            for k, v in d.items():
+                walk(v, pre + k + "/") if isinstance(v, dict) else flat.__setitem__(pre + k, v)
+
+        walk(ex.get("steps", {}))
+        return flat, ex.get("episode_metadata", {})
 
     def read(self, i: int, *, with_images: bool = True) -> Episode:
         """Episode `i` of the split, validated and standardized; raises BadEpisode for skippable data."""
@@ -301,6 +379,17 @@ class DomainReader:
         if arr.ndim != 2:
             raise ValueError(f"{where}: key {key!r} has shape {arr.shape}, expected [steps, dim]")
         return arr.astype(np.float64)
+
+
+def _flatten(tree, pre=""):
+    """Nested feature-spec dict -> {"steps/observation/image": spec, ...} (tfds' flat Example keys)."""
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, pre + k + "/"))
+        else:
+            out[pre + k] = v
+    return out
 
 
 def _flat_keys(d, pre=""):
