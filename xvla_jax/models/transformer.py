@@ -52,10 +52,13 @@ class SoftPromptedTransformer(nnx.Module):
             jnp.broadcast_to(proprio[:, None, :].astype(jnp.float32), (b, t_len, proprio.shape[-1])),
             jnp.broadcast_to(time_emb[:, None, :], (b, t_len, cfg.dim_time)),
         ], axis=-1)
-        x = self.action_encoder(tok, domain_id)
-        parts = [x, self.vlm_proj(vlm_features)]
+        act = ("batch", "seq", "embed")
+        # Constrain each part before the concat: the projections would otherwise inherit their kernels' sharded
+        # embed dim and force a full rematerialization of the concat in the backward pass.
+        x = layers.constrain(self.action_encoder(tok, domain_id), act)
+        parts = [x, layers.constrain(self.vlm_proj(vlm_features), act)]
         if aux_visual_inputs.shape[1]:
-            parts.append(self.aux_visual_proj(aux_visual_inputs))
+            parts.append(layers.constrain(self.aux_visual_proj(aux_visual_inputs), act))
         x = jnp.concatenate(parts, axis=1)
         seq = x.shape[1]
         if seq > cfg.max_len_seq:
@@ -63,6 +66,6 @@ class SoftPromptedTransformer(nnx.Module):
                              f"{cfg.max_len_seq} (positional table); raise max_len_seq or use fewer views/text")
         x = x + self.pos_emb[:seq].astype(self.dtype)
         x = jnp.concatenate([x, self.soft_prompts(domain_id).astype(self.dtype)], axis=1)
-        x = layers.constrain(x, ("batch", "seq", "embed"))
-        x = self.blocks(x, train=train, rng=rng, constrain=lambda h: layers.constrain(h, ("batch", "seq", "embed")))
+        x = layers.constrain(x, act)
+        x = self.blocks(x, train=train, rng=rng, constrain=lambda h: layers.constrain(h, act))
         return self.action_decoder(self.norm(x[:, :t_len]), domain_id).astype(jnp.float32)
