@@ -1,0 +1,123 @@
+"""Shared pieces of the experiment configs: big_vision's `parse_arg` and the base training config.
+
+Every config file is `get_config(arg) -> ml_collections.ConfigDict`; `train.py` locks it, applies
+`--config.a.b=value` overrides (unknown keys are rejected by ml_collections) and validates values when it
+builds the typed configs (`XVLAConfig`, `DataConfig`, `OptimizerConfig`).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from xvla_jax import sharding as _sharding
+from xvla_jax.models import config as _model_config
+
+
+def parse_arg(arg: str | None, *, lazy: bool = False, **spec) -> ml_collections.ConfigDict:
+    """`"variant=tiny,runlocal"` → ConfigDict typed by the defaults in `spec` (big_vision `configs/common.py`).
+
+    A bare name sets a bool default to True; `lazy=True` keeps unknown keys as strings.
+    """
+    out = ml_collections.ConfigDict(dict(spec))
+    if not arg:
+        return out
+    for part in filter(None, (p.strip() for p in arg.split(","))):
+        key, sep, value = part.partition("=")
+        if key not in spec:
+            if not lazy:
+                raise ValueError(f"config argument {key!r} is unknown; known: {sorted(spec)}")
+            out[key] = value
+            continue
+        default = spec[key]
+        if isinstance(default, bool):
+            out[key] = True if not sep else value.lower() in ("1", "true", "yes")
+        elif isinstance(default, int):
+            out[key] = int(value)
+        elif isinstance(default, float):
+            out[key] = float(value)
+        else:
+            out[key] = value
+    return out
+
+
+def model_dict(variant: str, **overrides) -> dict:
+    """Plain dict of all `XVLAConfig` fields of a named size (overridable key by key from the CLI)."""
+    return _model_config.variant(variant, **overrides).to_dict()
+
+
+def base_config() -> ml_collections.ConfigDict:
+    """Every key the trainer reads, with its default; config files change what differs."""
+    c = ml_collections.ConfigDict()
+    c.model = model_dict("tiny")  # all XVLAConfig fields (models/config.py)
+    c.seed = 0  # params init, dropout/flow noise (fold_in per step), data order
+    c.batch_size = 8  # global batch; each process feeds batch_size / process_count
+    c.num_steps = 100  # total optimizer steps (resume continues to this)
+
+    # Optimizer recipe (REFERENCE §4.1; training/optimizer.py, training/schedule.py).
+    c.optimizer = dict(
+        lr=1e-4,  # base LR of core + action heads
+        learning_coef=0.1,  # vlm and soft prompts train at lr * learning_coef
+        weight_decay=0.0,  # reference code default 0.0; the paper reports 0.01
+        b1=0.9, b2=0.95, eps=1e-8,
+        clip_norm=1.0,  # global-norm clip over all params (0 disables)
+        freeze_steps=0,  # two-step adaptation phase 1: vlm + core at LR 0
+        warmup_steps=0,  # linear warm-up after the freeze
+        use_cosine_decay=False,  # cosine to min_lr_ratio * base at total_steps
+        min_lr_ratio=0.1,
+        total_steps=0,  # schedule length; 0 = num_steps
+    )
+
+    # Mesh and sharding (sharding.py). Axis sizes multiply to the device count; one -1 fills.
+    c.mesh = [("data", -1), ("fsdp", 1), ("tensor", 1)]
+    c.mesh_devices = 0  # use only the first N devices of each process (0 = all; debugging, tests)
+    c.sharding_rules = [list(r) for r in _sharding.DEFAULT_RULES]  # params + batch: logical → mesh axes
+    c.activation_rules = [list(r) for r in _sharding.DEFAULT_ACTIVATION_RULES]  # activation hints
+    c.sharding_min_bytes = _sharding.DEFAULT_MIN_BYTES  # smaller params are replicated
+    c.sharding_replicate = list(_sharding.DEFAULT_REPLICATE)  # path regexes of params always replicated
+
+    # Data: DataConfig fields (data/config.py) except image_size/text_len/num_views/num_domains (from the model).
+    c.data = ml_collections.ConfigDict()
+    c.data.domains = []  # list of DomainSpec dicts
+    c.data.tokenizer_path = ""
+    c.data.frames_per_episode = 8
+    c.data.shuffle_window = 512
+    c.data.balance_by_transitions = False
+    c.data.mixture = ""  # name in data.config.MIXTURES ("" = per-domain weights)
+    c.data.num_workers = 0
+    c.data.read_threads = 1
+    c.data.color_jitter = True
+    c.data.prefetch = 2  # batches prepared ahead in a thread (num_workers == 0)
+    # If set, the synthetic dataset is generated there when missing and provides domains + tokenizer.
+    c.synthetic = dict(dir="", episodes=48, image_size=64)
+    c.fake_data = False  # random batches from the model's inputs_spec instead of data (tests, benchmarks)
+
+    # Initialise from a checkpoint (two-step adaptation / LoRA base). Ignored when the workdir has a checkpoint.
+    c.init = dict(
+        workdir="",  # checkpoint workdir (train run or converted weights); "" = fresh init
+        step=-1,  # -1 = latest
+        fresh_domains=[],  # domain ids whose prompt rows + tables come from the fresh init
+        copy_domains={},  # {"<new id>": <source id>}: initialise a new domain's rows from another domain's
+    )
+    c.lora = dict(
+        enabled=False,  # LoRA on all linear kernels of encoder + transformer (training/lora.py)
+        rank=8, alpha=16.0,
+        adapters_only=False,  # `params` checkpoints hold adapters + fully-trained modules, not merged weights
+    )
+
+    c.log_every = 10  # host sync, NaN/Inf check, TensorBoard, progress-bar update
+    c.progress_bar = True
+    c.tensorboard = True
+    c.checkpoint = dict(
+        every=500,  # async save every N steps (and always at the end / on SIGTERM); 0 = only at the end
+        keep=3,  # keep the last k
+        keep_period=0,  # and every M-th step (0 = none)
+        async_save=True,
+    )
+    c.eval = dict(
+        every=0,  # validation every N steps (0 = only at the end when num_batches > 0)
+        batch_size=8,
+        num_batches=4,  # per evaluation (0 disables)
+        num_steps=10,  # sampler steps
+        frames_per_episode=4,
+    )
+    return c

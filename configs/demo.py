@@ -1,0 +1,43 @@
+"""The embedded default: a small model on the generated synthetic dataset, on CPU, in a few minutes.
+
+    python -m xvla_jax.train --config configs/demo.py --workdir /tmp/demo
+    python -m xvla_jax.eval --workdir /tmp/demo --json
+
+The dataset (3 embodiments, ~36 episodes each) is written to `synthetic.dir` on first use. Variants:
+`configs/demo.py:steps=1500` (longer), `configs/demo.py:fake` (random batches, no dataset).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from configs import common
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    arg = common.parse_arg(arg, steps=600, fake=False, variant="tiny")
+    c = common.base_config()
+    c.model = common.model_dict(
+        arg.variant, num_views=3, image_size=32, text_len=16, action_mode="ee6d",
+        transformer=dict(dropout=0.0, num_domains=4, len_soft_prompts=4))
+    c.batch_size = 16
+    c.num_steps = arg.steps
+    c.optimizer.lr = 1e-3
+    c.optimizer.learning_coef = 1.0
+    c.optimizer.warmup_steps = 20
+    c.optimizer.use_cosine_decay = True
+    c.synthetic.dir = "/tmp/xvla_synthetic"
+    c.synthetic.episodes = 36
+    c.synthetic.image_size = 32
+    c.data.frames_per_episode = 8
+    c.data.shuffle_window = 256
+    c.data.color_jitter = False
+    c.fake_data = arg.fake
+    c.log_every = 10
+    c.checkpoint.every = 150
+    c.eval.every = 150
+    c.eval.batch_size = 16
+    c.eval.num_batches = 3
+    c.eval.frames_per_episode = 4
+    c.lock()
+    return c

@@ -1,0 +1,61 @@
+"""The paper's pretraining recipe (REFERENCE §4.1, §5) on a user's RLDS mixture.
+
+    python -m xvla_jax.train --config configs/pretrain.py:data_dir=/data/rlds --workdir gs://bucket/xvla_pt \\
+        --config.mesh='[("data", 8), ("fsdp", -1), ("tensor", 1)]'
+
+0.9B policy (Florence-2-large encoder + 24-layer transformer), global batch 1024, 200K steps, AdamW
+β=(0.9, 0.95), lr 1e-4, VLM and prompts at ×0.1, no freeze phase (presumably; REFERENCE §4.1 [unconf]),
+bf16 compute with fp32 params. The mixture is the paper's pretraining mixture (App. I; `MIXTURES
+["xvla_pretrain"]`) over the domains below, which expect those datasets converted to RLDS/ArrayRecord under
+`data_dir/<name>`; replace `domains` with your own mixture (ids: REFERENCE §5 table). Variant `fsdp=N`
+shards parameters over N devices per data-parallel replica.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+from configs import common
+
+# name: (REFERENCE §5 domain id, control Hz, qdur s, aux cameras)
+PRETRAIN_DOMAINS = {
+    "agibot": (15, 30.0, 4.0, ("wrist_left", "wrist_right")),
+    "droid_left": (13, 15.0, 4.0, ("wrist",)),
+    "droid_right": (14, 15.0, 4.0, ("wrist",)),
+    "robomind_franka": (11, 30.0, 4.0, ()),
+    "robomind_ur": (12, 30.0, 4.0, ()),
+    "robomind_agilex": (16, 30.0, 4.0, ("wrist_left", "wrist_right")),
+    "robomind_franka_dual": (17, 30.0, 4.0, ("wrist_left", "wrist_right")),
+}
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    arg = common.parse_arg(arg, data_dir="/data/rlds", tokenizer="/data/tokenizer/bart-large", fsdp=8,
+                           variant="0.9b")
+    c = common.base_config()
+    c.model = common.model_dict(arg.variant, dtype="bfloat16")
+    c.batch_size = 1024
+    c.num_steps = 200_000
+    c.optimizer.lr = 1e-4
+    c.optimizer.learning_coef = 0.1
+    c.optimizer.weight_decay = 0.0  # code default; the paper reports 0.01
+    c.optimizer.freeze_steps = 0
+    c.mesh = [("data", -1), ("fsdp", arg.fsdp), ("tensor", 1)]
+    c.data.domains = [
+        dict(name=name, tfds_name=name, data_dir=arg.data_dir, domain_id=i, control_hz=hz, qdur=qdur,
+             main_camera="image", aux_cameras=list(aux), standardize="ee6d")
+        for name, (i, hz, qdur, aux) in PRETRAIN_DOMAINS.items()]
+    c.data.mixture = "xvla_pretrain"
+    c.data.tokenizer_path = arg.tokenizer
+    c.data.num_workers = 8
+    c.data.read_threads = 4
+    c.data.shuffle_window = 4096
+    c.log_every = 100
+    c.checkpoint.every = 5000
+    c.checkpoint.keep = 3
+    c.checkpoint.keep_period = 50_000  # the reference saves every 50K steps
+    c.eval.every = 5000
+    c.eval.batch_size = 256
+    c.eval.num_batches = 8
+    c.lock()
+    return c

@@ -1,0 +1,43 @@
+"""`python -m xvla_jax.eval`: params-only restore, per-domain l1, JSON last line."""
+
+import json
+import os
+
+import pytest
+from training_fixtures import train_config
+
+from xvla_jax import eval as _eval
+from xvla_jax import train
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    wd = str(tmp_path_factory.mktemp("run"))
+    out = train.main(train_config(num_steps=2, tensorboard=True, **{"eval.num_batches": 1, "eval.batch_size": 8}), wd)
+    return wd, out
+
+
+def test_eval_json_last_line(run, capsys):
+    wd, out = run
+    res = _eval.main(["--workdir", wd, "--json"])
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    parsed = json.loads(last)
+    assert parsed["step"] == 2 and "mean" in parsed["l1"]
+    assert parsed == json.loads(json.dumps(res))
+    # the same numbers as the evaluation at the end of training
+    for k, v in out["eval"].items():
+        assert parsed["l1"][k] == pytest.approx(v, rel=1e-5)
+
+
+def test_tensorboard_scalars_written(run):
+    wd, out = run
+    files = os.listdir(os.path.join(wd, "tb"))
+    assert any(f.startswith("events.out.tfevents") for f in files)
+    for k in ("loss", "grad_norm", "lr/vlm", "lr/core", "samples_per_s", "data_wait_s", "position_loss"):
+        assert k in out["train"], k
+
+
+def test_eval_missing_step(run):
+    wd, _ = run
+    with pytest.raises(FileNotFoundError, match="available"):
+        _eval.evaluate_workdir(wd, 123)

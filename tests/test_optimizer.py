@@ -1,0 +1,102 @@
+"""X-VLA optimizer recipe: groups, schedule, freeze phase as LR 0, global clip over all params."""
+
+import jax
+import numpy as np
+import optax
+import pytest
+from training_fixtures import make_setup, micro_config
+
+from xvla_jax.training import fake_data, optimizer, schedule, state, step
+
+
+def test_group_of():
+    g = optimizer.group_of
+    assert g("encoder.text.blocks.attn.qkv_kernel") == "vlm"
+    assert g("transformer.soft_prompts.table") == "soft_prompts"
+    assert g("transformer.action_encoder.kernel") == "action_heads"
+    assert g("transformer.action_decoder.bias") == "action_heads"
+    for p in ("transformer.blocks.blocks.mlp.fc1.kernel", "transformer.vlm_proj.kernel",
+              "transformer.aux_visual_proj.bias", "transformer.pos_emb", "transformer.norm.scale"):
+        assert g(p) == "core"
+    assert g("lora.encoder.vision.blocks.attn.qkv_kernel.a") == "vlm"
+    with pytest.raises(ValueError, match="cannot assign"):
+        g("head.kernel")
+
+
+def test_schedule_two_step_adaptation():
+    c = schedule.ScheduleConfig(lr=1e-4, learning_coef=0.1, freeze_steps=10, warmup_steps=10,
+                                use_cosine_decay=True, min_lr_ratio=0.1, total_steps=120)
+    lr = lambda s: {k: float(v) for k, v in schedule.group_lrs(s, c).items()}
+    s0 = lr(0)
+    assert s0["vlm"] == 0.0 and s0["core"] == 0.0
+    assert s0["soft_prompts"] == pytest.approx(1e-5) and s0["action_heads"] == pytest.approx(1e-4)
+    assert lr(9)["core"] == 0.0
+    assert lr(10)["core"] == pytest.approx(1e-5)  # warm-up (step+1)/warmup from the end of the freeze
+    assert lr(14)["vlm"] == pytest.approx(0.5 * 1e-5)
+    assert lr(19)["core"] == pytest.approx(1e-4)
+    assert lr(120)["core"] == pytest.approx(1e-5)  # cosine floor = min_lr_ratio * base
+    assert 1e-5 < lr(70)["core"] < 1e-4
+    const = schedule.ScheduleConfig(lr=1e-4, learning_coef=0.1)
+    assert float(schedule.group_lrs(5, const)["vlm"]) == pytest.approx(1e-5)
+
+
+def test_from_dict_rejects_unknown():
+    with pytest.raises(ValueError, match="unknown keys"):
+        optimizer.from_dict({"lr": 1e-3, "betas": (0.9, 0.9)})
+
+
+def test_adamw_matches_optax_adamw():
+    """Group LR = 1 everywhere → identical to optax.adamw with the same hyper-parameters."""
+    params = {"transformer": {"blocks": {"w": np.ones((3, 2), np.float32)}}}
+    grads = {"transformer": {"blocks": {"w": np.full((3, 2), 0.3, np.float32)}}}
+    c = optimizer.OptimizerConfig(weight_decay=0.01, clip_norm=0.0,
+                                  schedule=schedule.ScheduleConfig(lr=1e-2, learning_coef=1.0))
+    tx = optimizer.make(c, params)
+    ref = optax.adamw(1e-2, b1=0.9, b2=0.95, eps=1e-8, weight_decay=0.01)
+    u1, _ = tx.update(grads, tx.init(params), params)
+    u2, _ = ref.update(grads, ref.init(params), params)
+    np.testing.assert_allclose(u1["transformer"]["blocks"]["w"], u2["transformer"]["blocks"]["w"], rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def frozen_run():
+    cfg = micro_config()
+    s = make_setup(cfg, lr=1e-2, learning_coef=0.5, freeze_steps=100)
+    p0 = state.init_model_params(s, 0)
+    host0 = jax.device_get(p0)
+    st = state.create(s, p0, 0)
+    fn = step.compile_train_step(s, 8)
+    it = fake_data.FakeIterator(cfg, 8)
+    ms = []
+    for _ in range(2):
+        st, m = fn(st, step.put_batch(s, next(it)))
+        ms.append(jax.device_get(m))
+    return host0, st, ms
+
+
+def _changed(a, b):
+    return float(max(np.max(np.abs(np.asarray(x) - np.asarray(y))) for x, y in zip(jax.tree.leaves(a),
+                                                                                   jax.tree.leaves(b))))
+
+
+def test_freeze_phase_moves_only_prompts_and_heads(frozen_run):
+    host0, st, ms = frozen_run
+    p = jax.device_get(st.params)
+    assert _changed(host0["encoder"], p["encoder"]) == 0.0
+    for k in ("blocks", "vlm_proj", "aux_visual_proj", "pos_emb", "norm"):
+        assert _changed(host0["transformer"][k], p["transformer"][k]) == 0.0, k
+    for k in ("soft_prompts", "action_encoder", "action_decoder"):
+        assert _changed(host0["transformer"][k], p["transformer"][k]) > 0.0, k
+    # LR 0, not a stop-gradient: the frozen groups' Adam moments accumulate
+    mu = jax.device_get(st.opt_state[1].mu)
+    assert float(np.abs(mu["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"]).max()) > 0
+    assert float(np.abs(mu["encoder"]["patch_embed"]["kernel"]).max()) > 0
+
+
+def test_lr_metrics_per_group(frozen_run):
+    _, _, ms = frozen_run
+    m = ms[0]
+    assert float(m["lr/vlm"]) == 0.0 and float(m["lr/core"]) == 0.0
+    assert float(m["lr/soft_prompts"]) == pytest.approx(5e-3)
+    assert float(m["lr/action_heads"]) == pytest.approx(1e-2)
+    assert np.isfinite(m["grad_norm"]) and m["grad_norm"] > 0

@@ -1,0 +1,101 @@
+"""Validation l1 of sampled action chunks on held-out episodes, per domain (the paper's pretraining metric).
+
+    python -m xvla_jax.eval --workdir /tmp/demo [--step N] [--batch-size 16] [--num-batches 8] [--json]
+
+Restores params + meta only (no optimizer or data state) on the local devices, rebuilds the model and the data
+config from `meta`, and samples 10-step chunks. With `--json` the last line is
+`{"step": N, "l1": {"<domain>": x, ..., "mean": x}}`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import jax
+
+
+def evaluate_workdir(workdir: str, step: int | None = None, *, batch_size: int | None = None,
+                     num_batches: int | None = None, num_steps: int = 10, mesh=None) -> dict:
+    """`{"step": N, "l1": {domain: x, "mean": x}}` for a checkpoint in `workdir`."""
+    from xvla_jax import checkpoint as _checkpoint
+    from xvla_jax import sharding as _sharding
+    from xvla_jax import train as _train
+    from xvla_jax.models import config as _model_config
+    from xvla_jax.training import optimizer as _optimizer
+    from xvla_jax.training import state as _state
+    from xvla_jax.training import step as _step
+
+    if step is None:
+        step = _checkpoint.latest_step(workdir)
+        if step is None:
+            raise FileNotFoundError(f"no checkpoint under {_checkpoint.checkpoint_dir(workdir)}")
+    with _checkpoint.Manager(workdir, read_only=True) as m:
+        if step not in m.all_steps():
+            raise FileNotFoundError(f"checkpoint step {step} not in {m.directory}; available: {m.all_steps()}")
+        meta = m.meta(step)
+    mcfg = _model_config.XVLAConfig.from_dict(meta["model"])
+    cfg = meta.get("config") or {}
+    ev = cfg.get("eval", {})
+    batch_size = int(batch_size or ev.get("batch_size", 8))
+    num_batches = int(num_batches or ev.get("num_batches", 4) or 4)
+    if mesh is None:
+        n = int(cfg.get("mesh_devices") or 0)
+        mesh = _sharding.make_mesh([("data", -1)], devices=jax.devices()[:n] if n else None)
+    rules = [tuple(r) for r in cfg.get("sharding_rules", _sharding.DEFAULT_RULES)]
+    if batch_size % mesh.size:
+        batch_size = max(mesh.size, batch_size - batch_size % mesh.size)
+    setup = _state.setup(mcfg, _optimizer.OptimizerConfig(), mesh, rules,
+                         min_bytes=int(cfg.get("sharding_min_bytes", _sharding.DEFAULT_MIN_BYTES)),
+                         replicate=cfg.get("sharding_replicate", _sharding.DEFAULT_REPLICATE))
+    params, meta = _checkpoint.restore_params(workdir, step, shardings=setup.model_param_shardings)
+    eval_fn = _step.compile_eval_step(setup, batch_size, num_steps=num_steps)
+    if meta.get("data") is not None:
+        from xvla_jax.data import config as _data_config
+        from xvla_jax.data import pipeline
+
+        dcfg = _data_config.DataConfig.from_dict(meta["data"])
+        names = {d.domain_id: d.name for d in dcfg.domains}
+        batches = pipeline.make_eval_iterator(dcfg, batch_size=batch_size // jax.process_count(),
+                                              max_batches=num_batches, process_index=jax.process_index(),
+                                              process_count=jax.process_count(),
+                                              frames_per_episode=ev.get("frames_per_episode"))
+    else:
+        from xvla_jax.training import fake_data
+
+        it = fake_data.FakeIterator(mcfg, batch_size // jax.process_count(), seed=int(cfg.get("seed", 0)) + 10_000,
+                                    process_index=jax.process_index(), process_count=jax.process_count())
+        batches = [next(it) for _ in range(num_batches)]
+        names = {i: f"domain_{i}" for i in range(mcfg.transformer.num_domains)}
+    l1 = _train.evaluate(setup, eval_fn, params, batches, names, int(cfg.get("seed", 0)))
+    return {"step": int(step), "l1": l1}
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--workdir", required=True)
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+    p.add_argument("--batch-size", type=int, default=None, help="default: the run's eval.batch_size")
+    p.add_argument("--num-batches", type=int, default=None, help="default: the run's eval.num_batches")
+    p.add_argument("--num-steps", type=int, default=10, help="sampler steps")
+    p.add_argument("--json", action="store_true", help="print the result as a JSON last line")
+    a = p.parse_args(argv)
+    from xvla_jax import distributed
+
+    distributed.initialize()
+    if not os.path.isdir(a.workdir):
+        p.error(f"--workdir {a.workdir} does not exist")
+    res = evaluate_workdir(a.workdir, a.step, batch_size=a.batch_size, num_batches=a.num_batches,
+                           num_steps=a.num_steps)
+    if jax.process_index() == 0:
+        for k, v in res["l1"].items():
+            print(f"step {res['step']} l1 {k}: {v:.4f}")
+        if a.json:
+            print(json.dumps(res), flush=True)
+    return res
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,472 @@
+"""Training entry point.
+
+    python -m xvla_jax.train --config configs/demo.py --workdir /tmp/demo
+    python -m xvla_jax.train --config configs/finetune.py:init=/ckpt/pretrained --workdir /tmp/ft \\
+        --config.batch_size=64 --config.optimizer.freeze_steps=1000
+
+Re-running the same command with the same workdir resumes from the latest checkpoint (params, optimizer,
+step, rng and each process's data iterator), so a resumed run reproduces the uninterrupted one exactly.
+`main(config, workdir)` is importable (tests, notebooks).
+
+Order (STYLE §16): typed configs → mesh → data → state (fresh | init checkpoint | resume) → compile → loop.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+import sys
+import time
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+
+from xvla_jax import checkpoint as _checkpoint
+from xvla_jax import distributed as _distributed
+from xvla_jax import sharding as _sharding
+from xvla_jax.models import config as _model_config
+from xvla_jax.models import xvla as _xvla
+from xvla_jax.training import fake_data as _fake_data
+from xvla_jax.training import finetune as _finetune
+from xvla_jax.training import metrics as _metrics
+from xvla_jax.training import optimizer as _optimizer
+from xvla_jax.training import state as _state
+from xvla_jax.training import step as _step
+
+log = logging.getLogger("xvla_jax.train")
+
+
+def _say(msg: str) -> None:
+    if _distributed.is_main_process():
+        print(msg, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------- typed configs
+def model_config(config) -> _model_config.XVLAConfig:
+    return _model_config.XVLAConfig.from_dict(_plain(config.model))
+
+
+def optimizer_config(config) -> _optimizer.OptimizerConfig:
+    d = _plain(config.optimizer)
+    if not d.get("total_steps"):
+        d["total_steps"] = int(config.num_steps)
+    return _optimizer.from_dict(d)
+
+
+def _plain(x):
+    if isinstance(x, ml_collections.ConfigDict):
+        x = x.to_dict()
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_plain(v) for v in x)
+    return x
+
+
+def data_config(config, mcfg: _model_config.XVLAConfig):
+    """The resolved `DataConfig` (None with fake data); generates the synthetic dataset when configured."""
+    if config.fake_data:
+        return None
+    from xvla_jax.data import config as _data_config
+
+    d = _plain(config.data)
+    d.pop("prefetch", None)
+    syn = _plain(config.synthetic)
+    if syn.get("dir"):
+        path = os.path.join(syn["dir"], "data_config.json")
+        if not os.path.exists(path):
+            from xvla_jax.data import synthetic
+
+            if _distributed.is_main_process():
+                _say(f"writing the synthetic dataset to {syn['dir']} ({syn['episodes']} episodes per domain)")
+                synthetic.write_synthetic(syn["dir"], episodes_per_domain=int(syn["episodes"]),
+                                          image_size=int(syn["image_size"]))
+            _barrier("synthetic")
+        with open(path) as f:
+            gen = json.load(f)
+        d["domains"] = d["domains"] or gen["domains"]
+        d["tokenizer_path"] = d["tokenizer_path"] or gen["tokenizer_path"]
+    if not d["domains"]:
+        raise ValueError("config.data.domains is empty: list DomainSpec dicts, set config.synthetic.dir, or set "
+                         "config.fake_data=True")
+    d["mixture"] = d.get("mixture") or None
+    d.update(image_size=mcfg.image_size, text_len=mcfg.text_len, num_views=mcfg.num_views,
+             num_domains=mcfg.transformer.num_domains, seed=int(config.seed))
+    return _data_config.DataConfig.from_dict(d)
+
+
+def _barrier(name: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+# ----------------------------------------------------------------------------------------------- data
+def train_iterator(config, mcfg, dcfg, local_batch: int):
+    if dcfg is None:
+        return _fake_data.FakeIterator(mcfg, local_batch, seed=int(config.seed), process_index=jax.process_index(),
+                                       process_count=jax.process_count())
+    from xvla_jax.data import pipeline
+
+    return pipeline.make_train_iterator(dcfg, batch_size=local_batch, process_index=jax.process_index(),
+                                        process_count=jax.process_count(), prefetch=int(config.data.prefetch))
+
+
+def eval_iterator(config, mcfg, dcfg, local_batch: int):
+    ev = config.eval
+    if dcfg is None:
+        it = _fake_data.FakeIterator(mcfg, local_batch, seed=int(config.seed) + 10_000,
+                                     process_index=jax.process_index(), process_count=jax.process_count())
+        return [next(it) for _ in range(int(ev.num_batches))]
+    from xvla_jax.data import pipeline
+
+    return pipeline.make_eval_iterator(dcfg, batch_size=local_batch, max_batches=int(ev.num_batches),
+                                       process_index=jax.process_index(), process_count=jax.process_count(),
+                                       frames_per_episode=int(ev.frames_per_episode))
+
+
+def domain_names(mcfg, dcfg) -> dict[int, str]:
+    if dcfg is None:
+        return {i: f"domain_{i}" for i in range(mcfg.transformer.num_domains)}
+    return {d.domain_id: d.name for d in dcfg.domains}
+
+
+def _to_host(x) -> np.ndarray:
+    if jax.process_count() > 1 and not x.is_fully_replicated:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(jax.device_get(x))
+
+
+def evaluate(setup, eval_fn, model_params, batches, names: dict[int, str], seed: int) -> dict[str, float]:
+    """Mean l1 per domain of sampled chunks over the eval batches, plus "mean" (over domains)."""
+    sums: dict[str, float] = {}
+    counts: dict[str, int] = {}
+    rng = jax.device_put(np.asarray(jax.random.key_data(jax.random.key(seed)), np.uint32),
+                         _sharding.replicated(setup.mesh))
+    for b in batches:
+        out = eval_fn(model_params, _step.put_batch(setup, b), rng)
+        l1, dom = _to_host(out["l1"]), _to_host(out["domain_id"])
+        for v, d in zip(l1, dom):
+            n = names.get(int(d), f"domain_{int(d)}")
+            sums[n] = sums.get(n, 0.0) + float(v)
+            counts[n] = counts.get(n, 0) + 1
+    res = {n: sums[n] / counts[n] for n in sorted(sums)}
+    if res:
+        res["mean"] = float(np.mean(list(res.values())))
+    return res
+
+
+# ----------------------------------------------------------------------------------------------- meta
+def build_meta(config, mcfg, dcfg, workdir: str) -> dict[str, Any]:
+    domains = None
+    tok = None
+    if dcfg is not None:
+        from xvla_jax.data import pipeline
+
+        need = any(d.normalize for d in dcfg.domains)
+        stats = pipeline.domain_stats(dcfg) if need else {}
+        domains = pipeline.describe(dcfg)  # id, action space, standardize(+kwargs), normalize, hz, qdur, ...
+        for name, entry in domains.items():
+            entry["stats"] = stats.get(name)
+        tok = copy_tokenizer(dcfg.tokenizer_path, workdir)
+    meta = {"model": mcfg.to_dict(), "data": dcfg.to_dict() if dcfg is not None else None, "domains": domains,
+            "tokenizer": tok, "versions": _checkpoint.versions(), "source": "train",
+            "config": json.loads(config.to_json_best_effort())}
+    if config.lora.enabled:
+        meta["lora"] = {"rank": int(config.lora.rank), "alpha": float(config.lora.alpha),
+                        "adapters_only": bool(config.lora.adapters_only),
+                        "base": {"workdir": os.path.abspath(config.init.workdir) if config.init.workdir else None,
+                                 "step": int(config.init.step)}}
+    return meta
+
+
+def copy_tokenizer(path: str, workdir: str) -> str | None:
+    """Copy the tokenizer files to `<workdir>/assets/tokenizer`; returns that path relative to the workdir."""
+    if not path:
+        return None
+    rel = os.path.join("assets", "tokenizer")
+    dst = os.path.join(workdir, rel)
+    if _distributed.is_main_process():
+        os.makedirs(dst, exist_ok=True)
+        src_files = [path] if os.path.isfile(path) else [os.path.join(path, f) for f in os.listdir(path)]
+        for f in src_files:
+            if os.path.isfile(f):
+                shutil.copy2(f, os.path.join(dst, os.path.basename(f)))
+    return rel
+
+
+# ----------------------------------------------------------------------------------------------- state
+def _split_for(config, mcfg):
+    """LoRA hooks for `state.setup` / `state.create` (None, None for full training)."""
+    if not config.lora.enabled:
+        return None, None
+    from xvla_jax.training import lora as _lora
+
+    lcfg = _lora.LoraConfig(rank=int(config.lora.rank), alpha=float(config.lora.alpha))
+    specs = _state.model_abstract(mcfg)[2]
+    return _lora.make_split(lcfg, specs), lambda p: _lora.to_trainable(p, lcfg, specs, seed=int(config.seed))
+
+
+def init_params(config, setup) -> tuple[Any, str]:
+    """Model params: fresh, or from `config.init.workdir` (domain rows adapted); returns (params, description)."""
+    fresh = _state.init_model_params(setup, int(config.seed))
+    ini = config.init
+    if not ini.workdir:
+        return fresh, "fresh init"
+    step = None if int(ini.step) < 0 else int(ini.step)
+    pre, meta = _checkpoint.restore_params(ini.workdir, step)
+    host = _finetune.adapt(jax.device_get(fresh), pre, fresh_domains=list(ini.fresh_domains),
+                           copy_domains={int(k): int(v) for k, v in dict(ini.copy_domains).items()},
+                           where=f"init checkpoint {ini.workdir} step {meta.get('step')}")
+    return jax.device_put(host, setup.model_param_shardings), f"init from {ini.workdir} step {meta.get('step')}"
+
+
+def train_state_item(state: _state.TrainState, lora: bool) -> dict:
+    item = {"step": state.step, "rng": state.rng, "opt_state": state.opt_state}
+    if lora:
+        item["trainable"] = state.params
+    return item
+
+
+def params_item(config, setup, state):
+    if not config.lora.enabled:
+        return state.params
+    if config.lora.adapters_only:
+        from xvla_jax.training import lora as _lora
+
+        return _lora.adapter_params(state.params)
+    return _state.model_params(setup, state)
+
+
+def _abstract_params_item(config, setup):
+    if not config.lora.enabled:
+        return setup.abstract.params
+    if config.lora.adapters_only:
+        from xvla_jax.training import lora as _lora
+
+        return _lora.adapter_params(setup.abstract.params)
+    return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+                        setup.model_param_shapes, setup.model_param_shardings)
+
+
+# ----------------------------------------------------------------------------------------------- main
+class _Preempted:
+    """SIGTERM → finish the current step, save, exit (preemption)."""
+
+    def __init__(self):
+        self.flag = False
+        self._old = None
+
+    def __enter__(self):
+        try:
+            self._old = signal.signal(signal.SIGTERM, self._handle)
+        except ValueError:  # not the main thread
+            self._old = None
+        return self
+
+    def _handle(self, signum, frame):
+        del signum, frame
+        self.flag = True
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+
+
+def _stop_requested(flag: bool, step: int, log_every: int) -> bool:
+    """SIGTERM seen here (one process), or by any process (several: agreed at log steps, so all save together)."""
+    if jax.process_count() == 1:
+        return flag
+    if step % log_every:
+        return False
+    from jax.experimental import multihost_utils
+
+    return bool(np.any(multihost_utils.process_allgather(np.asarray([flag], np.bool_))))
+
+
+def main(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+    """Train (or resume) in `workdir`; returns {"step", "train": last logged metrics, "eval": last eval}."""
+    info = _distributed.initialize()  # before any JAX computation; a no-op for one process
+    workdir = os.path.abspath(workdir)
+    os.makedirs(workdir, exist_ok=True)
+    mcfg = model_config(config)
+    ocfg = optimizer_config(config)
+    rules = [tuple(r) for r in config.sharding_rules]
+    act_rules = [tuple(r) for r in config.activation_rules]
+
+    # -- mesh --
+    n_dev = int(config.mesh_devices)
+    if n_dev and jax.process_count() > 1:
+        raise ValueError("config.mesh_devices is for single-process runs; leave it 0 with several processes")
+    mesh = _sharding.make_mesh([tuple(a) for a in config.mesh], devices=jax.devices()[:n_dev] if n_dev else None)
+    batch_size = int(config.batch_size)
+    _sharding.check_batch_size(batch_size, mesh, rules)
+    if batch_size % jax.process_count():
+        raise ValueError(f"batch_size={batch_size} is not divisible by process_count={jax.process_count()}")
+    local_batch = batch_size // jax.process_count()
+    eval_bs = int(config.eval.batch_size)
+    if int(config.eval.num_batches) > 0:
+        _sharding.check_batch_size(eval_bs, mesh, rules, what="eval.batch_size")
+    _say(f"{info.describe()}; platform {jax.devices()[0].platform}; mesh: {dict(mesh.shape)}")
+
+    # -- data --
+    dcfg = data_config(config, mcfg)
+    if dcfg is None:
+        _say("data: fake batches (config.fake_data)")
+    else:
+        from xvla_jax.data import pipeline
+
+        w = pipeline.mixture_weights(dcfg)
+        _say("data mixture: " + ", ".join(f"{d.name} (id {d.domain_id}) {w[d.name]:.3f}" for d in dcfg.domains))
+    it = train_iterator(config, mcfg, dcfg, local_batch)
+    names = domain_names(mcfg, dcfg)
+
+    # -- state --
+    split, to_trainable = _split_for(config, mcfg)
+    setup = _state.setup(mcfg, ocfg, mesh, rules, activation_rules=act_rules,
+                         min_bytes=int(config.sharding_min_bytes), replicate=list(config.sharding_replicate),
+                         split=split)
+    counts = _xvla.param_counts(_xvla.abstract(mcfg), depth=2)
+    _say(f"params: {counts['total']:,} total; " + ", ".join(
+        f"{k} {v:,}" for k, v in counts.items() if k != "total" and k.count(".") <= 1 and k.startswith(
+            ("encoder", "transformer")) and (k.count(".") == 0 or k.startswith("transformer."))))
+    trainable = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(setup.abstract.params))
+    if trainable != counts["total"]:
+        _say(f"trainable params: {trainable:,}")
+    for line in _sharding.report(setup.model_param_shapes, setup.model_param_shardings):
+        _say(line)
+    _say(f"workdir: {workdir}")
+
+    mgr = _checkpoint.Manager(workdir, keep=int(config.checkpoint.keep) or None,
+                              keep_period=int(config.checkpoint.keep_period) or None,
+                              async_save=bool(config.checkpoint.async_save))
+    meta = build_meta(config, mcfg, dcfg, workdir)
+    latest = mgr.latest_step()
+    lora = bool(config.lora.enabled)
+    if latest is not None:
+        # Resume: params + optimizer + step + rng + this process's data iterator, into this run's shardings.
+        ab_ts = train_state_item(setup.abstract, lora)
+        params, ts, _ = mgr.restore(latest, abstract_params=_abstract_params_item(config, setup),
+                                    abstract_train_state=ab_ts, data_iter=it)
+        if lora:
+            frozen_params, _ = init_params(config, setup)
+            _, frozen = to_trainable(frozen_params)
+            state = _state.TrainState(step=ts["step"], params=ts["trainable"], opt_state=ts["opt_state"],
+                                      rng=ts["rng"], frozen=jax.device_put(frozen, setup.shardings.frozen))
+        else:
+            state = _state.TrainState(step=ts["step"], params=params, opt_state=ts["opt_state"], rng=ts["rng"])
+        _say(f"resumed from {mgr.directory}/{latest}")
+    else:
+        params, how = init_params(config, setup)
+        state = _state.create(setup, params, int(config.seed), to_trainable=to_trainable)
+        _say(f"start: {how}")
+    start = int(jax.device_get(state.step))
+
+    # -- compile --
+    t0 = time.time()
+    train_fn = _step.compile_train_step(setup, batch_size)
+    _say(f"train step compiled in {time.time() - t0:.1f}s")
+    eval_fn = None
+    ev = config.eval
+    do_eval = int(ev.num_batches) > 0
+
+    def run_eval(step: int) -> dict[str, float]:
+        nonlocal eval_fn
+        if eval_fn is None:
+            eval_fn = _step.compile_eval_step(setup, eval_bs, num_steps=int(ev.num_steps))
+        res = evaluate(setup, eval_fn, _state.model_params(setup, state),
+                       eval_iterator(config, mcfg, dcfg, eval_bs // jax.process_count()), names, int(config.seed))
+        _say(f"eval step {step}: l1 " + ", ".join(f"{k} {v:.4f}" for k, v in res.items()))
+        writer.scalars(step, res, prefix="eval/l1/")
+        return res
+
+    # -- loop --
+    writer = _metrics.Writer(os.path.join(workdir, "tb"), enabled=bool(config.tensorboard))
+    acc = _metrics.Accumulator()
+    num_steps = int(config.num_steps)
+    log_every = max(int(config.log_every), 1)
+    ck_every = int(config.checkpoint.every)
+    ev_every = int(ev.every)
+    last_train: dict[str, float] = {}
+    last_eval: dict[str, float] = {}
+    pbar = None
+    if bool(config.progress_bar) and _distributed.is_main_process():
+        from tqdm import tqdm
+
+        pbar = tqdm(total=num_steps, initial=start, desc="train", dynamic_ncols=True, file=sys.stderr)
+    data_wait = 0.0
+    t_log, n_log = time.time(), 0
+    step = start
+    try:
+        if do_eval and ev_every and start == 0:
+            last_eval = run_eval(0)  # the baseline the validation curve starts from
+        with _Preempted() as preempt:
+            while step < num_steps:
+                t_data = time.time()
+                batch = _step.put_batch(setup, next(it))
+                data_wait += time.time() - t_data
+                state, m = train_fn(state, batch)
+                step += 1
+                n_log += 1
+                acc.add(step, m)
+                stop = _stop_requested(preempt.flag, step, log_every)
+                final = step == num_steps or stop
+                save_now = final or (ck_every and step % ck_every == 0)
+                if step % log_every == 0 or save_now:
+                    vals = acc.flush()  # raises NonFiniteError before anything of this window is saved
+                    dt = max(time.time() - t_log, 1e-9)
+                    vals.update({"steps_per_s": n_log / dt, "samples_per_s": n_log * batch_size / dt,
+                                 "data_wait_s": data_wait / n_log})
+                    writer.scalars(step, vals, prefix="train/")
+                    last_train = vals
+                    if pbar is not None:
+                        pbar.set_postfix(loss=f"{vals['loss']:.4f}", steps_s=f"{vals['steps_per_s']:.2f}")
+                        pbar.update(n_log)
+                    t_log, n_log, data_wait = time.time(), 0, 0.0
+                if save_now:
+                    mgr.save(step, params=params_item(config, setup, state),
+                             train_state=train_state_item(state, lora), data_iter=it, meta=meta)
+                if do_eval and not stop and ((ev_every and step % ev_every == 0) or step == num_steps):
+                    last_eval = run_eval(step)
+                if stop:
+                    _say(f"SIGTERM: saved step {step}, exiting")
+                    break
+    finally:
+        if pbar is not None:
+            pbar.close()
+        mgr.close()  # waits for in-flight (good) saves
+        writer.close()
+        if hasattr(it, "close"):
+            it.close()
+    return {"step": step, "train": last_train, "eval": last_eval}
+
+
+def _cli(argv):
+    del argv
+    from absl import flags
+    from absl import logging as absl_logging
+
+    absl_logging.set_verbosity(absl_logging.WARNING)  # Orbax logs every save step at INFO
+
+    cfg = flags.FLAGS.config
+    workdir = flags.FLAGS.workdir
+    main(cfg, workdir)
+
+
+if __name__ == "__main__":
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    config_flags.DEFINE_config_file("config", None, "experiment config file (configs/<name>.py[:<arg>])",
+                                    lock_config=True)
+    flags.DEFINE_string("workdir", None, "run directory: checkpoints, TensorBoard, assets")
+    flags.mark_flags_as_required(["config", "workdir"])
+    app.run(_cli)

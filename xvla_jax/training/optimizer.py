@@ -1,0 +1,99 @@
+"""X-VLA's optimizer: global-norm clip → Adam(0.9, 0.95, eps 1e-8) → decoupled weight decay → per-group LR.
+
+Equivalent to torch `AdamW(param_groups, betas=(0.9, 0.95))` with `clip_grad_norm_(all params, 1.0)`
+(REFERENCE §4.1). Groups are assigned by parameter path (see `group_of`); the LR of each group comes from
+`schedule.group_lrs`. The optimizer state mirrors the params tree (Adam mu/nu), so sharding it is a path match
+(`sharding.derived_shardings`); no `multi_transform`, whose masked slots break that (ANCHORS §3 trap B).
+
+Weight decay: the reference code's default is 0.0, the paper says 0.01; applied to every parameter (the
+reference puts no exclusions in its groups) and scaled by the group LR, as torch AdamW does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from xvla_jax import sharding as _sharding
+from xvla_jax.training import schedule as _schedule
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+    b1: float = 0.9
+    b2: float = 0.95
+    eps: float = 1e-8
+    weight_decay: float = 0.0  # code default; the paper reports 0.01
+    clip_norm: float = 1.0  # global norm over all params (0 disables)
+    schedule: _schedule.ScheduleConfig = dataclasses.field(default_factory=_schedule.ScheduleConfig)
+
+
+def group_of(path: str) -> str:
+    """Parameter path ("transformer.blocks....", "lora.encoder....") → LR group name."""
+    keys = path.split(".")
+    for i, k in enumerate(keys):
+        if k == "encoder":
+            return "vlm"
+        if k == "transformer":
+            nxt = keys[i + 1] if i + 1 < len(keys) else ""
+            if nxt == "soft_prompts":
+                return "soft_prompts"
+            if nxt in ("action_encoder", "action_decoder"):
+                return "action_heads"
+            return "core"
+    raise ValueError(f"parameter {path!r} is neither under 'encoder' nor 'transformer'; cannot assign an LR group")
+
+
+def group_labels(params: Any) -> Any:
+    """Tree of group names with the structure of `params`."""
+    return jax.tree_util.tree_map_with_path(lambda p, _: group_of(_sharding.path_str(p)), params)
+
+
+class GroupLRState(NamedTuple):
+    count: jax.Array  # int32 scalar: updates applied so far
+
+
+def scale_by_group_lr(labels: Any, lr_fn: Callable[[jax.Array], dict[str, jax.Array]]) -> optax.GradientTransformation:
+    """updates ← −lr[group](count) · updates, one LR per group label."""
+
+    def init(params):
+        del params
+        return GroupLRState(count=jnp.zeros((), jnp.int32))
+
+    def update(updates, state, params=None):
+        del params
+        lrs = lr_fn(state.count)
+        updates = jax.tree.map(lambda u, g: (-lrs[g] * u).astype(u.dtype), updates, labels)
+        return updates, GroupLRState(count=state.count + 1)
+
+    return optax.GradientTransformation(init, update)
+
+
+def make(c: OptimizerConfig, params: Any) -> optax.GradientTransformation:
+    """The transformation for a (trainable) params tree; `params` only provides the structure for the labels."""
+    labels = group_labels(params)
+    parts = []
+    if c.clip_norm:
+        parts.append(optax.clip_by_global_norm(c.clip_norm))
+    parts.append(optax.scale_by_adam(b1=c.b1, b2=c.b2, eps=c.eps))
+    if c.weight_decay:
+        parts.append(optax.add_decayed_weights(c.weight_decay))
+    parts.append(scale_by_group_lr(labels, lambda step: _schedule.group_lrs(step, c.schedule)))
+    return optax.chain(*parts)
+
+
+def from_dict(d: dict) -> OptimizerConfig:
+    """`config.optimizer` dict → OptimizerConfig; the schedule fields sit in the same flat dict."""
+    d = dict(d)
+    sched_fields = {f.name for f in dataclasses.fields(_schedule.ScheduleConfig)}
+    opt_fields = {f.name for f in dataclasses.fields(OptimizerConfig)} - {"schedule"}
+    unknown = sorted(set(d) - sched_fields - opt_fields)
+    if unknown:
+        raise ValueError(f"optimizer: unknown keys {unknown}; known: {sorted(sched_fields | opt_fields)}")
+    sched = _schedule.ScheduleConfig(**{k: v for k, v in d.items() if k in sched_fields})
+    return OptimizerConfig(schedule=sched, **{k: v for k, v in d.items() if k in opt_fields})
