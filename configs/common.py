@@ -84,6 +84,10 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.balance_by_transitions = False
     c.data.mixture = ""  # name in data.config.MIXTURES ("" = per-domain weights)
     c.data.num_workers = 0
+    # Data shards: the global batch is num_shards shard batches; each process reads num_shards / process_count
+    # of them, so the stream (and resume) does not depend on the process count. 0 = the resumed checkpoint's
+    # value, else the process count.
+    c.data.num_shards = 0
     c.data.read_threads = 1
     c.data.color_jitter = True
     c.data.prefetch = 2  # batches prepared ahead in a thread (num_workers == 0)

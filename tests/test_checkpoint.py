@@ -33,7 +33,9 @@ def test_layout_and_latest(saved):
     wd, *_ = saved
     d = os.path.join(wd, "checkpoints", "7")
     assert {"params", "train_state", "data", "meta"} <= set(os.listdir(d))
-    assert os.listdir(os.path.join(d, "data")).count("process_0-of-1.json") == 1
+    with open(os.path.join(d, "data", "metadata")) as f:  # every process's iterator state, one JSON
+        data = json.load(f)
+    assert data["kind"] == "per_process" and len(data["states"]) == 1
     assert checkpoint.latest_step(wd) == 7
     with open(os.path.join(d, "meta", "metadata")) as f:
         assert json.load(f)["step"] == 7

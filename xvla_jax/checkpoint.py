@@ -2,7 +2,8 @@
 
 - `params`: StandardSave of the model's pure param dict (what eval, serving and fine-tuning restore).
 - `train_state`: StandardSave of `{"step", "rng", "opt_state", ...}` (resume only).
-- `data`: the data iterator state via `grain.checkpoint.CheckpointSave` (one `process_<i>-of-<n>.json` per process).
+- `data`: JsonSave of the data iterator state of *all* processes (`data.sharded.checkpoint_state`): every data
+  shard's Grain state, gathered and written by process 0, so a run resumes on another process count.
 - `meta`: JsonSave dict (model config, data config, domains, tokenizer path, versions, step, source).
 
 Saves are async (the device→host copy happens before `save` returns; the write continues in the background)
@@ -50,17 +51,6 @@ def versions() -> dict[str, str]:
     return out
 
 
-class _IteratorSnapshot:
-    """The iterator's state taken at save time, so an async save cannot see later iterator advances."""
-
-    def __init__(self, it):
-        state = it.get_state()
-        self._bytes = state if isinstance(state, bytes) else json.dumps(state, indent=2).encode()
-
-    def get_state(self) -> bytes:
-        return self._bytes
-
-
 class ShapeMismatchError(ValueError):
     """The checkpoint's parameters do not match the model the config builds."""
 
@@ -98,10 +88,8 @@ class Manager:
         self.directory = checkpoint_dir(workdir)
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep, keep_period=keep_period, enable_async_checkpointing=async_save, create=not read_only)
-        import grain
-
         handlers = {"params": ocp.StandardCheckpointHandler(), "train_state": ocp.StandardCheckpointHandler(),
-                    "data": grain.checkpoint.CheckpointHandler(), "meta": ocp.JsonCheckpointHandler()}
+                    "data": ocp.JsonCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()}
         self._m = ocp.CheckpointManager(self.directory, item_handlers=handlers, options=options)
 
     # -- queries --
@@ -110,6 +98,12 @@ class Manager:
 
     def all_steps(self) -> list[int]:
         return list(self._m.all_steps())
+
+    def data_state(self, step: int) -> dict | None:
+        """The saved data item (see `data.sharded.checkpoint_state`), None if the step has none."""
+        if not os.path.isdir(os.path.join(self.directory, str(step), "data")):
+            return None
+        return dict(self._m.restore(step, args=ocp.args.Composite(data=ocp.args.JsonRestore())).data)
 
     def meta(self, step: int) -> dict:
         return dict(self._m.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta)
@@ -124,14 +118,15 @@ class Manager:
     # -- save --
     def save(self, step: int, *, params: Any, train_state: Any | None = None, data_iter: Any | None = None,
              meta: Mapping[str, Any], force: bool = True) -> bool:
-        """Starts an async save of `step` (returns once the arrays are copied to host)."""
-        import grain
+        """Starts an async save of `step` (returns once the arrays are copied to host); a collective."""
+        from xvla_jax.data import sharded as _sharded
 
         items = {"params": ocp.args.StandardSave(params), "meta": ocp.args.JsonSave(dict(meta, step=int(step)))}
         if train_state is not None:
             items["train_state"] = ocp.args.StandardSave(train_state)
         if data_iter is not None:
-            items["data"] = grain.checkpoint.CheckpointSave(_IteratorSnapshot(data_iter))
+            # Taken now, in the caller's thread: a background save cannot see later iterator advances.
+            items["data"] = ocp.args.JsonSave(_sharded.checkpoint_state(data_iter))
         return self._m.save(int(step), args=ocp.args.Composite(**items), force=force)
 
     # -- restore --
@@ -142,7 +137,7 @@ class Manager:
     def restore(self, step: int, *, abstract_params: Any, abstract_train_state: Any | None = None,
                 data_iter: Any | None = None) -> tuple[Any, Any, dict]:
         """(params, train_state or None, meta) restored into the targets' shardings; `data_iter` in place."""
-        import grain
+        from xvla_jax.data import sharded as _sharded
 
         self.check_params(step, abstract_params)
         items = {"params": ocp.args.StandardRestore(abstract_params), "meta": ocp.args.JsonRestore()}
@@ -151,8 +146,10 @@ class Manager:
         if data_iter is not None:
             if not os.path.isdir(os.path.join(self.directory, str(step), "data")):
                 raise FileNotFoundError(f"checkpoint step {step} in {self.directory} has no data iterator state")
-            items["data"] = grain.checkpoint.CheckpointRestore(data_iter)
+            items["data"] = ocp.args.JsonRestore()
         out = self._m.restore(int(step), args=ocp.args.Composite(**items))
+        if data_iter is not None:
+            _sharded.restore_state(data_iter, dict(out.data), where=f"checkpoint step {step} in {self.directory}")
         ts = out.train_state if abstract_train_state is not None else None
         return out.params, ts, dict(out.meta)
 

@@ -76,6 +76,7 @@ def data_config(config, mcfg: _model_config.XVLAConfig):
 
     d = _plain(config.data)
     d.pop("prefetch", None)
+    d.pop("num_shards", None)
     syn = _plain(config.synthetic)
     if syn.get("dir"):
         path = os.path.join(syn["dir"], "data_config.json")
@@ -108,14 +109,36 @@ def _barrier(name: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- data
-def train_iterator(config, mcfg, dcfg, local_batch: int):
+def train_iterator(config, mcfg, dcfg, local_batch: int, num_shards: int = 1):
     if dcfg is None:
         return _fake_data.FakeIterator(mcfg, local_batch, seed=int(config.seed), process_index=jax.process_index(),
                                        process_count=jax.process_count())
     from xvla_jax.data import pipeline
+    from xvla_jax.data import sharded
 
-    return pipeline.make_train_iterator(dcfg, batch_size=local_batch, process_index=jax.process_index(),
-                                        process_count=jax.process_count(), prefetch=int(config.data.prefetch))
+    global_batch = local_batch * jax.process_count()
+    if global_batch % num_shards:
+        raise ValueError(f"batch_size={global_batch} is not divisible by data.num_shards={num_shards}")
+    prefetch = int(config.data.prefetch)
+
+    def shard(s: int, n: int):
+        return pipeline.make_train_iterator(dcfg, batch_size=global_batch // n, process_index=s, process_count=n,
+                                            prefetch=prefetch)
+
+    return sharded.ShardedIterator(shard, num_shards=num_shards, process_index=jax.process_index(),
+                                   process_count=jax.process_count())
+
+
+def data_num_shards(config, mgr) -> int:
+    """`config.data.num_shards`; 0 = the resumed checkpoint's value, else the process count."""
+    n = int(config.data.num_shards)
+    if n > 0:
+        return n
+    latest = mgr.latest_step()
+    saved = mgr.data_state(latest) if latest is not None else None
+    if saved and saved.get("kind") == "sharded":
+        return int(saved["num_shards"])
+    return jax.process_count()
 
 
 def eval_iterator(config, mcfg, dcfg, local_batch: int):
@@ -326,7 +349,13 @@ def main(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
 
         w = pipeline.mixture_weights(dcfg)
         _say("data mixture: " + ", ".join(f"{d.name} (id {d.domain_id}) {w[d.name]:.3f}" for d in dcfg.domains))
-    it = train_iterator(config, mcfg, dcfg, local_batch)
+    mgr = _checkpoint.Manager(workdir, keep=int(config.checkpoint.keep) or None,
+                              keep_period=int(config.checkpoint.keep_period) or None,
+                              async_save=bool(config.checkpoint.async_save))
+    num_shards = data_num_shards(config, mgr) if dcfg is not None else 1
+    if dcfg is not None:
+        _say(f"data shards: {num_shards} ({num_shards // jax.process_count()} per process)")
+    it = train_iterator(config, mcfg, dcfg, local_batch, num_shards)
     names = domain_names(mcfg, dcfg)
 
     # -- state --
@@ -345,9 +374,6 @@ def main(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
         _say(line)
     _say(f"workdir: {workdir}")
 
-    mgr = _checkpoint.Manager(workdir, keep=int(config.checkpoint.keep) or None,
-                              keep_period=int(config.checkpoint.keep_period) or None,
-                              async_save=bool(config.checkpoint.async_save))
     meta = build_meta(config, mcfg, dcfg, workdir)
     latest = mgr.latest_step()
     lora = bool(config.lora.enabled)
@@ -389,7 +415,8 @@ def main(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
         return res
 
     # -- loop --
-    writer = _metrics.Writer(os.path.join(workdir, "tb"), enabled=bool(config.tensorboard))
+    writer = _metrics.Writer(os.path.join(workdir, "tb"), enabled=bool(config.tensorboard),
+                             jsonl=os.path.join(workdir, "metrics.jsonl"))
     acc = _metrics.Accumulator()
     num_steps = int(config.num_steps)
     log_every = max(int(config.log_every), 1)

@@ -103,3 +103,51 @@ def gather_state(it: ShardedIterator) -> dict:
         part = json.loads(bytes(row[: int(n)]).decode())
         merged["shards"].update(part["shards"])
     return merged
+
+
+def checkpoint_state(it) -> dict:
+    """The JSON payload of the checkpoint's `data` item for any iterator (collective across processes).
+
+    A `ShardedIterator` saves every shard's state, so the checkpoint resumes on any process count that divides
+    `num_shards`. Other iterators (e.g. fake data) save one state per process.
+    """
+    import jax
+
+    if isinstance(it, ShardedIterator):
+        return {"kind": "sharded", **gather_state(it)}
+    local = {"state": _encode(it.get_state())}
+    states = [local]
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        blob = np.frombuffer(json.dumps(local).encode(), np.uint8)
+        sizes = np.asarray(multihost_utils.process_allgather(np.array([blob.size], np.int64))).reshape(-1)
+        padded = np.zeros((int(sizes.max()),), np.uint8)
+        padded[: blob.size] = blob
+        rows = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(sizes), -1)
+        states = [json.loads(bytes(r[: int(n)]).decode()) for r, n in zip(rows, sizes)]
+    return {"kind": "per_process", "states": [s["state"] for s in states]}
+
+
+def restore_state(it, payload: dict, *, where: str = "checkpoint") -> None:
+    """Put `payload` (from `checkpoint_state`) into `it`, this process's part of it."""
+    import jax
+
+    kind = payload.get("kind")
+    if kind == "sharded":
+        if not isinstance(it, ShardedIterator):
+            raise ValueError(f"{where}: the data state is sharded (num_shards={payload.get('num_shards')}) but this "
+                             "run's iterator is not; use the same data source as the saved run")
+        it.set_state(payload)
+        return
+    if kind != "per_process":
+        raise ValueError(f"{where}: unknown data state kind {kind!r}")
+    states = payload["states"]
+    n, p = len(states), jax.process_count()
+    if n == p:
+        it.set_state(_decode(states[jax.process_index()]))
+    elif all(s == states[0] for s in states):  # identical per-process states (layout-independent iterators)
+        it.set_state(_decode(states[0]))
+    else:
+        raise ValueError(f"{where}: the data state was saved by {n} processes with different states and this run "
+                         f"has {p}; resume with {n} processes (or train with data.num_shards set)")

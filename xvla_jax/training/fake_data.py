@@ -1,9 +1,9 @@
 """A deterministic, checkpointable iterator of random batches shaped by `XVLAConfig.inputs_spec`.
 
 For tests, benchmarks and `fake_data=True` runs: global batch i depends only on (seed, i); each process yields its
-rows `[p·b, (p+1)·b)` of it, so 2 processes × 4 devices see the same global batches as 1 × 8. And
-the iterator state is `{"next_index": i}` so it round-trips through `grain.checkpoint.CheckpointSave/Restore`
-exactly like a Grain iterator. Targets are a fixed function of the observation, so a model can learn them.
+rows `[p·b, (p+1)·b)` of it, so 2 processes × 4 devices see the same global batches as 1 × 8. The iterator
+state is `{"next_index": i}` (the same on every process), saved in the checkpoint's data item
+(`data.sharded.checkpoint_state`) like a Grain iterator's. Targets are a fixed function of the observation, so a model can learn them.
 """
 
 from __future__ import annotations

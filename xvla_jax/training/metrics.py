@@ -53,10 +53,15 @@ def check_finite(values: Mapping[str, float], where: str) -> None:
 
 
 class Writer:
-    """TensorBoard scalars under `<workdir>/tb` (process 0 only; a no-op elsewhere or when disabled)."""
+    """TensorBoard scalars under `<workdir>/tb` and, if `jsonl` is given, one JSON line per call (process 0 only).
 
-    def __init__(self, logdir: str | None, *, enabled: bool = True):
+    The JSON lines (`{"step": s, "<prefix><name>": value, ...}`) are the machine-readable log: easy to grep, plot
+    or compare across runs without a TensorBoard reader.
+    """
+
+    def __init__(self, logdir: str | None, *, enabled: bool = True, jsonl: str | None = None):
         self._w = None
+        self._jsonl = jsonl if jax.process_index() == 0 else None
         if logdir and enabled and jax.process_index() == 0:
             from tensorboardX import SummaryWriter
 
@@ -64,6 +69,11 @@ class Writer:
             self._w = SummaryWriter(logdir)
 
     def scalars(self, step: int, values: Mapping[str, float], prefix: str = "") -> None:
+        if self._jsonl is not None:
+            import json
+
+            with open(self._jsonl, "a") as f:
+                f.write(json.dumps({"step": int(step), **{f"{prefix}{k}": float(v) for k, v in values.items()}}) + "\n")
         if self._w is None:
             return
         for k, v in values.items():
