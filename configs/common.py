@@ -91,7 +91,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.read_threads = 1
     c.data.color_jitter = True
     c.data.prefetch = 2  # batches prepared ahead in a thread (num_workers == 0)
-    # If set, the synthetic dataset is generated there when missing and provides domains + tokenizer.
+    # If set, the synthetic dataset is generated there when missing and provides domains + tokenizer
+    # (a relative dir is inside the workdir).
     c.synthetic = dict(dir="", episodes=48, image_size=64)
     c.fake_data = False  # random batches from the model's inputs_spec instead of data (tests, benchmarks)
 

@@ -3,7 +3,7 @@
     python -m xvla_jax.train --config configs/demo.py --workdir /tmp/demo
     python -m xvla_jax.eval --workdir /tmp/demo --json
 
-The dataset (3 embodiments, ~36 episodes each) is written to `synthetic.dir` on first use. Variants:
+The dataset (3 embodiments, ~36 episodes each) is written to `<workdir>/synthetic` (`synthetic.dir`) on first use. Variants:
 `configs/demo.py:steps=1500` (longer), `configs/demo.py:fake` (random batches, no dataset).
 """
 
@@ -26,7 +26,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.optimizer.learning_coef = 1.0
     c.optimizer.warmup_steps = 20
     c.optimizer.use_cosine_decay = True
-    c.synthetic.dir = "/tmp/xvla_synthetic"
+    c.synthetic.dir = "synthetic"  # relative: <workdir>/synthetic
     c.synthetic.episodes = 36
     c.synthetic.image_size = 32
     c.data.frames_per_episode = 8

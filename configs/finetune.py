@@ -34,7 +34,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.batch_size, c.num_steps = 16, 300
         c.optimizer.lr = 1e-3
         c.optimizer.freeze_steps, c.optimizer.warmup_steps = 100, 50
-        c.init.workdir = arg.init or "/tmp/demo"
+        c.init.workdir = arg.init or "workdir/demo"  # the README quick-start run
     else:
         c.model = common.model_dict(arg.variant, dtype="bfloat16")
         c.batch_size = 128

@@ -19,7 +19,6 @@ written on one mesh restores onto another mesh or device count.
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 from collections.abc import Mapping

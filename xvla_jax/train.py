@@ -68,7 +68,7 @@ def _plain(x):
     return x
 
 
-def data_config(config, mcfg: _model_config.XVLAConfig):
+def data_config(config, mcfg: _model_config.XVLAConfig, workdir: str = "."):
     """The resolved `DataConfig` (None with fake data); generates the synthetic dataset when configured."""
     if config.fake_data:
         return None
@@ -79,6 +79,7 @@ def data_config(config, mcfg: _model_config.XVLAConfig):
     d.pop("num_shards", None)
     syn = _plain(config.synthetic)
     if syn.get("dir"):
+        syn["dir"] = os.path.join(workdir, syn["dir"])  # a relative dir lives in the workdir
         path = os.path.join(syn["dir"], "data_config.json")
         if not os.path.exists(path):
             from xvla_jax.data import synthetic
@@ -341,7 +342,7 @@ def main(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
     _say(f"{info.describe()}; platform {jax.devices()[0].platform}; mesh: {dict(mesh.shape)}")
 
     # -- data --
-    dcfg = data_config(config, mcfg)
+    dcfg = data_config(config, mcfg, workdir)
     if dcfg is None:
         _say("data: fake batches (config.fake_data)")
     else:

@@ -11,6 +11,8 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from xvla_jax import config_keys
+
 ACTION_MODES = ("ee6d", "auto")
 ON_BAD_VALUES = ("skip", "error")
 MAX_ACTION_DIM = 20
@@ -31,13 +33,7 @@ MIXTURES: dict[str, dict[str, float]] = {
 }
 
 
-def _check_keys(cls, d: Mapping[str, Any], where: str) -> None:
-    if not isinstance(d, Mapping):
-        raise TypeError(f"{where}: expected a mapping, got {type(d).__name__}")
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}; known keys are {sorted(known)}")
+_check_keys = config_keys.check_keys
 
 
 @dataclasses.dataclass(frozen=True)

@@ -10,16 +10,13 @@ import dataclasses
 from typing import Any, Mapping
 
 from xvla_jax import batch as _batch
+from xvla_jax import config_keys
 
 ACTION_MODES = ("ee6d", "auto")
 DTYPES = ("float32", "bfloat16")
 
 
-def _check_keys(cls, d: Mapping[str, Any], where: str) -> None:
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}; known keys are {sorted(known)}")
+_check_keys = config_keys.check_keys
 
 
 @dataclasses.dataclass(frozen=True)

@@ -166,6 +166,17 @@ def timestep_embedding(t: jax.Array, dim: int, max_period: float = 100.0) -> jax
     return jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
 
 
+def stacked(make_module, depth: int, rngs: nnx.Rngs):
+    """`depth` modules from `make_module(rngs)` with parameters stacked on a leading "layers" axis."""
+
+    @nnx.split_rngs(splits=depth)
+    @nnx.vmap(in_axes=0, out_axes=0, transform_metadata={nnx.PARTITION_NAME: "layers"})
+    def create(r):
+        return make_module(r)
+
+    return create(rngs)
+
+
 class StackedBlocks(nnx.Module):
     """`depth` identical blocks with parameters stacked on a leading "layers" axis, applied with `lax.scan`.
 
@@ -173,12 +184,7 @@ class StackedBlocks(nnx.Module):
     """
 
     def __init__(self, make_block, depth: int, *, remat: bool = False, rngs: nnx.Rngs):
-        @nnx.split_rngs(splits=depth)
-        @nnx.vmap(in_axes=0, out_axes=0, transform_metadata={nnx.PARTITION_NAME: "layers"})
-        def create(r):
-            return make_block(r)
-
-        self.blocks = create(rngs)
+        self.blocks = stacked(make_block, depth, rngs)
         self.depth = depth
         self.remat = remat
 

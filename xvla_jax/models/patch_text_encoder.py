@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from xvla_jax import config_keys
 from xvla_jax.models import layers
 
 
@@ -46,10 +47,7 @@ def config_from_dict(d: Mapping[str, Any]) -> PatchTextConfig:
     base = dict(SIZES[size]) if size is not None else {}
     if size is not None and size not in SIZES:
         raise ValueError(f"unknown patch_text size {size!r}; known: {list(SIZES)}")
-    known = {f.name for f in dataclasses.fields(PatchTextConfig)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise ValueError(f"model.encoder (patch_text): unknown keys {unknown}; known: {sorted(known | {'size'})}")
+    config_keys.check_keys(PatchTextConfig, d, "model.encoder (patch_text)", extra=("size",))
     base.update(d)
     return PatchTextConfig(**base)
 

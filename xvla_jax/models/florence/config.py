@@ -10,6 +10,8 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from xvla_jax import config_keys
+
 
 @dataclasses.dataclass(frozen=True)
 class FlorenceConfig:
@@ -96,10 +98,7 @@ def config_from_dict(d: Mapping[str, Any]) -> FlorenceConfig:
     size = d.pop("size", None)
     if size is not None and size not in SIZES:
         raise ValueError(f"unknown florence2 size {size!r}; known: {list(SIZES)}")
-    known = {f.name for f in dataclasses.fields(FlorenceConfig)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise ValueError(f"model.encoder (florence2): unknown keys {unknown}; known: {sorted(known | {'size'})}")
+    config_keys.check_keys(FlorenceConfig, d, "model.encoder (florence2)", extra=("size",))
     fields = dict(SIZES[size]) if size is not None else {}
     fields.update(d)
     for k in _TUPLE_FIELDS:

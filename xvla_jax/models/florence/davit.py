@@ -155,12 +155,7 @@ class Stage(nnx.Module):
     """`depth` units with parameters stacked on a leading "layers" axis, applied with `lax.scan`."""
 
     def __init__(self, make_unit, depth: int, rates: list[tuple[float, float]], *, rngs: nnx.Rngs):
-        @nnx.split_rngs(splits=depth)
-        @nnx.vmap(in_axes=0, out_axes=0, transform_metadata={nnx.PARTITION_NAME: "layers"})
-        def create(r):
-            return make_unit(r)
-
-        self.units = create(rngs)
+        self.units = layers.stacked(make_unit, depth, rngs)
         self.depth = depth
         self.rates = tuple(tuple(float(x) for x in r) for r in rates)
 
