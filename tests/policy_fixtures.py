@@ -1,4 +1,4 @@
-"""Checkpoints for the policy and server tests: a tiny model saved in the TEAM.md contract layout."""
+"""Checkpoints for the policy and server tests: a tiny model saved in the `xvla_jax.checkpoint` layout."""
 
 from __future__ import annotations
 

@@ -57,3 +57,25 @@ def test_mismatched_shard_counts_are_explained():
     it = sharded.ShardedIterator(_make, num_shards=2)
     with pytest.raises(ValueError, match="num_shards=4"):
         it.set_state({"num_shards": 4, "shards": {}})
+
+
+def test_checkpoint_payload_round_trips_for_sharded_and_plain_iterators():
+    it = sharded.ShardedIterator(_make, num_shards=2)
+    next(it)
+    payload = json.loads(json.dumps(sharded.checkpoint_state(it)))
+    assert payload["kind"] == "sharded" and sorted(payload["shards"]) == ["0", "1"]
+    fresh = sharded.ShardedIterator(_make, num_shards=2)
+    sharded.restore_state(fresh, payload)
+    np.testing.assert_array_equal(next(fresh)["x"], next(it)["x"])
+
+    plain = Counter(0)
+    next(plain)
+    payload = json.loads(json.dumps(sharded.checkpoint_state(plain)))
+    assert payload == {"kind": "per_process", "states": [{"__bytes__": payload["states"][0]["__bytes__"]}]}
+    other = Counter(0)
+    sharded.restore_state(other, payload)
+    assert other.i == 1
+    with pytest.raises(ValueError, match="saved by 2 processes"):
+        sharded.restore_state(Counter(0), {"kind": "per_process", "states": [{"__bytes__": "e30="}, {"x": 1}]})
+    with pytest.raises(ValueError, match="not"):
+        sharded.restore_state(Counter(0), {"kind": "sharded", "num_shards": 2, "shards": {}})

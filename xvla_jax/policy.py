@@ -424,7 +424,7 @@ def _vocab_rows(params) -> int | None:
     return None
 
 
-# -- checkpoint access (layout: TEAM.md "Contracts"; `xvla_jax.checkpoint` owns it) --
+# -- checkpoint access (the layout is documented and owned by `xvla_jax.checkpoint`) --
 def _restore_meta(workdir: str, step: int | None) -> tuple[int, dict]:
     """(step, meta) of the requested (or latest) step; reads the small `meta` item only."""
     with _checkpoint.Manager(workdir, read_only=True) as mngr:

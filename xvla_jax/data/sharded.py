@@ -84,23 +84,27 @@ class ShardedIterator(Iterator):
                 it.close()
 
 
-def gather_state(it: ShardedIterator) -> dict:
-    """The state of all shards of all processes (a collective: every process must call it)."""
+def _allgather_json(obj: Any) -> list[Any]:
+    """`obj` of every process, in process order (a collective; JSON-able values of any size)."""
     import jax
 
-    local = it.get_state()
     if jax.process_count() == 1:
-        return local
+        return [obj]
     from jax.experimental import multihost_utils
 
-    blob = np.frombuffer(json.dumps(local).encode(), np.uint8)
+    blob = np.frombuffer(json.dumps(obj).encode(), np.uint8)
     sizes = np.asarray(multihost_utils.process_allgather(np.array([blob.size], np.int64))).reshape(-1)
     padded = np.zeros((int(sizes.max()),), np.uint8)
     padded[: blob.size] = blob
-    allb = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(sizes), -1)
-    merged = {"num_shards": local["num_shards"], "shards": {}}
-    for row, n in zip(allb, sizes):
-        part = json.loads(bytes(row[: int(n)]).decode())
+    rows = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(sizes), -1)
+    return [json.loads(bytes(r[: int(n)]).decode()) for r, n in zip(rows, sizes)]
+
+
+def gather_state(it: ShardedIterator) -> dict:
+    """The state of all shards of all processes (a collective: every process must call it)."""
+    parts = _allgather_json(it.get_state())
+    merged = {"num_shards": it.num_shards, "shards": {}}
+    for part in parts:
         merged["shards"].update(part["shards"])
     return merged
 
@@ -111,22 +115,9 @@ def checkpoint_state(it) -> dict:
     A `ShardedIterator` saves every shard's state, so the checkpoint resumes on any process count that divides
     `num_shards`. Other iterators (e.g. fake data) save one state per process.
     """
-    import jax
-
     if isinstance(it, ShardedIterator):
         return {"kind": "sharded", **gather_state(it)}
-    local = {"state": _encode(it.get_state())}
-    states = [local]
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        blob = np.frombuffer(json.dumps(local).encode(), np.uint8)
-        sizes = np.asarray(multihost_utils.process_allgather(np.array([blob.size], np.int64))).reshape(-1)
-        padded = np.zeros((int(sizes.max()),), np.uint8)
-        padded[: blob.size] = blob
-        rows = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(sizes), -1)
-        states = [json.loads(bytes(r[: int(n)]).decode()) for r, n in zip(rows, sizes)]
-    return {"kind": "per_process", "states": [s["state"] for s in states]}
+    return {"kind": "per_process", "states": _allgather_json(_encode(it.get_state()))}
 
 
 def restore_state(it, payload: dict, *, where: str = "checkpoint") -> None:
