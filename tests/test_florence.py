@@ -290,3 +290,24 @@ def test_xvla_with_florence_encoder_traces():
     assert loss.shape == (2,)
     acts = jax.eval_shape(lambda m: m.sample_actions(jax.random.key(0), batch.observation, num_steps=2), model)
     assert acts.shape == (2, cfg.transformer.num_actions, 20)
+
+
+def test_remat_gives_the_same_values_and_gradients(inputs):
+    img, ids = inputs
+    cfg = fenc.config_from_dict(MICRO)
+    plain = _filled(lambda: fenc.Encoder(cfg, image_size=IMG, text_len=TXT, rngs=nnx.Rngs(0)))
+    remat = _filled(lambda: fenc.Encoder(cfg, image_size=IMG, text_len=TXT, remat=True, rngs=nnx.Rngs(0)))
+    mask = jnp.ones((2,), bool)
+    grads = []
+    for m in (plain, remat):
+        graphdef, state = nnx.split(m)
+
+        def f(s, graphdef=graphdef):
+            out = nnx.merge(graphdef, s).encode(img[:, 0], ids, mask, train=True, rng=jax.random.key(0))
+            return jnp.sum(out**2)
+
+        grads.append(jax.jit(jax.value_and_grad(f))(state))
+    np.testing.assert_allclose(float(grads[0][0]), float(grads[1][0]), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(grads[0][1]), jax.tree.leaves(grads[1][1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4)  # recompute reorders sums
+    assert remat.vision.stage1.remat and not plain.vision.stage1.remat

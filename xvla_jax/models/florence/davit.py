@@ -154,9 +154,11 @@ class Unit(nnx.Module):
 class Stage(nnx.Module):
     """`depth` units with parameters stacked on a leading "layers" axis, applied with `lax.scan`."""
 
-    def __init__(self, make_unit, depth: int, rates: list[tuple[float, float]], *, rngs: nnx.Rngs):
+    def __init__(self, make_unit, depth: int, rates: list[tuple[float, float]], *, remat: bool = False,
+                 rngs: nnx.Rngs):
         self.units = layers.stacked(make_unit, depth, rngs)
         self.depth = depth
+        self.remat = remat
         self.rates = tuple(tuple(float(x) for x in r) for r in rates)
 
     def __call__(self, x: jax.Array, *, train: bool, rng) -> jax.Array:
@@ -168,6 +170,8 @@ class Stage(nnx.Module):
             unit_state, rate, key = xs
             return nnx.merge(graphdef, unit_state)(h, rate, train=train, rng=key), None
 
+        if self.remat:  # recompute each unit's activations in the backward pass (high-resolution stages dominate)
+            body = jax.checkpoint(body, prevent_cse=False)
         x, _ = jax.lax.scan(body, x, (state, rates, keys))
         return x
 
@@ -175,7 +179,7 @@ class Stage(nnx.Module):
 class DaViT(nnx.Module):
     """Image `[b h w 3]` → final-stage feature map `[b h' w' C]` (no head, no final norm: X-VLA deletes them)."""
 
-    def __init__(self, cfg: _config.FlorenceConfig, *, dtype=jnp.float32, rngs: nnx.Rngs):
+    def __init__(self, cfg: _config.FlorenceConfig, *, dtype=jnp.float32, remat: bool = False, rngs: nnx.Rngs):
         self.num_stages = len(cfg.embed_dim)
         rates = _config.drop_path_rates(cfg)
         cin = 3
@@ -184,7 +188,7 @@ class DaViT(nnx.Module):
                                                  cfg.patch_prenorm[i], dtype=dtype, rngs=rngs))
             make = (lambda r, c=c, i=i: Unit(c, cfg.num_heads[i], cfg.num_groups[i], cfg.window_size, cfg.mlp_ratio,
                                              dtype=dtype, rngs=r))
-            setattr(self, f"stage{i}", Stage(make, cfg.depths[i], rates[i], rngs=rngs))
+            setattr(self, f"stage{i}", Stage(make, cfg.depths[i], rates[i], remat=remat, rngs=rngs))
             cin = c
         self.drop_path_rate = cfg.drop_path_rate
 

@@ -50,7 +50,7 @@ class Encoder(nnx.Module):
                              f"(max_position_embeddings={cfg.max_position_embeddings})")
         c, p = cfg.vision_dim, cfg.projection_dim
         normal = nnx.initializers.normal(0.02)
-        self.vision = davit.DaViT(cfg, dtype=dtype, rngs=rngs)
+        self.vision = davit.DaViT(cfg, dtype=dtype, remat=remat, rngs=rngs)
         # image_pos_embed: row_embeddings [max, C//2] (indexed by h), column_embeddings [max, C - C//2] (by w).
         self.image_pos_row = layers.param(rngs, normal, (cfg.image_pos_max, c // 2), (None, None))
         self.image_pos_col = layers.param(rngs, normal, (cfg.image_pos_max, c - c // 2), (None, None))
