@@ -36,7 +36,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.optimizer.freeze_steps, c.optimizer.warmup_steps = 100, 50
         c.init.workdir = arg.init or "workdir/demo"  # the README quick-start run
     else:
-        c.model = common.model_dict(arg.variant, dtype="bfloat16")
+        c.model = common.model_dict(arg.variant, dtype="bfloat16", transformer=dict(remat=True))
         c.batch_size = 128
         c.num_steps = 60_000
         c.optimizer.lr = 1e-4

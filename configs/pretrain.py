@@ -33,7 +33,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     arg = common.parse_arg(arg, data_dir="/data/rlds", tokenizer="/data/tokenizer/bart-large", fsdp=8,
                            variant="0.9b")
     c = common.base_config()
-    c.model = common.model_dict(arg.variant, dtype="bfloat16")
+    # remat (transformer, BART and DaViT): AOT plan at 8 samples/device, fsdp 4: 98 GB → 14 GB of temporaries.
+    c.model = common.model_dict(arg.variant, dtype="bfloat16", transformer=dict(remat=True))
     c.batch_size = 1024
     c.num_steps = 200_000
     c.optimizer.lr = 1e-4
