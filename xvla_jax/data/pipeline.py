@@ -282,19 +282,10 @@ def make_train_dataset(
     )
 
 
-def make_train_iterator(
-    cfg: _config.DataConfig,
-    *,
-    batch_size: int,
-    process_index: int = 0,
-    process_count: int = 1,
-    seed: int | None = None,
-    as_dict: bool = False,
-    prefetch: int = 2,
-) -> grain.DatasetIterator:
+def make_train_iterator(cfg: _config.DataConfig, **kwargs) -> grain.DatasetIterator:
     """Infinite iterator of `xvla_jax.batch.Batch` (host numpy) for this process.
 
-    Args:
+    Takes the keyword arguments of `make_train_dataset`:
       batch_size: per-process (local) batch size.
       process_index/process_count: host sharding (`jax.process_index()`, `jax.process_count()`): each process
         reads a disjoint slice of every domain's episodes.
@@ -302,23 +293,11 @@ def make_train_iterator(
       as_dict: yield dicts (`Batch.from_dict` accepts them) that also carry per-sample `episode` and `frame`.
       prefetch: batches prepared ahead in a background thread when `cfg.num_workers == 0` (0 = off).
 
-    The iterator's `get_state()`/`set_state()` resume exactly; with Orbax use
-    `ocp.args.Composite(data=grain.checkpoint.CheckpointSave(it))` / `CheckpointRestore(it)`. Keep
+    The iterator's `get_state()`/`set_state()` resume exactly (the trainer checkpoints it through
+    `data.sharded.checkpoint_state`; `grain.checkpoint.CheckpointSave/Restore` work too). Keep
     `cfg.num_workers` the same across a resume (the mp_prefetch state depends on it).
     """
-    return _track(
-        iter(
-            make_train_dataset(
-                cfg,
-                batch_size=batch_size,
-                process_index=process_index,
-                process_count=process_count,
-                seed=seed,
-                as_dict=as_dict,
-                prefetch=prefetch,
-            )
-        )
-    )
+    return _track(iter(make_train_dataset(cfg, **kwargs)))
 
 
 def eval_samples(
