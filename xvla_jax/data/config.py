@@ -14,6 +14,7 @@ from typing import Any
 from xvla_jax import config_keys
 
 ACTION_MODES = ("ee6d", "auto")
+FORMATS = ("rlds", "lerobot")
 ON_BAD_VALUES = ("skip", "error")
 MAX_ACTION_DIM = 20
 
@@ -41,7 +42,7 @@ class DomainSpec:
     """One dataset/embodiment: where it lives, how its raw fields map to the aligned action space."""
 
     name: str  # mixture key; also the stats/normalization key
-    tfds_name: str  # TFDS builder name (directory under data_dir)
+    tfds_name: str  # TFDS builder name (directory under data_dir); lerobot: dataset dir under data_dir ("" = data_dir)
     data_dir: str
     domain_id: int  # row of the model's per-domain tables (0..num_domains-1)
     version: str | None = None  # None: the newest version directory
@@ -63,6 +64,7 @@ class DomainSpec:
     normalize: bool | str = False  # False (raw values, the reference) | True (= "mean_std") | "mean_std" | "bounds"
     on_bad_values: str = "skip"  # NaN/Inf in actions/proprio: "skip" the episode (counted) or "error"
     min_future_steps: int = 1  # a frame is a candidate only with this many later steps
+    format: str = "rlds"  # "rlds" (TFDS array_record) or "lerobot" (LeRobot v2.1/v3.0: Parquet + MP4, data.lerobot)
 
     def __post_init__(self):
         where = f"domain {self.name!r}"
@@ -72,6 +74,8 @@ class DomainSpec:
             raise ValueError(f"{where}: action_mode={self.action_mode!r}; expected one of {ACTION_MODES}")
         if self.normalize not in (False, True, "mean_std", "bounds"):
             raise ValueError(f"{where}: normalize={self.normalize!r}; expected False, True, 'mean_std' or 'bounds'")
+        if self.format not in FORMATS:
+            raise ValueError(f"{where}: format={self.format!r}; expected one of {FORMATS}")
         if self.on_bad_values not in ON_BAD_VALUES:
             raise ValueError(f"{where}: on_bad_values={self.on_bad_values!r}; expected one of {ON_BAD_VALUES}")
         if not 1 <= self.real_action_dim <= MAX_ACTION_DIM:
