@@ -15,12 +15,19 @@ written on one mesh restores onto another mesh or device count.
     mgr.save(step, params=p, train_state=ts, data_iter=it, meta=m)
     params, ts, meta = mgr.restore(step, abstract_params=ap, abstract_train_state=ats, data_iter=it)
     params, meta = checkpoint.restore_params(workdir)                    # eval / serving / fine-tuning
+
+Damage (a truncated or zeroed data file, a missing `meta`/`params` item) surfaces as `CheckpointDamagedError`
+naming the step, the directory and what failed. Without an explicit step, `restore_params` and
+`Manager.restore_newest` fall back to the newest step that restores completely, with a warning; a damaged step
+is never deleted (a resuming trainer moves it to `<workdir>/checkpoints_damaged/` so it can save that step again).
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import platform
+import shutil
 from collections.abc import Mapping
 from typing import Any
 
@@ -30,7 +37,10 @@ import orbax.checkpoint as ocp
 
 from xvla_jax import sharding as _sharding
 
+log = logging.getLogger(__name__)
+
 ITEMS = ("params", "train_state", "data", "meta")
+DAMAGED_DIRNAME = "checkpoints_damaged"
 
 
 def checkpoint_dir(workdir: str) -> str:
@@ -75,6 +85,23 @@ def _shape_report(saved: Mapping[str, Any], target: Mapping[str, Any], what: str
         raise ShapeMismatchError("\n".join(lines))
 
 
+class CheckpointDamagedError(ValueError):
+    """A checkpoint step exists but cannot be read back (truncated/zeroed files, a missing item)."""
+
+    def __init__(self, directory: str, step: int, reason: str):
+        self.directory, self.step, self.reason = directory, int(step), reason
+        super().__init__(f"checkpoint step {step} in {directory} cannot be restored: {reason}")
+
+
+def _short_reason(e: BaseException) -> str:
+    """One line for an Orbax / TensorStore / JSON error (TensorStore appends a many-line spec dump)."""
+    msg = str(e).split("See full TensorStore details")[0].strip().rstrip(".")
+    msg = " ".join(msg.split())
+    if len(msg) > 300:
+        msg = msg[:300] + "..."
+    return f"{type(e).__name__}: {msg}" if type(e) is not Exception else msg
+
+
 def _flat_shapes(tree) -> dict[str, Any]:
     return _sharding.tree_paths(tree)
 
@@ -98,21 +125,41 @@ class Manager:
     def all_steps(self) -> list[int]:
         return list(self._m.all_steps())
 
+    def _reading(self, step: int, items: tuple[str, ...], fn):
+        """`fn()`, with a missing item or any read failure turned into `CheckpointDamagedError` for `step`."""
+        for item in items:
+            if not os.path.isdir(os.path.join(self.directory, str(step), item)):
+                raise CheckpointDamagedError(self.directory, step, f"item {item!r} is missing")
+        try:
+            return fn()
+        except (ShapeMismatchError, CheckpointDamagedError):
+            raise
+        except Exception as e:  # Orbax, TensorStore and json raise many types (TensorStore: plain Exception)
+            raise CheckpointDamagedError(self.directory, step, f"reading {'/'.join(items)}: {_short_reason(e)}"
+                                         ) from e
+
     def data_state(self, step: int) -> dict | None:
         """The saved data item (see `data.sharded.checkpoint_state`), None if the step has none."""
         if not os.path.isdir(os.path.join(self.directory, str(step), "data")):
             return None
-        return dict(self._m.restore(step, args=ocp.args.Composite(data=ocp.args.JsonRestore())).data)
+        return self._reading(step, ("data",), lambda: dict(
+            self._m.restore(step, args=ocp.args.Composite(data=ocp.args.JsonRestore())).data))
 
     def meta(self, step: int) -> dict:
-        return dict(self._m.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta)
+        return self._reading(step, ("meta",), lambda: dict(
+            self._m.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta))
 
     def param_metadata(self, step: int) -> dict[str, Any]:
         """Flat `{path: metadata with .shape/.dtype}` of the saved params."""
-        md = self._m.item_metadata(step)
-        tree = md["params"] if isinstance(md, Mapping) or hasattr(md, "__getitem__") else md.params
-        tree = getattr(tree, "tree", tree)
-        return _flat_shapes(tree)
+
+        def read():
+            md = self._m.item_metadata(step)
+            tree = md["params"] if isinstance(md, Mapping) or hasattr(md, "__getitem__") else md.params
+            if tree is None:
+                raise ValueError("no params metadata")
+            return _flat_shapes(getattr(tree, "tree", tree))
+
+        return self._reading(step, ("params",), read)
 
     # -- save --
     def save(self, step: int, *, params: Any, train_state: Any | None = None, data_iter: Any | None = None,
@@ -143,14 +190,50 @@ class Manager:
         if abstract_train_state is not None:
             items["train_state"] = ocp.args.StandardRestore(abstract_train_state)
         if data_iter is not None:
-            if not os.path.isdir(os.path.join(self.directory, str(step), "data")):
-                raise FileNotFoundError(f"checkpoint step {step} in {self.directory} has no data iterator state")
-            items["data"] = ocp.args.JsonRestore()
-        out = self._m.restore(int(step), args=ocp.args.Composite(**items))
+            items["data"] = ocp.args.JsonRestore()  # a step without it is reported as damaged by `_reading`
+        out = self._reading(step, tuple(items), lambda: self._m.restore(int(step), args=ocp.args.Composite(**items)))
         if data_iter is not None:
             _sharded.restore_state(data_iter, dict(out.data), where=f"checkpoint step {step} in {self.directory}")
         ts = out.train_state if abstract_train_state is not None else None
         return out.params, ts, dict(out.meta)
+
+    def restore_newest(self, *, abstract_params: Any, abstract_train_state: Any | None = None,
+                       data_iter: Any | None = None) -> tuple[int, Any, Any, dict, list[CheckpointDamagedError]]:
+        """`restore` of the newest step that restores completely: (step, params, train_state, meta, damaged).
+
+        `damaged` lists the newer steps that failed (each error names its step and why), newest first; they are
+        left in place (see `set_aside`). Raises `CheckpointDamagedError` when no step restores, and
+        `ShapeMismatchError` at once (a config mismatch, not damage).
+        """
+        damaged: list[CheckpointDamagedError] = []
+        for step in sorted(self.all_steps(), reverse=True):
+            try:
+                params, ts, meta = self.restore(step, abstract_params=abstract_params,
+                                                abstract_train_state=abstract_train_state, data_iter=data_iter)
+            except CheckpointDamagedError as e:
+                damaged.append(e)
+                continue
+            return step, params, ts, meta, damaged
+        raise CheckpointDamagedError(self.directory, damaged[0].step if damaged else -1,
+                                     "no step restores: " + "; ".join(f"step {e.step}: {e.reason}" for e in damaged))
+
+    def set_aside(self, steps: list[int]) -> list[str]:
+        """Moves damaged `steps` to `<workdir>/checkpoints_damaged/` (kept for inspection, out of the way of new
+        saves of the same step numbers); returns the new paths. Call on process 0 only."""
+        out = []
+        dest_root = os.path.join(os.path.dirname(self.directory), DAMAGED_DIRNAME)
+        os.makedirs(dest_root, exist_ok=True)
+        for step in steps:
+            src = os.path.join(self.directory, str(step))
+            dst = os.path.join(dest_root, str(step))
+            n = 1
+            while os.path.exists(dst):
+                dst = os.path.join(dest_root, f"{step}.{n}")
+                n += 1
+            shutil.move(src, dst)
+            out.append(dst)
+        self._m.reload()
+        return out
 
     def wait(self) -> None:
         self._m.wait_until_finished()
@@ -185,36 +268,80 @@ def _default_sharding():
 
 
 def restore_params(workdir: str, step: int | None = None, *, shardings: Any = None) -> tuple[Any, dict]:
-    """(pure param dict, meta) of `step` (default: latest). No optimizer or data state is read.
+    """(pure param dict, meta) of `step` (default: the newest step that restores). No optimizer or data state.
 
     `shardings`: a tree of `jax.sharding.Sharding` matching the params (e.g. from the target mesh), or one
-    Sharding for every leaf; default: the first local device.
+    Sharding for every leaf; default: the first local device. Without `step`, a damaged newer step is skipped with
+    a warning; with `step`, damage raises `CheckpointDamagedError` naming the steps that do restore.
     """
     if not os.path.isdir(checkpoint_dir(workdir)):
         raise FileNotFoundError(f"no checkpoints under {checkpoint_dir(workdir)}")
     with Manager(workdir, read_only=True) as m:
-        if step is None:
-            step = m.latest_step()
-            if step is None:
-                raise FileNotFoundError(f"no complete checkpoint in {m.directory}")
-        elif step not in m.all_steps():
-            raise FileNotFoundError(f"checkpoint step {step} not in {m.directory}; available: {m.all_steps()}")
-        meta = m.meta(step)
-        adapters_only = bool((meta.get("lora") or {}).get("adapters_only"))
-        target = shardings
-        if adapters_only or shardings is None or isinstance(shardings, jax.sharding.Sharding):
-            sh = shardings if isinstance(shardings, jax.sharding.Sharding) else _default_sharding()
-            md = m._m.item_metadata(step)["params"]
-            md = getattr(md, "tree", md)
-            shardings = jax.tree.map(lambda _: sh, md)
-        else:
-            md = m._m.item_metadata(step)["params"]
-            md = getattr(md, "tree", md)
-        abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(tuple(x.shape), np.dtype(x.dtype), sharding=s),
-                                md, shardings)
-        out = m._m.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))
-        params = out.params
-    if adapters_only:
+        steps = sorted(m.all_steps(), reverse=True)
+        if step is None and not steps:
+            raise FileNotFoundError(f"no complete checkpoint in {m.directory}")
+        if step is not None and step not in steps:
+            raise FileNotFoundError(f"checkpoint step {step} not in {m.directory}; available: {sorted(steps)}")
+        return newest_restorable(m, [step] if step is not None else steps,
+                                 lambda s: _restore_params_step(m, workdir, s, shardings), explicit=step is not None)
+
+
+def newest_restorable(m: Manager, candidates: list[int], load, *, explicit: bool):
+    """`load(step)` for the first candidate that is not damaged (warning about the others).
+
+    With `explicit` (the user named the step) damage is an error that lists the steps that do restore.
+    """
+    errors = []
+    for s in candidates:
+        try:
+            return load(s)
+        except CheckpointDamagedError as e:
+            if explicit:
+                raise damaged_step_error(m, e) from e
+            errors.append(e)
+            others = [c for c in candidates if c < s]
+            log.warning("%s; %s (the damaged step is left in place)", e,
+                        f"falling back to step {others[0]}" if others else "no older step to fall back to")
+    raise CheckpointDamagedError(m.directory, errors[0].step,
+                                 "no step restores: " + "; ".join(f"step {e.step}: {e.reason}" for e in errors))
+
+
+def intact_steps(m: Manager, exclude: int | None = None) -> list[int]:
+    """Steps (newest first) whose meta and params restore completely (reads each one's params on this host)."""
+    ok = []
+    for s in sorted(m.all_steps(), reverse=True):
+        if s == exclude:
+            continue
+        try:
+            m.meta(s)
+            _restore_params_step(m, m.directory, s, None, merge_lora=False)
+        except CheckpointDamagedError:
+            continue
+        ok.append(s)
+    return ok
+
+
+def damaged_step_error(m: Manager, e: CheckpointDamagedError) -> CheckpointDamagedError:
+    """`e` with the intact steps and the `--step` to use appended (for a step the user asked for)."""
+    ok = intact_steps(m, exclude=e.step)
+    hint = f"intact steps: {ok}; pass --step {ok[0]}" if ok else "no other step restores"
+    return CheckpointDamagedError(e.directory, e.step, f"{e.reason} ({hint})")
+
+
+def _restore_params_step(m: Manager, workdir: str, step: int, shardings: Any, *, merge_lora: bool = True):
+    meta = m.meta(step)
+    adapters_only = bool((meta.get("lora") or {}).get("adapters_only"))
+    target = shardings
+    md = m._reading(step, ("params",), lambda: m._m.item_metadata(step)["params"])
+    md = getattr(md, "tree", md)
+    if adapters_only or shardings is None or isinstance(shardings, jax.sharding.Sharding):
+        sh = shardings if isinstance(shardings, jax.sharding.Sharding) else _default_sharding()
+        shardings = jax.tree.map(lambda _: sh, md)
+    abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(tuple(x.shape), np.dtype(x.dtype), sharding=s),
+                            md, shardings)
+    params = m._reading(step, ("params",), lambda: m._m.restore(
+        step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract))).params)
+    if adapters_only and merge_lora:
         from xvla_jax.training import lora as _lora
 
         params = _lora.merge_from_checkpoint(params, meta, workdir)
