@@ -27,6 +27,7 @@ import numpy as np
 
 from xvla_jax.data import config as _config
 from xvla_jax.data import normalize as _normalize
+from xvla_jax.data import readers as _readers
 from xvla_jax.data import rlds as _rlds
 from xvla_jax.data import samples as _samples
 from xvla_jax.data import shuffle as _shuffle
@@ -87,7 +88,7 @@ class _EpisodeSamples:
 
     def __init__(
         self,
-        reader: _rlds.DomainReader,
+        reader,  # data.readers.open_reader(...): rlds or lerobot
         cfg: _config.DataConfig,
         norm: dict | None,
         k: int,
@@ -209,7 +210,7 @@ def train_samples(
     for spec in cfg.domains:
         if weights[spec.name] == 0:
             continue
-        reader = _rlds.DomainReader(spec, spec.split)
+        reader = _readers.open_reader(spec, spec.split)
         train_idx, _ = _rlds.split_indices(spec, len(reader))
         idx = _shard(train_idx, process_index, process_count, reader.where)
         fn = _EpisodeSamples(reader, cfg, _norm_for(spec, stats and stats[spec.name]), cfg.frames_per_episode)
@@ -310,10 +311,10 @@ def eval_samples(
     per_domain = []
     for spec in cfg.domains:
         if spec.eval_split is not None:
-            reader = _rlds.DomainReader(spec, spec.eval_split)
+            reader = _readers.open_reader(spec, spec.eval_split)
             idx = range(len(reader))
         else:
-            reader = _rlds.DomainReader(spec, spec.split)
+            reader = _readers.open_reader(spec, spec.split)
             _, idx = _rlds.split_indices(spec, len(reader))
         if not idx:
             continue

@@ -21,6 +21,7 @@ import sys
 import numpy as np
 
 from xvla_jax.data import config as _config
+from xvla_jax.data import readers as _readers
 from xvla_jax.data import rlds as _rlds
 
 _HASH_FIELDS = (
@@ -63,7 +64,7 @@ def _summ(x: np.ndarray) -> dict:
 
 def compute_stats(spec: _config.DomainSpec) -> dict:
     """Reads every training episode of `spec` (images skipped) and summarizes it."""
-    reader = _rlds.DomainReader(spec)
+    reader = _readers.open_reader(spec)
     train_idx, _ = _rlds.split_indices(spec, len(reader))
     acts, props = [], []
     skipped = collections.Counter()
@@ -98,10 +99,7 @@ def compute_stats(spec: _config.DomainSpec) -> dict:
 
 
 def cache_path(spec: _config.DomainSpec) -> str:
-    reader_dir = _rlds.resolve_version_dir(spec)
-    import tensorflow_datasets as tfds
-
-    files = [str(f) for f in tfds.builder_from_directory(reader_dir).info.splits[spec.split].filepaths]
+    reader_dir, files = _readers.source(spec)
     name = f"xvla_stats-{spec.name}-{_digest(spec, files)}.json"
     if os.access(reader_dir, os.W_OK):
         return os.path.join(reader_dir, name)
