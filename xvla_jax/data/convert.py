@@ -1,6 +1,7 @@
 """Convert a TFDS tfrecord RLDS dataset (the Open-X download format) to array_record for random access.
 
     python -m xvla_jax.data.convert --src DATA/bridge/1.0.0 --dst OUT [--method tf|bytes]
+    python -m xvla_jax.data.convert --from lerobot LEROBOT_DIR --out DATA_DIR   # LeRobot v2.1/v3.0 (data.lerobot_convert)
 
 Each tfrecord record (one serialized episode) is copied unchanged into an array_record shard of the same
 name (`*.tfrecord-XXXXX-of-YYYYY` -> `*.array_record-XXXXX-of-YYYYY`); `features.json` is copied and
@@ -124,10 +125,24 @@ def convert(src: str, dst: str, *, method: str = "tf") -> dict:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--src", required=True, help="TFDS version directory with tfrecord shards")
-    p.add_argument("--dst", required=True, help="output data_dir (writes dst/<name>/<version>)")
+    p.add_argument("--src", help="TFDS version directory with tfrecord shards")
+    p.add_argument("--dst", help="output data_dir (writes dst/<name>/<version>)")
     p.add_argument("--method", default="tf", choices=["tf", "bytes"])
+    p.add_argument("--from", dest="from_format", choices=["lerobot"], help="convert another format: --from lerobot DIR")
+    p.add_argument("dir", nargs="?", help="with --from: the source dataset directory")
+    p.add_argument("--out", help="with --from: output data_dir (writes out/<name>/1.0.0)")
+    p.add_argument("--name", help="with --from: RLDS dataset name (default: the directory name)")
+    p.add_argument("--image-format", default="png", choices=["png", "jpeg"], help="with --from: stored frames")
     a = p.parse_args(argv)
+    if a.from_format == "lerobot":
+        if not a.dir or not a.out:
+            p.error("--from lerobot needs the dataset directory and --out DATA_DIR")
+        from xvla_jax.data import lerobot_convert
+
+        print(json.dumps(lerobot_convert.convert(a.dir, a.out, name=a.name, image_format=a.image_format)))
+        return 0
+    if not a.src or not a.dst:
+        p.error("--src and --dst are required (or --from lerobot DIR --out DATA_DIR)")
     try:
         counts = convert(a.src, a.dst, method=a.method)
     except MissingTensorFlowError as e:

@@ -133,6 +133,37 @@ class Meta:
         )
         return os.path.join(self.root, rel), float(row[f"videos/{key}/from_timestamp"])
 
+    def rows(self, ep: int, columns: list[str], cache: collections.OrderedDict, where: str) -> dict[str, Any]:
+        """Episode `ep`'s columns in frame order (v3.0 files hold many episodes: select by episode_index).
+
+        `cache` keeps the last two tables read (v3.0 files run to 100 MB; episodes are read file by file).
+        """
+        path = self.data_file(ep)
+        table = cache.get(path)
+        if table is None:
+            if not os.path.isfile(path):
+                raise _rlds.DataReadError(f"{where}: episode {ep}: missing data file {path}")
+            try:
+                table = _pq().read_table(path)
+            except Exception as e:
+                raise _rlds.DataReadError(f"{where}: cannot read {path}: {e} (truncated or corrupt?)") from e
+            cache[path] = table
+            while len(cache) > 2:
+                cache.popitem(last=False)
+        cache.move_to_end(path)
+        missing = [c for c in columns if c not in table.column_names]
+        if missing:
+            raise KeyError(f"{where}: {path} lacks columns {missing}; columns {table.column_names}")
+        if self.version == "v3.0":
+            import pyarrow.compute as pc
+
+            table = table.filter(pc.equal(table.column("episode_index"), ep))
+        if "frame_index" in table.column_names:
+            order = np.argsort(np.asarray(table.column("frame_index")), kind="stable")
+            if not np.array_equal(order, np.arange(len(order))):
+                table = table.take(order)
+        return {c: table.column(c) for c in columns}
+
     def data_files(self) -> list[str]:
         return sorted({self.data_file(e) for e in self.episodes})
 
@@ -193,32 +224,7 @@ class DomainReader:
                 )
 
     def _rows(self, ep: int, columns: list[str]) -> dict[str, Any]:
-        """The episode's rows of `columns` (v3.0 files hold many episodes: select by episode_index)."""
-        path = self.meta.data_file(ep)
-        table = self._table_cache.get(path)
-        if table is None:
-            if not os.path.isfile(path):
-                raise _rlds.DataReadError(f"{self.where}: episode {ep}: missing data file {path}")
-            try:
-                table = _pq().read_table(path)
-            except Exception as e:
-                raise _rlds.DataReadError(f"{self.where}: cannot read {path}: {e} (truncated or corrupt?)") from e
-            self._table_cache[path] = table
-            while len(self._table_cache) > 2:  # v3.0 files run to 100 MB: keep the current and the last one
-                self._table_cache.popitem(last=False)
-        self._table_cache.move_to_end(path)
-        missing = [c for c in columns if c not in table.column_names]
-        if missing:
-            raise KeyError(f"{self.where}: {path} lacks columns {missing}; columns {table.column_names}")
-        if self.meta.version == "v3.0":
-            import pyarrow.compute as pc
-
-            table = table.filter(pc.equal(table.column("episode_index"), ep))
-        if "frame_index" in table.column_names:
-            order = np.argsort(np.asarray(table.column("frame_index")), kind="stable")
-            if not np.array_equal(order, np.arange(len(order))):
-                table = table.take(order)
-        return {c: table.column(c) for c in columns}
+        return self.meta.rows(ep, columns, self._table_cache, self.where)
 
     @staticmethod
     def _matrix(col, where: str, key: str) -> np.ndarray:
