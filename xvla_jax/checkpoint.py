@@ -235,6 +235,10 @@ class Manager:
         self._m.reload()
         return out
 
+    def reload(self) -> None:
+        """Re-read the step list from disk (after another process changed it)."""
+        self._m.reload()
+
     def wait(self) -> None:
         self._m.wait_until_finished()
 

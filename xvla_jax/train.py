@@ -31,12 +31,15 @@ from xvla_jax import distributed as _distributed
 from xvla_jax import sharding as _sharding
 from xvla_jax.models import config as _model_config
 from xvla_jax.models import xvla as _xvla
+from xvla_jax.training import config_values as _config_values
 from xvla_jax.training import fake_data as _fake_data
 from xvla_jax.training import finetune as _finetune
 from xvla_jax.training import metrics as _metrics
 from xvla_jax.training import optimizer as _optimizer
+from xvla_jax.training import startup_guard as _startup_guard
 from xvla_jax.training import state as _state
 from xvla_jax.training import step as _step
+from xvla_jax.training import workdir_lock as _workdir_lock
 
 log = logging.getLogger("xvla_jax.train")
 
@@ -97,9 +100,60 @@ def data_config(config, mcfg: _model_config.XVLAConfig, workdir: str = "."):
         raise ValueError("config.data.domains is empty: list DomainSpec dicts, set config.synthetic.dir, or set "
                          "config.fake_data=True")
     d["mixture"] = d.get("mixture") or None
+    n_act = mcfg.transformer.num_actions
+    if d.get("chunk_len") not in (None, n_act):  # the model predicts num_actions steps: one number, two names
+        raise ValueError(f"config.data.chunk_len={d['chunk_len']} != model.transformer.num_actions={n_act}; set "
+                         f"only model.transformer.num_actions (data.chunk_len follows it)")
     d.update(image_size=mcfg.image_size, text_len=mcfg.text_len, num_views=mcfg.num_views,
-             num_domains=mcfg.transformer.num_domains, seed=int(config.seed))
-    return _data_config.DataConfig.from_dict(d)
+             num_domains=mcfg.transformer.num_domains, seed=int(config.seed), chunk_len=n_act)
+    dcfg = _data_config.DataConfig.from_dict(d)
+    if not dcfg.tokenizer_path:
+        dcfg = dcfg.replace(tokenizer_path=auto_tokenizer(dcfg, workdir))
+    check_vocab(dcfg.tokenizer_path, mcfg)
+    return dcfg
+
+
+def auto_tokenizer(dcfg, workdir: str) -> str:
+    """No tokenizer named: a word-level one built from the datasets' instructions, kept in `<workdir>/auto_tokenizer`."""
+    from xvla_jax.data import tokenizer as _tokenizer
+
+    out = os.path.join(workdir, "auto_tokenizer")
+    if _distributed.is_main_process():
+        path, n = _tokenizer.build_from_datasets(dcfg, out)
+        _say(f"tokenizer: none named (data.tokenizer_path); using a word-level tokenizer of the datasets' "
+             f"instructions ({n} tokens), stored in {path}")
+    _barrier("auto_tokenizer")
+    return out
+
+
+def check_vocab(tokenizer_path: str, mcfg) -> None:
+    """Every id the tokenizer can emit must index the model's token embedding (an id past it trains on NaN)."""
+    from xvla_jax.data import tokenizer as _tokenizer
+
+    have, rows = _tokenizer.load(tokenizer_path, mcfg.text_len).vocab_size, _fake_data.vocab_size(mcfg)
+    if rows is not None and have > rows:
+        raise ValueError(f"tokenizer {tokenizer_path} has {have} tokens but the model's token embedding has {rows} "
+                         f"rows (model.encoder vocab_size); ids >= {rows} would be out of range: use a larger "
+                         f"vocab_size or a smaller tokenizer")
+
+
+def schedule_notice(prev_config, config, ocfg) -> str | None:
+    """A start-up line when a resumed run's LR schedule differs from the one the checkpoint was trained with."""
+    if not prev_config:
+        return None
+    prev_opt = dict(prev_config.get("optimizer") or {})
+    prev_total = int(prev_opt.get("total_steps") or prev_config.get("num_steps") or 0)
+    now = ocfg.schedule
+    keys = ("lr", "learning_coef", "warmup_steps", "freeze_steps", "use_cosine_decay", "min_lr_ratio")
+    changed = {k: (prev_opt[k], getattr(now, k)) for k in keys if k in prev_opt and prev_opt[k] != getattr(now, k)}
+    cosine = now.use_cosine_decay or bool(prev_opt.get("use_cosine_decay"))  # a constant LR has no length
+    if cosine and prev_total and prev_total != now.total_steps:
+        changed["total_steps"] = (prev_total, now.total_steps)
+    if not changed:
+        return None
+    what = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items())
+    return (f"WARNING: LR schedule changed on resume ({what}): the learning rate from here on follows the new "
+            f"schedule, not the one this checkpoint was trained with (set optimizer.total_steps to keep it)")
 
 
 def _barrier(name: str) -> None:
@@ -135,10 +189,14 @@ def data_num_shards(config, mgr) -> int:
     n = int(config.data.num_shards)
     if n > 0:
         return n
-    latest = mgr.latest_step()
-    saved = mgr.data_state(latest) if latest is not None else None
-    if saved and saved.get("kind") == "sharded":
-        return int(saved["num_shards"])
+    for step in sorted(mgr.all_steps(), reverse=True):  # newest readable: a damaged latest step is skipped
+        try:
+            saved = mgr.data_state(step)
+        except _checkpoint.CheckpointDamagedError:
+            continue
+        if saved and saved.get("kind") == "sharded":
+            return int(saved["num_shards"])
+        break
     return jax.process_count()
 
 
@@ -317,10 +375,31 @@ def _stop_requested(flag: bool, step: int, log_every: int) -> bool:
 
 
 def main(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
-    """Train (or resume) in `workdir`; returns {"step", "train": last logged metrics, "eval": last eval}."""
-    info = _distributed.initialize()  # before any JAX computation; a no-op for one process
-    workdir = os.path.abspath(workdir)
-    os.makedirs(workdir, exist_ok=True)
+    """Train (or resume) in `workdir`; returns {"step", "train": last logged metrics, "eval": last eval}.
+
+    Holds the workdir lock (`training/workdir_lock.py`) for the whole run. SIGTERM before the loop starts
+    returns at once with `"interrupted": True` (nothing trained, nothing lost); in the loop it saves and stops.
+    """
+    with _startup_guard.StartupGuard() as guard:  # first: SIGTERM during set-up, restore or compile exits cleanly
+        try:
+            _config_values.check(config)
+            info = _distributed.initialize()  # before any JAX computation; a no-op for one process
+            workdir = os.path.abspath(workdir)
+            os.makedirs(workdir, exist_ok=True)
+            lock = _workdir_lock.acquire_for_run(workdir, say=_say)
+            try:
+                return _train(config, workdir, info, guard)
+            finally:
+                if lock is not None:
+                    lock.release()
+        except _startup_guard.StartupInterrupted:
+            latest = _checkpoint.latest_step(workdir) if os.path.isdir(workdir) else None
+            kept = f"the newest checkpoint is still step {latest}" if latest is not None else "no checkpoint yet"
+            _say(f"SIGTERM during start-up, before training began: exiting; nothing was lost ({kept})")
+            return {"step": latest or 0, "train": {}, "eval": {}, "interrupted": True}
+
+
+def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict[str, Any]:
     mcfg = model_config(config)
     ocfg = optimizer_config(config)
     rules = [tuple(r) for r in config.sharding_rules]
@@ -379,10 +458,12 @@ def main(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
     latest = mgr.latest_step()
     lora = bool(config.lora.enabled)
     if latest is not None:
-        # Resume: params + optimizer + step + rng + this process's data iterator, into this run's shardings.
+        # Resume: params + optimizer + step + rng + this process's data iterator, into this run's shardings,
+        # from the newest step that restores completely (damaged newer steps are moved aside, never deleted).
         ab_ts = train_state_item(setup.abstract, lora)
-        params, ts, _ = mgr.restore(latest, abstract_params=_abstract_params_item(config, setup),
-                                    abstract_train_state=ab_ts, data_iter=it)
+        latest, params, ts, _, damaged = mgr.restore_newest(
+            abstract_params=_abstract_params_item(config, setup), abstract_train_state=ab_ts, data_iter=it)
+        _set_aside_damaged(mgr, damaged, latest)
         if lora:
             frozen_params, _ = init_params(config, setup)
             _, frozen = to_trainable(frozen_params)
@@ -391,6 +472,12 @@ def main(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
         else:
             state = _state.TrainState(step=ts["step"], params=params, opt_state=ts["opt_state"], rng=ts["rng"])
         _say(f"resumed from {mgr.directory}/{latest}")
+        try:
+            notice = schedule_notice(mgr.meta(latest).get("config"), config, ocfg)
+        except Exception:  # noqa: BLE001 - a notice must never stop a resume
+            notice = None
+        if notice:
+            _say(notice)
     else:
         params, how = init_params(config, setup)
         state = _state.create(setup, params, int(config.seed), to_trainable=to_trainable)
@@ -416,6 +503,7 @@ def main(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
         return res
 
     # -- loop --
+    guard.disarm()  # from here SIGTERM saves and stops (`_Preempted`), never interrupts a save
     writer = _metrics.Writer(os.path.join(workdir, "tb"), enabled=bool(config.tensorboard),
                              jsonl=os.path.join(workdir, "metrics.jsonl"))
     acc = _metrics.Accumulator()
@@ -477,24 +565,61 @@ def main(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
     return {"step": step, "train": last_train, "eval": last_eval}
 
 
+def _set_aside_damaged(mgr, damaged, restored: int) -> None:
+    """Warn about each damaged step newer than `restored` and move it out of the way of this run's saves."""
+    if not damaged:
+        return
+    for e in damaged:
+        _say(f"WARNING: {e}; resuming from step {restored} instead")
+    if _distributed.is_main_process():
+        moved = mgr.set_aside([e.step for e in damaged])
+        _say(f"WARNING: damaged step(s) kept for inspection in {os.path.dirname(moved[0])} (not deleted)")
+    _barrier("set_aside_damaged")
+    mgr.reload()
+
+
 def _cli(argv):
     del argv
     from absl import flags
     from absl import logging as absl_logging
 
+    from xvla_jax import user_errors
+
     absl_logging.set_verbosity(absl_logging.WARNING)  # Orbax logs every save step at INFO
 
     cfg = flags.FLAGS.config
     workdir = flags.FLAGS.workdir
-    main(cfg, workdir)
+    user_errors.run(lambda: main(cfg, workdir), prog="xvla_jax.train", debug=flags.FLAGS.debug)
+
+
+def _parse_flags(argv):
+    """absl flag parsing, with a bad flag or config file reported as one line and exit code 2."""
+    from absl import flags
+
+    from xvla_jax import user_errors
+
+    try:
+        return flags.FLAGS(argv)
+    except flags.Error as e:
+        if user_errors.debug_enabled("--debug" in argv):
+            raise
+        print(f"xvla_jax.train: error: {e}", file=sys.stderr, flush=True)
+        sys.exit(user_errors.EXIT_USER_ERROR)
 
 
 if __name__ == "__main__":
+    # Config files outside the repo `from configs import common` too: put the checkout's root on the path.
+    _root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if os.path.isdir(os.path.join(_root, "configs")) and _root not in sys.path:
+        sys.path.insert(0, _root)
+
     from absl import app, flags
     from ml_collections import config_flags
 
     config_flags.DEFINE_config_file("config", None, "experiment config file (configs/<name>.py[:<arg>])",
                                     lock_config=True)
     flags.DEFINE_string("workdir", None, "run directory: checkpoints, TensorBoard, assets")
+    flags.DEFINE_bool("debug", False, "show the full traceback of configuration / data / checkpoint errors "
+                      "(also XVLA_DEBUG=1)")
     flags.mark_flags_as_required(["config", "workdir"])
-    app.run(_cli)
+    app.run(_cli, flags_parser=_parse_flags)
