@@ -287,7 +287,7 @@ def restore_params(workdir: str, step: int | None = None, *, shardings: Any = No
         if step is not None and step not in steps:
             raise FileNotFoundError(f"checkpoint step {step} not in {m.directory}; available: {sorted(steps)}")
         return newest_restorable(m, [step] if step is not None else steps,
-                                 lambda s: _restore_params_step(m, workdir, s, shardings), explicit=step is not None)
+                                 lambda s: restore_step_params(m, workdir, s, shardings), explicit=step is not None)
 
 
 def newest_restorable(m: Manager, candidates: list[int], load, *, explicit: bool):
@@ -318,7 +318,7 @@ def intact_steps(m: Manager, exclude: int | None = None) -> list[int]:
             continue
         try:
             m.meta(s)
-            _restore_params_step(m, m.directory, s, None, merge_lora=False)
+            restore_step_params(m, m.directory, s, None, merge_lora=False)
         except CheckpointDamagedError:
             continue
         ok.append(s)
@@ -332,7 +332,7 @@ def damaged_step_error(m: Manager, e: CheckpointDamagedError) -> CheckpointDamag
     return CheckpointDamagedError(e.directory, e.step, f"{e.reason} ({hint})")
 
 
-def _restore_params_step(m: Manager, workdir: str, step: int, shardings: Any, *, merge_lora: bool = True):
+def restore_step_params(m: Manager, workdir: str, step: int, shardings: Any, *, merge_lora: bool = True):
     meta = m.meta(step)
     adapters_only = bool((meta.get("lora") or {}).get("adapters_only"))
     target = shardings

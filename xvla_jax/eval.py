@@ -4,7 +4,9 @@
 
 Restores params + meta only (no optimizer or data state) on the local devices, rebuilds the model and the data
 config from `meta`, and samples 10-step chunks. With `--json` the last line is
-`{"step": N, "l1": {"<domain>": x, ..., "mean": x}}`.
+`{"step": N, "l1": {"<domain>": x, ..., "mean": x}}`. Every held-out sample counts (the last, smaller batch is
+padded and masked); no held-out samples at all is an error. Without `--step` a damaged newer checkpoint is
+skipped with a warning; a damaged `--step` is an error naming the intact steps. Errors: one line, exit code 2.
 """
 
 from __future__ import annotations
@@ -28,29 +30,37 @@ def evaluate_workdir(workdir: str, step: int | None = None, *, batch_size: int |
     from xvla_jax.training import state as _state
     from xvla_jax.training import step as _step
 
-    if step is None:
-        step = _checkpoint.latest_step(workdir)
-        if step is None:
-            raise FileNotFoundError(f"no checkpoint under {_checkpoint.checkpoint_dir(workdir)}")
+    if not os.path.isdir(_checkpoint.checkpoint_dir(workdir)):
+        raise FileNotFoundError(f"no checkpoints under {_checkpoint.checkpoint_dir(workdir)}")
     with _checkpoint.Manager(workdir, read_only=True) as m:
-        if step not in m.all_steps():
-            raise FileNotFoundError(f"checkpoint step {step} not in {m.directory}; available: {m.all_steps()}")
-        meta = m.meta(step)
-    mcfg = _model_config.XVLAConfig.from_dict(meta["model"])
-    cfg = meta.get("config") or {}
+        steps = sorted(m.all_steps(), reverse=True)
+        if not steps:
+            raise FileNotFoundError(f"no complete checkpoint in {m.directory}")
+        if step is not None and step not in steps:
+            raise FileNotFoundError(f"checkpoint step {step} not in {m.directory}; available: {sorted(steps)}")
+
+        def load(s: int):  # meta -> model/mesh -> params of step s; a damaged step raises CheckpointDamagedError
+            meta = m.meta(s)
+            cfg = meta.get("config") or {}
+            mcfg = _model_config.XVLAConfig.from_dict(meta["model"])
+            msh = mesh
+            if msh is None:
+                n = int(cfg.get("mesh_devices") or 0)
+                msh = _sharding.make_mesh([("data", -1)], devices=jax.devices()[:n] if n else None)
+            rules = [tuple(r) for r in cfg.get("sharding_rules", _sharding.DEFAULT_RULES)]
+            setup = _state.setup(mcfg, _optimizer.OptimizerConfig(), msh, rules,
+                                 min_bytes=int(cfg.get("sharding_min_bytes", _sharding.DEFAULT_MIN_BYTES)),
+                                 replicate=cfg.get("sharding_replicate", _sharding.DEFAULT_REPLICATE))
+            params, meta = _checkpoint.restore_step_params(m, workdir, s, setup.model_param_shardings)
+            return s, meta, cfg, mcfg, setup, params
+
+        step, meta, cfg, mcfg, setup, params = _checkpoint.newest_restorable(
+            m, [step] if step is not None else steps, load, explicit=step is not None)
     ev = cfg.get("eval", {})
     batch_size = int(batch_size or ev.get("batch_size", 8))
     num_batches = int(num_batches or ev.get("num_batches", 4) or 4)
-    if mesh is None:
-        n = int(cfg.get("mesh_devices") or 0)
-        mesh = _sharding.make_mesh([("data", -1)], devices=jax.devices()[:n] if n else None)
-    rules = [tuple(r) for r in cfg.get("sharding_rules", _sharding.DEFAULT_RULES)]
-    if batch_size % mesh.size:
-        batch_size = max(mesh.size, batch_size - batch_size % mesh.size)
-    setup = _state.setup(mcfg, _optimizer.OptimizerConfig(), mesh, rules,
-                         min_bytes=int(cfg.get("sharding_min_bytes", _sharding.DEFAULT_MIN_BYTES)),
-                         replicate=cfg.get("sharding_replicate", _sharding.DEFAULT_REPLICATE))
-    params, meta = _checkpoint.restore_params(workdir, step, shardings=setup.model_param_shardings)
+    if batch_size % setup.mesh.size:
+        batch_size = max(setup.mesh.size, batch_size - batch_size % setup.mesh.size)
     eval_fn = _step.compile_eval_step(setup, batch_size, num_steps=num_steps)
     if meta.get("data") is not None:
         from xvla_jax.data import config as _data_config
@@ -61,7 +71,8 @@ def evaluate_workdir(workdir: str, step: int | None = None, *, batch_size: int |
         batches = pipeline.make_eval_iterator(dcfg, batch_size=batch_size // jax.process_count(),
                                               max_batches=num_batches, process_index=jax.process_index(),
                                               process_count=jax.process_count(),
-                                              frames_per_episode=ev.get("frames_per_episode"))
+                                              frames_per_episode=ev.get("frames_per_episode"),
+                                              drop_remainder=False)
     else:
         from xvla_jax.training import fake_data
 
@@ -69,24 +80,36 @@ def evaluate_workdir(workdir: str, step: int | None = None, *, batch_size: int |
                                     process_index=jax.process_index(), process_count=jax.process_count())
         batches = [next(it) for _ in range(num_batches)]
         names = {i: f"domain_{i}" for i in range(mcfg.transformer.num_domains)}
-    l1 = _train.evaluate(setup, eval_fn, params, batches, names, int(cfg.get("seed", 0)))
+    l1 = _train.evaluate(setup, eval_fn, params, batches, names, int(cfg.get("seed", 0)),
+                         batch_size=batch_size // jax.process_count())
     return {"step": int(step), "l1": l1}
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--workdir", required=True)
-    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the newest that restores)")
     p.add_argument("--batch-size", type=int, default=None, help="default: the run's eval.batch_size")
     p.add_argument("--num-batches", type=int, default=None, help="default: the run's eval.num_batches")
     p.add_argument("--num-steps", type=int, default=10, help="sampler steps")
     p.add_argument("--json", action="store_true", help="print the result as a JSON last line")
+    p.add_argument("--debug", action="store_true", help="full tracebacks for checkpoint/data errors (XVLA_DEBUG=1)")
     a = p.parse_args(argv)
+    for name in ("batch_size", "num_batches", "num_steps"):
+        v = getattr(a, name)
+        if v is not None and v < 1:
+            p.error(f"--{name.replace('_', '-')}={v}: expected >= 1")
+    if not os.path.isdir(a.workdir):
+        p.error(f"--workdir {a.workdir} does not exist")
+    from xvla_jax import user_errors
+
+    return user_errors.run(lambda: _run(a), prog="xvla_jax.eval", debug=a.debug)
+
+
+def _run(a: argparse.Namespace) -> dict:
     from xvla_jax import distributed
 
     distributed.initialize()
-    if not os.path.isdir(a.workdir):
-        p.error(f"--workdir {a.workdir} does not exist")
     res = evaluate_workdir(a.workdir, a.step, batch_size=a.batch_size, num_batches=a.num_batches,
                            num_steps=a.num_steps)
     if jax.process_index() == 0:

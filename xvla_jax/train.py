@@ -159,7 +159,7 @@ def eval_iterator(config, mcfg, dcfg, local_batch: int):
 
     return pipeline.make_eval_iterator(dcfg, batch_size=local_batch, max_batches=int(ev.num_batches),
                                        process_index=jax.process_index(), process_count=jax.process_count(),
-                                       frames_per_episode=int(ev.frames_per_episode))
+                                       frames_per_episode=int(ev.frames_per_episode), drop_remainder=False)
 
 
 def domain_names(mcfg, dcfg) -> dict[int, str]:
@@ -176,22 +176,46 @@ def _to_host(x) -> np.ndarray:
     return np.asarray(jax.device_get(x))
 
 
-def evaluate(setup, eval_fn, model_params, batches, names: dict[int, str], seed: int) -> dict[str, float]:
-    """Mean l1 per domain of sampled chunks over the eval batches, plus "mean" (over domains)."""
+def _pad_batch(b, size: int):
+    """(batch padded to `size` rows by repeating its last row, mask of the real rows): one compiled eval shape."""
+    n = int(b.actions.shape[0])
+    if n > size:
+        raise ValueError(f"eval batch has {n} samples, more than the compiled local batch size {size}")
+    pad = jax.tree.map(lambda x: np.pad(np.asarray(x), [(0, size - n)] + [(0, 0)] * (np.ndim(x) - 1), mode="edge"), b)
+    return pad, np.arange(size) < n
+
+
+def evaluate(setup, eval_fn, model_params, batches, names: dict[int, str], seed: int, *,
+             batch_size: int | None = None) -> dict[str, float]:
+    """Mean l1 per domain of sampled chunks over the eval batches, plus "mean" (over domains).
+
+    `batch_size` (local): a smaller last batch is padded to it and its padding masked out. Raises ValueError
+    when there is nothing to evaluate (no held-out samples at all).
+    """
     sums: dict[str, float] = {}
     counts: dict[str, int] = {}
     rng = jax.device_put(np.asarray(jax.random.key_data(jax.random.key(seed)), np.uint32),
                          _sharding.replicated(setup.mesh))
     for b in batches:
+        b, valid = _pad_batch(b, batch_size or int(b.actions.shape[0]))
         out = eval_fn(model_params, _step.put_batch(setup, b), rng)
         l1, dom = _to_host(out["l1"]), _to_host(out["domain_id"])
-        for v, d in zip(l1, dom):
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            valid = np.asarray(multihost_utils.process_allgather(valid, tiled=True))
+        for v, d, ok in zip(l1, dom, valid):
+            if not ok:
+                continue
             n = names.get(int(d), f"domain_{int(d)}")
             sums[n] = sums.get(n, 0.0) + float(v)
             counts[n] = counts.get(n, 0) + 1
+    if not counts:
+        raise ValueError("evaluation has nothing to evaluate: no held-out samples (every held-out episode was "
+                         "skipped or has no moving frames, or there are none); give the domains more held-out "
+                         "episodes (eval_fraction / eval_split) or set eval.num_batches=0")
     res = {n: sums[n] / counts[n] for n in sorted(sums)}
-    if res:
-        res["mean"] = float(np.mean(list(res.values())))
+    res["mean"] = float(np.mean(list(res.values())))
     return res
 
 
@@ -440,7 +464,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
         if eval_fn is None:
             eval_fn = _step.compile_eval_step(setup, eval_bs, num_steps=int(ev.num_steps))
         res = evaluate(setup, eval_fn, _state.model_params(setup, state),
-                       eval_iterator(config, mcfg, dcfg, eval_bs // jax.process_count()), names, int(config.seed))
+                       eval_iterator(config, mcfg, dcfg, eval_bs // jax.process_count()), names, int(config.seed),
+                       batch_size=eval_bs // jax.process_count())
         _say(f"eval step {step}: l1 " + ", ".join(f"{k} {v:.4f}" for k, v in res.items()))
         writer.scalars(step, res, prefix="eval/l1/")
         return res

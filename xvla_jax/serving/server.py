@@ -33,6 +33,7 @@ import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
 
 from xvla_jax import policy as _policy
 from xvla_jax.data import images as _images
@@ -207,6 +208,10 @@ def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr
         except RequestError as e:
             log.warning("POST /act -> %d in %.1f ms: %s", e.status, 1e3 * (time.perf_counter() - t0), e)
             return _error(str(e), e.status)
+        except ClientDisconnect:  # the client went away mid-body: nothing to answer, not a server fault
+            log.info("POST /act: client %s disconnected after %.1f ms, before sending the whole body",
+                     request.client.host if request.client else "?", 1e3 * (time.perf_counter() - t0))
+            return _error("client disconnected", 400)
         except Exception as e:
             log.exception("POST /act failed")
             return _error(f"internal error: {type(e).__name__}: {e}", 500)
