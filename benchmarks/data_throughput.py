@@ -1,6 +1,8 @@
-"""Input-pipeline throughput: 3 views at 224 px from JPEG- and PNG-encoded RLDS, with/without augmentation.
+"""Input-pipeline throughput: 3 views at 224 px from JPEG- and PNG-encoded RLDS and from LeRobot v3.0 video (AV1,
+H.264), with/without augmentation.
 
     python benchmarks/data_throughput.py [--json] [--batches 20] [--batch-size 32] [--workers 0] [--repeats 1]
+                                         [--formats jpeg,png,lerobot_av1,lerobot_h264]
 
 Writes a temporary 3-camera RLDS dataset with textured 224x224 images (smooth noise + pixel noise, so the
 encoded sizes are photo-like, ~20-40 KB JPEG), then times `make_train_iterator` after a warm-up. "per core"
@@ -80,6 +82,43 @@ def write_dataset(out: str, fmt: str, episodes: int, steps: int, size: int = 224
     )
 
 
+def write_lerobot_dataset(out: str, codec: str, episodes: int, steps: int, size: int = 224) -> dict:
+    """The same episodes as a LeRobot v3.0 dataset: 3 MP4 camera streams (LeRobot's g=2, crf 30), 8 episodes per file."""
+    from xvla_jax.data import lerobot_writer
+
+    rng = np.random.default_rng(0)
+    eps = []
+    for _ in range(episodes):
+        base = [_texture(rng, size) for _ in CAMS]
+        a = np.stack(
+            [np.r_[0.01 * s, 0.02 * s, 0.3, np.pi, 0, 0.01 * s, float(s > steps // 2)] for s in range(steps)]
+        ).astype(np.float32)
+        views = {
+            f"observation.images.{c}": np.stack([np.roll(b, s, axis=1) for s in range(steps)]) for c, b in zip(CAMS, base)
+        }
+        eps.append({"action": a, "observation.state": a, "task": "pick up the red block", **views})
+    name = f"bench_{codec}"
+    root = os.path.join(out, name)
+    lerobot_writer.write_dataset(root, eps, version="v3.0", fps=30, codec=codec, episodes_per_file=8)
+    tokenizer.train_word_level(["pick up the red block"], os.path.join(out, "tok"))
+    return dict(
+        name=name,
+        tfds_name=name,
+        data_dir=out,
+        domain_id=0,
+        format="lerobot",
+        control_hz=30.0,
+        qdur=1.0,
+        main_camera="observation.images.image",
+        aux_cameras=["observation.images.wrist", "observation.images.side"],
+        standardize="ee_euler",
+        eval_fraction=0.0,
+    )
+
+
+LEROBOT_CODECS = {"lerobot_av1": "libsvtav1", "lerobot_h264": "libx264"}
+
+
 def _cpu() -> float:
     s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
@@ -116,6 +155,9 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=24)
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--repeats", type=int, default=1, help="runs per variant; the median run is reported")
+    p.add_argument(
+        "--formats", default="jpeg,png,lerobot_av1,lerobot_h264", help="RLDS jpeg/png, LeRobot v3.0 AV1/H.264 video"
+    )
     a = p.parse_args(argv)
     if a.workers:
         from absl import flags
@@ -124,9 +166,12 @@ def main(argv=None):
     tmp = tempfile.mkdtemp(prefix="xvla_bench_")
     try:
         res = {}
-        for fmt in ("jpeg", "png"):
+        for fmt in a.formats.split(","):
             t = time.perf_counter()
-            dom = write_dataset(os.path.join(tmp, fmt), fmt, a.episodes, a.steps)
+            if fmt in LEROBOT_CODECS:
+                dom = write_lerobot_dataset(os.path.join(tmp, fmt), LEROBOT_CODECS[fmt], a.episodes, a.steps)
+            else:
+                dom = write_dataset(os.path.join(tmp, fmt), fmt, a.episodes, a.steps)
             print(
                 f"wrote {fmt} dataset ({a.episodes} episodes x {a.steps} steps x 3 views) in "
                 f"{time.perf_counter() - t:.1f}s",
@@ -153,7 +198,7 @@ def main(argv=None):
                 )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    main_r = res["jpeg_aug"]
+    main_r = res.get("jpeg_aug") or next(iter(res.values()))
     out = {
         "samples_per_s": round(main_r["samples_per_s"], 1),
         "samples_per_s_per_core": round(main_r["samples_per_cpu_s"], 1),
@@ -163,6 +208,9 @@ def main(argv=None):
         "workers": a.workers,
         "repeats": max(a.repeats, 1),
         "variants": {k: {kk: round(vv, 1) for kk, vv in v.items()} for k, v in res.items()},
+        "lerobot_av1_samples_per_s_per_core": round(res["lerobot_av1_aug"]["samples_per_cpu_s"], 1)
+        if "lerobot_av1_aug" in res
+        else None,
     }
     if a.json:
         print(json.dumps(out))

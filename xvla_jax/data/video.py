@@ -20,7 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 
 _CONTINUE_FRAMES = 4  # read forward instead of seeking when the target is at most this many frames ahead
-_MAX_OPEN = 8  # open containers per thread
+_MAX_OPEN = 64  # open containers per thread (a v3.0 domain has cameras x files of them)
 _local = threading.local()
 
 
@@ -43,16 +43,17 @@ class _Decoder:
         self.path = path
         self.container = _av().open(path)
         self.stream = self.container.streams.video[0]
-        self.stream.thread_type = "AUTO"
+        # one frame at a time: codec threads only add hand-offs (2x the CPU per frame for 224 px AV1)
+        self.stream.thread_type = "NONE"
+        self.stream.codec_context.thread_count = 1
         rate = self.stream.average_rate or self.stream.guessed_rate
         self.period = 1.0 / float(rate) if rate else 1.0 / 30.0
         self._frames = None  # live decode generator
         self._last = None  # (time, rgb array) of the last decoded frame
 
     def _seek(self, time_s: float):
-        tb = self.stream.time_base
-        # one tick before the target so a keyframe exactly at `time_s` is not skipped (as lerobot does)
-        self.container.seek(max(round(time_s / tb) - 1, 0), backward=True, any_frame=False, stream=self.stream)
+        # the keyframe at or before the target; if rounding lands past the frame, `frame` retries earlier
+        self.container.seek(max(round(time_s / self.stream.time_base), 0), backward=True, stream=self.stream)
         self._frames, self._last = self.container.decode(self.stream), None
 
     def frame(self, time_s: float, tolerance_s: float) -> np.ndarray:
