@@ -4,7 +4,9 @@
 
 Restores params + meta only (no optimizer or data state) on the local devices, rebuilds the model and the data
 config from `meta`, and samples 10-step chunks. With `--json` the last line is
-`{"step": N, "l1": {"<domain>": x, ..., "mean": x}}`. Every held-out sample counts (the last, smaller batch is
+`{"step": N, "l1": {"<domain>": x, ..., "mean": x}, "baselines": {"hold_pose": {...}, "mean_chunk": {...}}}`:
+beside the model, two baselines on the same samples: hold the current pose (a zero command for `delta`
+domains) and predict the training mean action at every step. Every held-out sample counts (the last, smaller batch is
 padded and masked); no held-out samples at all is an error. Without `--step` a damaged newer checkpoint is
 skipped with a warning; a damaged `--step` is an error naming the intact steps. Errors: one line, exit code 2.
 """
@@ -80,9 +82,56 @@ def evaluate_workdir(workdir: str, step: int | None = None, *, batch_size: int |
                                     process_index=jax.process_index(), process_count=jax.process_count())
         batches = [next(it) for _ in range(num_batches)]
         names = {i: f"domain_{i}" for i in range(mcfg.transformer.num_domains)}
+    batches = list(batches)  # read once: the model and the baselines score the same samples
     l1 = _train.evaluate(setup, eval_fn, params, batches, names, int(cfg.get("seed", 0)),
                          batch_size=batch_size // jax.process_count())
-    return {"step": int(step), "l1": l1}
+    res = {"step": int(step), "l1": l1}
+    if meta.get("data") is not None:
+        res["baselines"] = baseline_l1(batches, dcfg, pipeline.domain_stats(dcfg), mcfg)
+    return res
+
+
+def baseline_l1(batches, dcfg, stats: dict, mcfg) -> dict[str, dict[str, float]]:
+    """Per-domain l1 (masked like the model's) of "hold_pose" and "mean_chunk" in the model's output space.
+
+    hold_pose: the current proprio repeated over the chunk (absolute domains; it must share the action layout),
+    a zero command for `action_kind="delta"` domains. mean_chunk: the training mean action at every step.
+    """
+    import numpy as np
+
+    from xvla_jax.data import normalize as _normalize
+
+    specs = {d.domain_id: d for d in dcfg.domains}
+    sums: dict[str, dict[str, float]] = {"hold_pose": {}, "mean_chunk": {}}
+    counts: dict[str, int] = {}
+    for b in batches:
+        acts, mask = np.asarray(b.actions, np.float32), np.asarray(b.action_mask, bool)
+        if mcfg.action_mode == "auto":
+            mask = mask & (np.arange(mask.shape[-1]) < mcfg.real_action_dim)
+        for i, dom_id in enumerate(np.asarray(b.observation.domain_id)):
+            spec = specs[int(dom_id)]
+            st, mode = stats[spec.name], spec.normalize_mode
+            nmask = _normalize.default_mask(spec.action_mode, spec.real_action_dim)
+            def to_out(x, st=st, nmask=nmask, mode=mode):  # raw aligned values -> the model's output space
+                return _normalize.normalize(x, st["actions"], nmask, mode) if mode else x
+
+            if spec.action_kind == "delta":
+                hold = to_out(np.zeros(acts.shape[-1], np.float32))
+            else:
+                p = np.asarray(b.observation.proprio[i], np.float32)
+                hold = to_out(_normalize.unnormalize(p, st["proprio"], nmask, mode) if mode else p)
+            guesses = {"hold_pose": hold, "mean_chunk": to_out(np.asarray(st["actions"]["mean"], np.float32))}
+            m = mask[i].astype(np.float32)
+            for k, g in guesses.items():
+                err = float(np.sum(np.abs(g[None, :] - acts[i]) * m) / max(float(m.sum()), 1.0))
+                sums[k][spec.name] = sums[k].get(spec.name, 0.0) + err
+            counts[spec.name] = counts.get(spec.name, 0) + 1
+    out = {}
+    for k, per in sums.items():
+        out[k] = {n: per[n] / counts[n] for n in sorted(per)}
+        if out[k]:
+            out[k]["mean"] = float(np.mean(list(out[k].values())))
+    return out
 
 
 def main(argv=None) -> dict:
@@ -113,8 +162,10 @@ def _run(a: argparse.Namespace) -> dict:
     res = evaluate_workdir(a.workdir, a.step, batch_size=a.batch_size, num_batches=a.num_batches,
                            num_steps=a.num_steps)
     if jax.process_index() == 0:
+        base = res.get("baselines") or {}
         for k, v in res["l1"].items():
-            print(f"step {res['step']} l1 {k}: {v:.4f}")
+            extra = "".join(f", {b} {base[b][k]:.4f}" for b in ("hold_pose", "mean_chunk") if k in base.get(b, {}))
+            print(f"step {res['step']} l1 {k}: {v:.4f}" + (f" (baselines{extra[1:]})" if extra else ""))
         if a.json:
             print(json.dumps(res), flush=True)
     return res

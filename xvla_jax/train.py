@@ -100,9 +100,60 @@ def data_config(config, mcfg: _model_config.XVLAConfig, workdir: str = "."):
         raise ValueError("config.data.domains is empty: list DomainSpec dicts, set config.synthetic.dir, or set "
                          "config.fake_data=True")
     d["mixture"] = d.get("mixture") or None
+    n_act = mcfg.transformer.num_actions
+    if d.get("chunk_len") not in (None, n_act):  # the model predicts num_actions steps: one number, two names
+        raise ValueError(f"config.data.chunk_len={d['chunk_len']} != model.transformer.num_actions={n_act}; set "
+                         f"only model.transformer.num_actions (data.chunk_len follows it)")
     d.update(image_size=mcfg.image_size, text_len=mcfg.text_len, num_views=mcfg.num_views,
-             num_domains=mcfg.transformer.num_domains, seed=int(config.seed))
-    return _data_config.DataConfig.from_dict(d)
+             num_domains=mcfg.transformer.num_domains, seed=int(config.seed), chunk_len=n_act)
+    dcfg = _data_config.DataConfig.from_dict(d)
+    if not dcfg.tokenizer_path:
+        dcfg = dcfg.replace(tokenizer_path=auto_tokenizer(dcfg, workdir))
+    check_vocab(dcfg.tokenizer_path, mcfg)
+    return dcfg
+
+
+def auto_tokenizer(dcfg, workdir: str) -> str:
+    """No tokenizer named: a word-level one built from the datasets' instructions, kept in `<workdir>/auto_tokenizer`."""
+    from xvla_jax.data import tokenizer as _tokenizer
+
+    out = os.path.join(workdir, "auto_tokenizer")
+    if _distributed.is_main_process():
+        path, n = _tokenizer.build_from_datasets(dcfg, out)
+        _say(f"tokenizer: none named (data.tokenizer_path); using a word-level tokenizer of the datasets' "
+             f"instructions ({n} tokens), stored in {path}")
+    _barrier("auto_tokenizer")
+    return out
+
+
+def check_vocab(tokenizer_path: str, mcfg) -> None:
+    """Every id the tokenizer can emit must index the model's token embedding (an id past it trains on NaN)."""
+    from xvla_jax.data import tokenizer as _tokenizer
+
+    have, rows = _tokenizer.load(tokenizer_path, mcfg.text_len).vocab_size, _fake_data.vocab_size(mcfg)
+    if rows is not None and have > rows:
+        raise ValueError(f"tokenizer {tokenizer_path} has {have} tokens but the model's token embedding has {rows} "
+                         f"rows (model.encoder vocab_size); ids >= {rows} would be out of range: use a larger "
+                         f"vocab_size or a smaller tokenizer")
+
+
+def schedule_notice(prev_config, config, ocfg) -> str | None:
+    """A start-up line when a resumed run's LR schedule differs from the one the checkpoint was trained with."""
+    if not prev_config:
+        return None
+    prev_opt = dict(prev_config.get("optimizer") or {})
+    prev_total = int(prev_opt.get("total_steps") or prev_config.get("num_steps") or 0)
+    now = ocfg.schedule
+    keys = ("lr", "learning_coef", "warmup_steps", "freeze_steps", "use_cosine_decay", "min_lr_ratio")
+    changed = {k: (prev_opt[k], getattr(now, k)) for k in keys if k in prev_opt and prev_opt[k] != getattr(now, k)}
+    cosine = now.use_cosine_decay or bool(prev_opt.get("use_cosine_decay"))  # a constant LR has no length
+    if cosine and prev_total and prev_total != now.total_steps:
+        changed["total_steps"] = (prev_total, now.total_steps)
+    if not changed:
+        return None
+    what = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items())
+    return (f"WARNING: LR schedule changed on resume ({what}): the learning rate from here on follows the new "
+            f"schedule, not the one this checkpoint was trained with (set optimizer.total_steps to keep it)")
 
 
 def _barrier(name: str) -> None:
@@ -445,6 +496,12 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
         else:
             state = _state.TrainState(step=ts["step"], params=params, opt_state=ts["opt_state"], rng=ts["rng"])
         _say(f"resumed from {mgr.directory}/{latest}")
+        try:
+            notice = schedule_notice(mgr.meta(latest).get("config"), config, ocfg)
+        except Exception:  # noqa: BLE001 - a notice must never stop a resume
+            notice = None
+        if notice:
+            _say(notice)
     else:
         params, how = init_params(config, setup)
         state = _state.create(setup, params, int(config.seed), to_trainable=to_trainable)
@@ -576,6 +633,11 @@ def _parse_flags(argv):
 
 
 if __name__ == "__main__":
+    # Config files outside the repo `from configs import common` too: put the checkout's root on the path.
+    _root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if os.path.isdir(os.path.join(_root, "configs")) and _root not in sys.path:
+        sys.path.insert(0, _root)
+
     from absl import app, flags
     from ml_collections import config_flags
 

@@ -14,6 +14,7 @@ from typing import Any
 from xvla_jax import config_keys
 
 ACTION_MODES = ("ee6d", "auto")
+ACTION_KINDS = ("absolute", "delta")  # absolute targets (poses) | commands at step t (deltas, velocities)
 FORMATS = ("rlds", "lerobot")
 ON_BAD_VALUES = ("skip", "error")
 MAX_ACTION_DIM = 20
@@ -57,6 +58,13 @@ class DomainSpec:
     main_camera: str = "image"
     aux_cameras: tuple[str, ...] = ()
     proprio_key: str | None = None  # None: proprio = point 0 of the resampled trajectory (the reference)
+    proprio_dims: tuple[int, ...] = ()  # indices of the `proprio_key` field to keep (() = all), e.g. (0, 1, 2, 3)
+    proprio_standardize: str | None = None  # standardization of the selected proprio (None: `standardize`)
+    proprio_standardize_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    # "absolute": actions are targets; chunk = the time-resampled future after step t, static frames dropped,
+    # windows compressed at the end (the reference). "delta": commands issued at step t; chunk = a_t .. a_{t+n-1}
+    # at the control rate (qdur unused), every frame kept, steps past the end zero-padded and masked in the loss.
+    action_kind: str = "absolute"
     action_key: str = "action"  # step field standardized into the aligned trajectory
     language_key: str = "language_instruction"
     standardize: str = "ee6d"  # name in data.standardize.REGISTRY
@@ -70,6 +78,18 @@ class DomainSpec:
         where = f"domain {self.name!r}"
         object.__setattr__(self, "aux_cameras", tuple(self.aux_cameras))
         object.__setattr__(self, "standardize_kwargs", dict(self.standardize_kwargs))
+        object.__setattr__(self, "proprio_standardize_kwargs", dict(self.proprio_standardize_kwargs))
+        object.__setattr__(self, "proprio_dims", tuple(int(i) for i in self.proprio_dims))
+        if self.action_kind not in ACTION_KINDS:
+            raise ValueError(f"{where}: action_kind={self.action_kind!r}; expected one of {ACTION_KINDS}")
+        if self.action_kind == "delta" and (self.proprio_key is None or self.action_mode != "auto"):
+            raise ValueError(f"{where}: action_kind='delta' needs action_mode='auto' (commands are not ee6d poses) and "
+                             f"a proprio_key (the state cannot be read off commands); got action_mode="
+                             f"{self.action_mode!r}, proprio_key={self.proprio_key!r}")
+        if (self.proprio_dims or self.proprio_standardize) and self.proprio_key is None:
+            raise ValueError(f"{where}: proprio_dims / proprio_standardize select from proprio_key, which is None")
+        if any(i < 0 for i in self.proprio_dims) or len(set(self.proprio_dims)) != len(self.proprio_dims):
+            raise ValueError(f"{where}: proprio_dims={list(self.proprio_dims)} must be distinct indices >= 0")
         if self.action_mode not in ACTION_MODES:
             raise ValueError(f"{where}: action_mode={self.action_mode!r}; expected one of {ACTION_MODES}")
         if self.normalize not in (False, True, "mean_std", "bounds"):
@@ -112,6 +132,7 @@ class DomainSpec:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["aux_cameras"] = list(self.aux_cameras)
+        d["proprio_dims"] = list(self.proprio_dims)
         return d
 
 

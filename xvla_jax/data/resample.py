@@ -3,6 +3,7 @@
 For a frame at time `cur = t[idx]`: `q = linspace(cur, min(cur + qdur, t_end), num_points)`, linear
 interpolation of every dim (gripper included, giving soft targets at transitions), clamped at the ends;
 proprio = point 0, chunk = points 1..num_points-1. Near the episode end the window is compressed, not padded.
+That is for absolute targets; commands issued at step t (`DomainSpec.action_kind="delta"`) use `command_chunk`.
 """
 
 from __future__ import annotations
@@ -64,3 +65,21 @@ def moving_frames(
     p0 = interp_linear(t, traj, cur)
     p1 = interp_linear(t, traj, cur + (end - cur) / (num_points - 1))
     return np.nonzero(np.max(np.abs(p1 - p0), axis=1) >= eps)[0]
+
+
+def command_chunk(traj: np.ndarray, idx: int, chunk_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """Commands `traj[idx : idx + chunk_len]` at the control rate -> (chunk [chunk_len, d] float32, valid [chunk_len]).
+
+    The chunk starts at the command of step `idx` itself (it acts from the current state); steps past the
+    episode end are zeros with valid False (masked in the loss): interpolating or compressing commands in
+    time would change what they do.
+    """
+    traj = np.asarray(traj)
+    if not 0 <= idx < len(traj):
+        raise IndexError(f"command_chunk: frame {idx} outside the episode (0..{len(traj) - 1})")
+    part = traj[idx : idx + chunk_len]
+    chunk = np.zeros((chunk_len, traj.shape[-1]), np.float32)
+    chunk[: len(part)] = part
+    valid = np.zeros((chunk_len,), bool)
+    valid[: len(part)] = True
+    return chunk, valid

@@ -119,6 +119,7 @@ class DomainReader:
         self.spec = spec
         self.split = split or spec.split
         _standardize.check_kwargs(spec.standardize, spec.standardize_kwargs, f"domain {spec.name!r}: ")
+        _standardize.check_kwargs(*proprio_standardization(spec), f"domain {spec.name!r} proprio: ")
         self._src = None
         self._files: list[str] = []
         self._open()
@@ -216,6 +217,13 @@ class DomainReader:
                 where = "" if what == "action" else "observation/"
                 raise KeyError(f"{self.where}: {what} key '{where}{key}' not found; available: {sorted(tree)}")
             shape, dt = tuple(f.shape), np.dtype(f.np_dtype)
+            if what == "proprio" and _own_proprio(s):  # selected dims / own standardization: checked on read
+                if len(shape) != 1 or dt.kind != "f" or (s.proprio_dims and max(s.proprio_dims) >= shape[0]):
+                    raise ValueError(
+                        f"{self.where}: proprio key {key!r} has shape {shape} dtype {dt}; expected a 1-D float "
+                        f"field with more than max(proprio_dims)={max(s.proprio_dims, default=-1)} entries"
+                    )
+                continue
             if len(shape) != 1 or shape[0] != want or dt.kind != "f":
                 raise ValueError(
                     f"{self.where}: {what} key {key!r} has shape {shape} dtype {dt}, expected ({want},) "
@@ -336,13 +344,7 @@ class DomainReader:
                 raw_dim=s.real_action_dim,
             )
             prop = (
-                _standardize.apply(
-                    s.standardize,
-                    raw_prop,
-                    s.standardize_kwargs,
-                    raw_dim=s.real_action_dim,
-                    where=f"{where} key 'observation/{s.proprio_key}': ",
-                )
+                standardize_proprio(s, raw_prop, where=f"{where} key 'observation/{s.proprio_key}': ")
                 if raw_prop is not None
                 else None
             )
@@ -353,7 +355,10 @@ class DomainReader:
         if not np.all(np.isfinite(traj)):
             raise BadEpisode("bad_values", f"{where}: standardization produced NaN/Inf")
         t = np.arange(T, dtype=np.float64) / s.control_hz
-        frames = _resample.moving_frames(t, traj, s.qdur, min_future_steps=s.min_future_steps)
+        if s.action_kind == "delta":  # commands: a zero command at step t is a real action, not a pause
+            frames = np.arange(max(T - s.min_future_steps, 0), dtype=np.int64)
+        else:
+            frames = _resample.moving_frames(t, traj, s.qdur, min_future_steps=s.min_future_steps)
         num_cand = max(T - s.min_future_steps, 0)
         images = {}
         if with_images:
@@ -398,6 +403,35 @@ def _flat_keys(d, pre=""):
             yield from _flat_keys(v, pre + k + "/")
         else:
             yield pre + k
+
+
+def _own_proprio(spec: _config.DomainSpec) -> bool:
+    return bool(spec.proprio_dims) or spec.proprio_standardize is not None
+
+
+def proprio_standardization(spec: _config.DomainSpec) -> tuple[str, dict]:
+    """(name, kwargs) of the standardization of the (selected) proprio: its own, else the action's."""
+    if spec.proprio_standardize is not None:
+        return spec.proprio_standardize, dict(spec.proprio_standardize_kwargs)
+    return spec.standardize, dict(spec.standardize_kwargs)
+
+
+def standardize_proprio(spec: _config.DomainSpec, raw: np.ndarray, *, where: str = "") -> np.ndarray:
+    """Raw `observation/<proprio_key>` values `[..., w]` -> `proprio_dims` selected -> standardized `[..., 20]`.
+
+    Training (episode reads) and closed-loop evaluation (the robot's current state) both call this, so a
+    policy sees the same proprio layout it was trained on.
+    """
+    raw = np.asarray(raw)
+    if spec.proprio_dims:
+        if raw.ndim == 0 or max(spec.proprio_dims) >= raw.shape[-1]:
+            raise ValueError(f"{where}proprio_dims={list(spec.proprio_dims)} select from a field of shape "
+                             f"{raw.shape}; its last dim must exceed {max(spec.proprio_dims)}")
+        raw = raw[..., list(spec.proprio_dims)]
+    name, kwargs = proprio_standardization(spec)
+    # Without a selection or an own standardization, proprio is as wide as the action (the reference layout).
+    raw_dim = None if _own_proprio(spec) else spec.real_action_dim
+    return _standardize.apply(name, raw, kwargs, where=where, raw_dim=raw_dim)
 
 
 def split_indices(spec: _config.DomainSpec, num_train_split: int) -> tuple[range, range | None]:

@@ -35,18 +35,25 @@ def frame_sample(
     text_ids: np.ndarray,
     norm: Mapping[str, Any] | None = None,
 ) -> dict:
-    """One training sample for frame `frame` (REFERENCE §3.5 resampling); images stay encoded."""
-    proprio, actions = _resample.resample(ep.t, ep.traj, frame, spec.qdur, chunk_len + 1)
-    if ep.proprio is not None:
-        proprio = ep.proprio[frame].astype(np.float32)
+    """One training sample for frame `frame` (REFERENCE §3.5 resampling; `command_chunk` for delta actions)."""
+    mask = action_mask(spec, chunk_len)
+    if spec.action_kind == "delta":
+        actions, valid = _resample.command_chunk(ep.traj, frame, chunk_len)
+        proprio = ep.proprio[frame].astype(np.float32)  # delta domains always have a proprio_key (config check)
+        mask &= valid[:, None]
+    else:
+        proprio, actions = _resample.resample(ep.t, ep.traj, frame, spec.qdur, chunk_len + 1)
+        if ep.proprio is not None:
+            proprio = ep.proprio[frame].astype(np.float32)
     if norm is not None:
         proprio = _normalize.normalize(proprio, norm["proprio"], norm["mask"], norm.get("mode", "mean_std"))
         actions = _normalize.normalize(actions, norm["actions"], norm["mask"], norm.get("mode", "mean_std"))
+        actions = np.where(mask, actions, 0.0).astype(np.float32)  # padded steps stay zero (they are masked)
     return {
         "images_raw": [ep.images[c][frame] for c in spec.cameras],
         "proprio": proprio,
         "actions": actions,
-        "action_mask": action_mask(spec, chunk_len),
+        "action_mask": mask,
         "text_ids": text_ids,
         "domain_id": np.int32(spec.domain_id),
         "episode": np.int64(ep.index),

@@ -86,3 +86,36 @@ def train_word_level(texts, out_dir: str, *, extra_tokens=()) -> str:
     path = os.path.join(out_dir, "tokenizer.json")
     tok.save(path)
     return path
+
+
+def instructions(cfg) -> list[str]:
+    """Distinct instructions of every domain's training and held-out episodes (images are not decoded)."""
+    from xvla_jax.data import readers as _readers
+    from xvla_jax.data import rlds as _rlds
+
+    texts: set[str] = set()
+    for spec in cfg.domains:
+        for split in dict.fromkeys([spec.split, spec.eval_split or spec.split]):
+            reader = _readers.open_reader(spec, split)
+            for i in range(len(reader)):
+                try:
+                    texts.add(reader.read(i, with_images=False).text)
+                except _rlds.BadEpisode:
+                    continue
+    return sorted(texts)
+
+
+def build_from_datasets(cfg, out_dir: str) -> tuple[str, int]:
+    """A word-level tokenizer of the datasets' instructions in `out_dir` (reused when present) -> (path, vocab size).
+
+    For configs that name no tokenizer (offline, no pretrained one): every word of every instruction gets an id,
+    so no instruction maps to `<unk>`.
+    """
+    path = os.path.join(out_dir, "tokenizer.json")
+    if not os.path.isfile(path):
+        texts = instructions(cfg)
+        if not any(t.strip() for t in texts):
+            raise ValueError("data.tokenizer_path is empty and the datasets have no instructions to build a "
+                             "tokenizer from; name a tokenizer (tokenizer.json or BART vocab.json + merges.txt)")
+        train_word_level(texts, out_dir)
+    return path, Tokenizer(path).vocab_size

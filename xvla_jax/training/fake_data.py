@@ -17,13 +17,28 @@ from xvla_jax import batch as _batch
 from xvla_jax.models import config as _config
 
 
+def vocab_size(cfg: _config.XVLAConfig) -> int | None:
+    """Rows of the model's token embedding (the parameter whose leading logical axis is "vocab"), or None."""
+    from flax import nnx
+
+    from xvla_jax import sharding as _sharding
+    from xvla_jax.models import xvla as _xvla
+
+    _, params = nnx.split(_xvla.abstract(cfg), nnx.Param)
+    specs = _sharding.tree_paths(_sharding.logical_specs(params))
+    shapes = _sharding.tree_paths(nnx.to_pure_dict(params))
+    for path, spec in specs.items():
+        if spec and next(iter(spec)) == "vocab" and path in shapes:
+            return int(shapes[path].shape[0])
+    return None
+
+
 def make_batch(cfg: _config.XVLAConfig, batch_size: int, seed: int, index: int, *,
-               num_domains: int | None = None) -> _batch.Batch:
-    """Global batch `index` of size `batch_size`."""
+               num_domains: int | None = None, vocab: int = 100) -> _batch.Batch:
+    """Global batch `index` of size `batch_size`; text ids are drawn from [0, vocab) (keep it <= the model's)."""
     rng = np.random.default_rng([seed, index])
     spec = cfg.inputs_spec(batch_size)
     k = num_domains or cfg.transformer.num_domains
-    vocab = 100
     o = spec.observation
     domain_id = rng.integers(0, k, (batch_size,)).astype(np.int32)
     proprio = rng.normal(size=o.proprio.shape).astype(np.float32)
@@ -50,13 +65,16 @@ class FakeIterator:
         self.cfg, self.batch_size, self.seed = cfg, batch_size, seed
         self.num_domains, self.process_index, self.process_count = num_domains, process_index, process_count
         self.next_index = 0
+        # Ids are drawn below the model's vocabulary: an id past the embedding gathers garbage (NaN on CPU).
+        rows = vocab_size(cfg)
+        self.vocab = min(100, rows) if rows is not None else 100
 
     def __iter__(self):
         return self
 
     def __next__(self) -> _batch.Batch:
         b = make_batch(self.cfg, self.batch_size * self.process_count, self.seed, self.next_index,
-                       num_domains=self.num_domains)
+                       num_domains=self.num_domains, vocab=self.vocab)
         self.next_index += 1
         if self.process_count == 1:
             return b

@@ -1,0 +1,54 @@
+"""The closed-loop recipe: one multi-task X-VLA policy on scripted Fetch demos, scored in the simulator.
+
+    python -m xvla_jax.sim.demos --tasks reach,push,pick_and_place --episodes 50 --size 128 --out /data/fetch
+    python -m xvla_jax.train --config configs/sim_fetch.py:data=/data/fetch --workdir /runs/fetch
+    python -m xvla_jax.sim.eval --workdir /runs/fetch --episodes 20 --exec 4 --json
+
+`data` is the demos' output directory (its `data_config.json` holds the domain: 4-d delta commands, proprio =
+hand xyz + gripper = `state[0:4]`, normalized). No tokenizer is named, so the trainer builds a word-level one
+from the instructions. Arguments (`configs/sim_fetch.py:data=DIR,steps=3000,chunk=8`): `steps`, `chunk` (actions
+predicted = `model.transformer.num_actions`), `image` (model input size), `hidden`/`depth` (action transformer),
+`patch` (ViT patch size), `lr`, `batch`, `jitter`. Sized for 2 CPU cores: a few minutes of training.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import ml_collections
+
+from configs import common
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    arg = common.parse_arg(arg, data="", steps=3000, chunk=8, image=64, hidden=128, depth=4, heads=4, patch=8,
+                           width=64, lr=1e-3, batch=32, jitter=False, warmup=100)
+    c = common.base_config()
+    c.model = common.model_dict(
+        "tiny", num_views=1, image_size=arg.image, text_len=16, action_mode="auto", real_action_dim=4,
+        encoder={"kind": "patch_text", "width": arg.width, "patch_size": arg.patch, "vision_depth": 2,
+                 "vision_heads": 4, "output_dim": arg.hidden, "text_depth": 1, "text_heads": 2, "vocab_size": 256},
+        transformer=dict(hidden_size=arg.hidden, depth=arg.depth, num_heads=arg.heads, num_domains=2,
+                         len_soft_prompts=8, num_actions=arg.chunk, max_len_seq=256, dropout=0.0))
+    c.batch_size = arg.batch
+    c.num_steps = arg.steps
+    c.optimizer.lr = arg.lr
+    c.optimizer.learning_coef = 1.0  # from scratch: the encoder learns at the full LR
+    c.optimizer.warmup_steps = arg.warmup
+    c.optimizer.use_cosine_decay = True
+    if arg.data:
+        with open(os.path.join(arg.data, "data_config.json")) as f:
+            c.data.domains = json.load(f)["domains"]
+    c.data.tokenizer_path = ""  # built from the instructions into <workdir>/auto_tokenizer
+    c.data.frames_per_episode = 4
+    c.data.shuffle_window = 1024
+    c.data.color_jitter = arg.jitter
+    c.data.read_threads = 0
+    c.log_every = 50
+    c.checkpoint.every = 1000
+    c.eval.every = 0
+    c.eval.batch_size = 32
+    c.eval.num_batches = 2
+    c.lock()
+    return c

@@ -1,0 +1,71 @@
+"""The Fetch harness on a real mujoco env: observations, experts, RLDS demos readable by plain tfds, closed-loop eval."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # read when mujoco is first imported (headless rendering)
+pytest.importorskip("mujoco")
+pytest.importorskip("gymnasium_robotics")
+
+from xvla_jax.sim import demos as _demos
+from xvla_jax.sim import eval as _eval
+from xvla_jax.sim import experts as _experts
+from xvla_jax.sim import fetch as _fetch
+
+SIZE = 16
+
+
+def test_env_observation_layout_and_action_checks():
+    with _fetch.FetchEnv("push", image_size=SIZE) as env:
+        obs = env.reset(seed=3)
+        assert obs["image"].shape == (SIZE, SIZE, 3) and obs["image"].dtype == np.uint8
+        assert obs["state"].shape == (_fetch.STATE_DIM,) and obs["instruction"] == _fetch.TASKS["push"].instruction
+        s = obs["state"]
+        np.testing.assert_allclose(s[_fetch.STATE_FIELDS["rel"]], s[4:7] - s[0:3], atol=1e-5)
+        obs2, ok = env.step([1.0, 0.0, 0.0, 0.0])
+        assert obs2["state"][0] > s[0] and not ok and env.steps == 1  # +x command moves the hand along +x
+        with pytest.raises(ValueError, match="expected shape \\[4\\]"):
+            env.step([0.0, 0.0])
+    with pytest.raises(ValueError, match="unknown Fetch task"):
+        _fetch.task("stack")
+
+
+def test_reach_expert_succeeds_and_eval_counts_it(tmp_path):
+    def expert_fn(observations):  # the scripted expert as an `ActFn`: one 4-step chunk per observation
+        ex = _experts.expert("reach")
+        return [np.stack([ex.act(o["state"])] * 4) for o in observations]
+
+    res = _eval.run_episodes(
+        expert_fn, ["reach"], 2, exec_steps=2, image_size=SIZE, gif_dir=str(tmp_path), gifs=1, progress=False
+    )
+    assert res["success"] == {"reach": 1.0} and res["mean"] == 1.0
+    assert [f for f in os.listdir(tmp_path) if f.endswith(".gif")] == ["reach_seed10000_success.gif"]
+    idle = _eval.run_episodes(
+        lambda obs: [np.zeros((5, 4))] * len(obs), ["push"], 1, exec_steps=5, image_size=SIZE, progress=False
+    )
+    assert idle["success"] == {"push": 0.0} and idle["details"]["push"]["steps"] == [50]  # runs to the time limit
+
+
+def test_demos_are_plain_rlds_and_train_with_the_delta_spec(tmp_path):
+    import tensorflow_datasets as tfds
+
+    from xvla_jax.data import config as _config
+    from xvla_jax.data import rlds as _rlds
+
+    out = _demos.write_demos(str(tmp_path), ["reach"], episodes=1, val_episodes=1, size=SIZE, hold=1)
+    assert out["report"]["train"]["reach"]["kept"] == 1
+    src = tfds.builder_from_directory(str(tmp_path / "fetch" / "1.0.0")).as_data_source("train")
+    ep = src[0]
+    assert ep["episode_metadata"]["seed"] == 0 and ep["steps"][0]["observation"]["image"].shape == (SIZE, SIZE, 3)
+    with open(tmp_path / "data_config.json") as f:
+        spec = _config.DomainSpec.from_dict(json.load(f)["domains"][0])
+    assert spec.action_kind == "delta" and spec.proprio_dims == (0, 1, 2, 3)
+    read = _rlds.DomainReader(spec).read(0)
+    np.testing.assert_allclose(read.traj[:, :4], np.stack([s["action"] for s in ep["steps"]]), atol=1e-6)
+    np.testing.assert_allclose(read.proprio[:, :4], np.stack([s["observation"]["state"][:4] for s in ep["steps"]]))
+    assert read.text == _fetch.TASKS["reach"].instruction

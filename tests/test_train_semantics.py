@@ -1,0 +1,84 @@
+"""Start-up semantics of `xvla_jax.train`: auto tokenizer, chunk_len from the model, vocabulary range, LR notice."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from training_fixtures import micro_config, train_config
+
+from tests import data_fixtures as F
+from xvla_jax import train
+from xvla_jax.training import fake_data, optimizer
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _synth_config(**over):
+    d = F.synthetic_dict()
+    domains = [s for s in d["domains"] if s["name"] == "synth_quat"]
+    return train_config(**{"fake_data": False, "data.domains": domains, "data.tokenizer_path": "", **over})
+
+
+def test_auto_tokenizer_from_instructions_and_chunk_len_from_the_model(tmp_path):
+    mcfg = micro_config(transformer={"num_actions": 6})
+    dcfg = train.data_config(_synth_config(), mcfg, str(tmp_path))
+    assert dcfg.chunk_len == 6
+    assert dcfg.tokenizer_path == str(tmp_path / "auto_tokenizer")
+    from xvla_jax.data import tokenizer
+
+    tok = tokenizer.Tokenizer(dcfg.tokenizer_path, 8)
+    ids = tok.encode("pick up the red block")
+    assert 1 not in ids  # no word of an instruction is <unk> (id 1)
+
+
+def test_chunk_len_mismatch_fails_at_start_up(tmp_path):
+    c = _synth_config()
+    with c.unlocked():
+        c.data.chunk_len = 30
+    with pytest.raises(ValueError, match="chunk_len=30 != model.transformer.num_actions=4"):
+        train.data_config(c, micro_config(transformer={"num_actions": 4}), str(tmp_path))
+
+
+def test_text_ids_out_of_the_model_vocabulary_fail_loudly(tmp_path):
+    small = micro_config(encoder={"kind": "patch_text", "size": "tiny", "vocab_size": 8})
+    with pytest.raises(ValueError, match="has 1[0-9] tokens but the model's token embedding has 8 rows"):
+        train.data_config(_synth_config(), small, str(tmp_path))
+    assert fake_data.vocab_size(small) == 8
+    batch = next(fake_data.FakeIterator(small, 4))
+    assert int(np.max(batch.observation.text_ids)) < 8  # fake data draws below the model's vocabulary
+
+
+def test_schedule_notice_on_resume():
+    ocfg = optimizer.from_dict({"lr": 1e-3, "use_cosine_decay": True, "total_steps": 200})
+    prev = {"num_steps": 100, "optimizer": {"lr": 1e-3, "use_cosine_decay": True, "total_steps": 0}}
+    msg = train.schedule_notice(prev, None, ocfg)
+    assert "total_steps 100 -> 200" in msg and "LR schedule changed" in msg
+    same = {"num_steps": 200, "optimizer": {"lr": 1e-3, "use_cosine_decay": True, "total_steps": 0}}
+    assert train.schedule_notice(same, None, ocfg) is None
+    const = optimizer.from_dict({"lr": 1e-3, "total_steps": 200})  # a constant LR has no length to change
+    assert train.schedule_notice({"num_steps": 100, "optimizer": {"lr": 1e-3}}, None, const) is None
+    assert "lr 0.01 -> 0.001" in train.schedule_notice({"num_steps": 200, "optimizer": {"lr": 1e-2}}, None, const)
+
+
+@pytest.mark.slow
+def test_config_file_outside_the_repo_imports_configs_common(tmp_path):
+    cfg = tmp_path / "my_config.py"
+    cfg.write_text(
+        "from configs import common\n\n\ndef get_config(arg=None):\n"
+        "    print('CONFIG-OK', common.base_config().batch_size, flush=True)\n    raise SystemExit(0)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run(
+        [sys.executable, "-m", "xvla_jax.train", "--config", str(cfg), "--workdir", str(tmp_path)],
+        check=False,
+        cwd=str(tmp_path),
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert "CONFIG-OK 8" in out.stdout, out.stderr[-2000:]

@@ -1,0 +1,227 @@
+"""Closed-loop success of a checkpoint on the Fetch tasks, through the public `Policy` API.
+
+    python -m xvla_jax.sim.eval --workdir W [--step S] --tasks reach,push,pick_and_place --episodes 20 \\
+        [--exec 4] [--num-steps 10] [--json]
+
+Episodes use unseen seeds 10000, 10001, ... (demos use 0..9999), run every task's episodes in lock-step (one
+batched policy call per re-plan), execute the first `--exec` actions of each predicted chunk before asking
+again, and count an episode as a success as soon as the task's success test passes (it then stops; otherwise
+after the task's 50 steps). Prints success per task and the mean, writes the first `--gifs` episodes of each
+task to `W/sim_eval/step_<S>/<task>_seed<seed>_<success|fail>.gif`; with `--json` the last line is
+`{"success": {task: rate}, "mean": x, ...}`. `run_episodes(act_fn, ...)` scores any policy (the CNN baseline).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from xvla_jax.sim import fetch as _fetch
+
+EVAL_SEED0 = 10_000
+
+# act_fn(observations) -> one action chunk [n, 4] per observation ({"image", "state", "instruction"} dicts)
+ActFn = Callable[[Sequence[dict]], Sequence[np.ndarray]]
+
+
+def _write_gif(path: str, frames: list[np.ndarray], fps: float = 12.5) -> None:
+    import imageio.v2 as imageio
+
+    imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+
+
+def run_task(
+    act_fn: ActFn,
+    task_name: str,
+    episodes: int,
+    *,
+    exec_steps: int,
+    image_size: int = 128,
+    seed0: int = EVAL_SEED0,
+    record: int = 0,
+    on_done: Callable[[bool], None] | None = None,
+) -> dict:
+    """`episodes` lock-step episodes of one task -> {"success": rate, "successes": [bool], "seeds", "steps", "frames"}."""
+    if exec_steps < 1:
+        raise ValueError(f"exec_steps={exec_steps} must be >= 1")
+    envs = [_fetch.FetchEnv(task_name, image_size=image_size) for _ in range(episodes)]
+    seeds = [seed0 + i for i in range(episodes)]
+    try:
+        obs = [e.reset(s) for e, s in zip(envs, seeds)]
+        frames = [[o["image"]] if i < record else None for i, o in enumerate(obs)]
+        done = [False] * episodes
+        success = [False] * episodes
+        while not all(done):
+            active = [i for i in range(episodes) if not done[i]]
+            chunks = act_fn([obs[i] for i in active])
+            for i, chunk in zip(active, chunks):
+                chunk = np.asarray(chunk)
+                if chunk.ndim != 2 or chunk.shape[-1] < _fetch.ACTION_DIM:
+                    raise ValueError(
+                        f"act_fn returned a chunk of shape {list(chunk.shape)}; expected "
+                        f"[steps, >= {_fetch.ACTION_DIM}]"
+                    )
+                for a in chunk[:exec_steps, : _fetch.ACTION_DIM]:
+                    obs[i], ok = envs[i].step(a)
+                    if frames[i] is not None:
+                        frames[i].append(obs[i]["image"])
+                    if ok or envs[i].done:
+                        success[i], done[i] = ok, True
+                        if on_done is not None:
+                            on_done(ok)
+                        break
+        return {
+            "success": float(np.mean(success)),
+            "successes": success,
+            "seeds": seeds,
+            "steps": [e.steps for e in envs],
+            "frames": [f for f in frames if f is not None],
+        }
+    finally:
+        for e in envs:
+            e.close()
+
+
+def run_episodes(
+    act_fn: ActFn,
+    tasks: Sequence[str],
+    episodes: int,
+    *,
+    exec_steps: int,
+    image_size: int = 128,
+    seed0: int = EVAL_SEED0,
+    gif_dir: str | None = None,
+    gifs: int = 2,
+    progress: bool = True,
+) -> dict:
+    """Every task's episodes -> {"success": {task: rate}, "mean": x, "episodes": n, "exec": k, "details": ...}."""
+    tasks = _fetch.parse_tasks(tasks)
+    pbar = None
+    if progress:
+        from tqdm import tqdm
+
+        pbar = tqdm(total=len(tasks) * episodes, desc="sim eval", unit="ep", dynamic_ncols=True, file=sys.stderr)
+    res, details = {}, {}
+    wins = [0]
+    t0 = time.time()
+    try:
+        for name in tasks:
+
+            def on_done(ok, name=name):
+                wins[0] += ok
+                if pbar is not None:
+                    pbar.update(1)
+                    pbar.set_postfix(task=name, success=f"{wins[0]}/{pbar.n}")
+
+            out = run_task(
+                act_fn,
+                name,
+                episodes,
+                exec_steps=exec_steps,
+                image_size=image_size,
+                seed0=seed0,
+                record=gifs if gif_dir else 0,
+                on_done=on_done,
+            )
+            res[name] = out["success"]
+            details[name] = {"successes": [int(x) for x in out["successes"]], "steps": out["steps"]}
+            if gif_dir:
+                os.makedirs(gif_dir, exist_ok=True)
+                for i, fr in enumerate(out["frames"]):
+                    tag = "success" if out["successes"][i] else "fail"
+                    _write_gif(os.path.join(gif_dir, f"{name}_seed{out['seeds'][i]}_{tag}.gif"), fr)
+    finally:
+        if pbar is not None:
+            pbar.close()
+    return {
+        "success": res,
+        "mean": float(np.mean(list(res.values()))),
+        "episodes": episodes,
+        "exec": exec_steps,
+        "seconds": round(time.time() - t0, 1),
+        "details": details,
+    }
+
+
+class PolicyActor:
+    """`ActFn` over an X-VLA `Policy`: Fetch observations -> the domain's proprio layout -> `predict_batch`.
+
+    Batches are padded to `batch_size` (repeating the last observation) so the sampler compiles once.
+    """
+
+    def __init__(self, policy, domain: str | int | None = None, *, num_steps: int = 10, batch_size: int = 1):
+        from xvla_jax.data import config as _data_config
+
+        self.policy, self.num_steps, self.batch_size = policy, int(num_steps), int(batch_size)
+        dom = policy.domain(domain if domain is not None else min(d.domain_id for d in policy.domains.values()))
+        self.domain = dom.name
+        specs = {d["name"]: d for d in ((policy.meta.get("data") or {}).get("domains") or ())}
+        if dom.name not in specs:
+            raise ValueError(f"checkpoint meta has no data spec for domain {dom.name!r}; cannot build its proprio")
+        self.spec = _data_config.DomainSpec.from_dict(specs[dom.name])
+
+    def proprio(self, state: np.ndarray) -> np.ndarray:
+        from xvla_jax.data import rlds as _rlds
+
+        return _rlds.standardize_proprio(self.spec, np.asarray(state, np.float64), where="fetch state: ")
+
+    def __call__(self, observations: Sequence[dict]) -> list[np.ndarray]:
+        obs = [
+            {
+                "images": [o["image"]],
+                "instruction": o["instruction"],
+                "proprio": self.proprio(o["state"]),
+                "domain": self.domain,
+            }
+            for o in observations
+        ]
+        out = []
+        for lo in range(0, len(obs), self.batch_size):
+            part = obs[lo : lo + self.batch_size]
+            pad = part + [part[-1]] * (self.batch_size - len(part))
+            out += self.policy.predict_batch(pad, num_steps=self.num_steps)[: len(part)]
+        return out
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--workdir", required=True)
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
+    p.add_argument("--tasks", default=",".join(_fetch.DEFAULT_TASKS), help=f"comma list of {sorted(_fetch.TASKS)}")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per task (seeds 10000..)")
+    p.add_argument("--exec", type=int, default=4, dest="exec_steps", help="actions executed per predicted chunk")
+    p.add_argument("--num-steps", type=int, default=10, help="flow-matching sampler steps")
+    p.add_argument("--size", type=int, default=128, help="rendered image size (the policy resizes)")
+    p.add_argument("--domain", default=None, help="domain name or id (default: the checkpoint's lowest id)")
+    p.add_argument("--gifs", type=int, default=2, help="episodes per task written as GIFs (0: none)")
+    p.add_argument("--seed", type=int, default=0, help="policy noise seed")
+    p.add_argument("--json", action="store_true", help="print the result as a JSON last line")
+    a = p.parse_args(argv)
+    from xvla_jax import policy as _policy
+
+    pol = _policy.Policy.from_checkpoint(a.workdir, a.step, seed=a.seed)
+    step = pol.meta.get("step")
+    actor = PolicyActor(pol, a.domain, num_steps=a.num_steps, batch_size=a.episodes)
+    gif_dir = os.path.join(os.path.abspath(a.workdir), "sim_eval", f"step_{step}") if a.gifs > 0 else None
+    res = run_episodes(
+        actor, a.tasks, a.episodes, exec_steps=a.exec_steps, image_size=a.size, gif_dir=gif_dir, gifs=a.gifs
+    )
+    res["step"] = step
+    for k, v in res["success"].items():
+        print(f"step {step} success {k}: {v:.3f}")
+    print(f"step {step} success mean: {res['mean']:.3f} ({a.episodes} episodes per task, exec {a.exec_steps})")
+    if gif_dir:
+        print(f"GIFs: {gif_dir}")
+    if a.json:
+        print(json.dumps({k: v for k, v in res.items() if k != "details"}), flush=True)
+    return res
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
