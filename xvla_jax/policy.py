@@ -98,6 +98,14 @@ def _sample(graphdef, params, rng, obs: _batch.Observation, *, num_steps: int) -
     return model.sample_actions(rng, obs, num_steps=num_steps)
 
 
+def _sample_keyed(graphdef, params, keys, obs: _batch.Observation, *, num_steps: int) -> jax.Array:
+    """Per-sample noise: sample i draws exactly what a batch-1 `_sample` with rng `keys[i]` draws."""
+    model = nnx.merge(graphdef, params)
+    tc = model.cfg.transformer
+    noise = jax.vmap(lambda k: jax.random.normal(k, (1, tc.num_actions, tc.dim_action), jnp.float32)[0])(keys)
+    return model.sample_actions(keys[0], obs, num_steps=num_steps, noise=noise)
+
+
 def resolve_workdir(path: str, step: int | None = None) -> tuple[str, int | None]:
     """Accept a workdir, its `checkpoints/` dir, or a step dir `checkpoints/<step>` → (workdir, step)."""
     path = os.path.abspath(os.fspath(path))
@@ -126,9 +134,11 @@ class Policy:
         self._graphdef = graphdef
         self._params = params
         self._rng = jax.random.key(seed)
-        # (num_steps, batch_size) → compiled sampler, least recently used first; bounded (each holds an executable)
-        self._compiled: collections.OrderedDict[tuple[int, int], Any] = collections.OrderedDict()
+        # (num_steps, batch_size) or (num_steps, batch_size, "keyed") → compiled sampler, least recently used
+        # first; bounded (each holds an executable)
+        self._compiled: collections.OrderedDict[tuple, Any] = collections.OrderedDict()
         self._jitted = jax.jit(functools.partial(_sample, graphdef), static_argnames=("num_steps",))
+        self._jitted_keyed = jax.jit(functools.partial(_sample_keyed, graphdef), static_argnames=("num_steps",))
         # Inputs (one request's batch) replicated; params keep the layout they were restored with.
         self._in_sharding = (_sharding.replicated(mesh) if mesh is not None
                              else jax.sharding.SingleDeviceSharding(jax.devices()[0]))
@@ -326,27 +336,34 @@ class Policy:
         return out
 
     # -- sampling --
-    def compiled(self, num_steps: int, batch_size: int = 1):
-        """The AOT-compiled sampler for (num_steps, batch_size), compiled on first use and cached."""
-        key = (int(num_steps), int(batch_size))
+    def compiled(self, num_steps: int, batch_size: int = 1, *, keyed: bool = False):
+        """The AOT-compiled sampler for (num_steps, batch_size), compiled on first use and cached; `keyed`: the
+        variant taking one PRNG key per sample (`sample_keyed`)."""
+        key = (int(num_steps), int(batch_size)) + (("keyed",) if keyed else ())
         if key not in self._compiled:
             if num_steps < 1:
                 raise PolicyInputError(f"num_steps must be >= 1, got {num_steps}")
             t = time.perf_counter()
             spec = self.cfg.inputs_spec(batch_size).observation
             obs = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=self._in_sharding), spec)
-            rng = jax.ShapeDtypeStruct(self._rng.shape, self._rng.dtype, sharding=self._in_sharding)
-            self._compiled[key] = self._jitted.lower(self._params, rng, obs, num_steps=key[0]).compile()
-            log.info("policy: compiled sampler for steps=%d batch=%d in %.1fs", *key, time.perf_counter() - t)
+            shape = (batch_size,) if keyed else self._rng.shape
+            rng = jax.ShapeDtypeStruct(shape, self._rng.dtype, sharding=self._in_sharding)
+            fn = self._jitted_keyed if keyed else self._jitted
+            self._compiled[key] = fn.lower(self._params, rng, obs, num_steps=key[0]).compile()
+            log.info("policy: compiled sampler for steps=%d batch=%d%s in %.1fs", key[0], key[1],
+                     " (per-sample keys)" if keyed else "", time.perf_counter() - t)
             while len(self._compiled) > MAX_COMPILED:
                 self._compiled.popitem(last=False)
         self._compiled.move_to_end(key)
         return self._compiled[key]
 
-    def warmup(self, num_steps: int = 10, batch_size: int = 1) -> None:
+    def warmup(self, num_steps: int = 10, batch_size: int = 1, *, keyed: bool = False) -> None:
         """Compile and run the sampler once on zero inputs (the first execution is slower than the rest)."""
         spec = self.cfg.inputs_spec(batch_size).observation
         obs = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), spec)
+        if keyed:
+            self.sample_keyed(obs, jax.random.split(jax.random.key(0), batch_size), num_steps=num_steps)
+            return
         jax.block_until_ready(jax.random.split(self._rng))  # compiles the stream's split; the stream is not advanced
         self.sample(obs, num_steps=num_steps, rng=jax.random.key(0))
 
@@ -357,11 +374,26 @@ class Policy:
     def sample(self, obs: _batch.Observation, *, num_steps: int = 10, rng: jax.Array | None = None) -> np.ndarray:
         """Raw model outputs `[b t 20]` for a preprocessed batch (what `XVLA.sample_actions` returns)."""
         if rng is None:
-            self._rng, rng = jax.random.split(self._rng)
+            rng = self.next_rng()
         fn = self.compiled(num_steps, obs.batch_size)
         obs = jax.device_put(obs, self._in_sharding)
         rng = jax.device_put(rng, self._in_sharding)
         return np.asarray(fn(self._params, rng, obs))
+
+    def next_rng(self) -> jax.Array:
+        """The next key of the noise stream (what a `sample` call without `rng` uses)."""
+        self._rng, rng = jax.random.split(self._rng)
+        return rng
+
+    def sample_keyed(self, obs: _batch.Observation, keys: jax.Array, *, num_steps: int = 10) -> np.ndarray:
+        """Like `sample`, with sample i's noise drawn from `keys[i]` exactly as a batch-1 `sample(rng=keys[i])`
+        draws it, so a request's actions do not depend on the other requests of a batch (the batching server)."""
+        if keys.shape != (obs.batch_size,) or not jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
+            raise PolicyInputError(f"sample_keyed: expected {obs.batch_size} PRNG keys (jax.random.key), got "
+                                   f"{keys.dtype} {list(keys.shape)}")
+        fn = self.compiled(num_steps, obs.batch_size, keyed=True)
+        obs = jax.device_put(obs, self._in_sharding)
+        return np.asarray(fn(self._params, jax.device_put(keys, self._in_sharding), obs))
 
     def predict_batch(self, observations: Sequence[Mapping[str, Any]], *, num_steps: int = 10,
                       seed: int | None = None, rng: jax.Array | None = None) -> list[np.ndarray]:

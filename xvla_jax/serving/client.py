@@ -2,6 +2,7 @@
 
     client = Client("127.0.0.1", 8010)
     actions = client.act([agentview, wrist], "put the bowl on the plate", proprio, domain_id=3)   # [30, 20]
+    chunks, _ = client.post_act_batch([payload_a, payload_b])      # the batched form: one chunk per payload
 
 `act_payload` builds the request exactly as the original LIBERO client (`evaluation/libero/libero_client.py:
 ClientModel._format_query`) does: every array field is a json-numpy *string* (`json_numpy.dumps(arr)`), the
@@ -76,10 +77,18 @@ class Client:
         data, headers = self._request("/act", json.dumps(payload).encode())
         return np.asarray(data["action"], dtype=np.float32), headers
 
+    def post_act_batch(self, payloads: Sequence[dict[str, Any]]) -> tuple[list[np.ndarray], dict[str, str]]:
+        """POST several payloads as one batched request (a JSON array) → (actions per payload, headers)."""
+        data, headers = self._request("/act", json.dumps(list(payloads)).encode())
+        return [np.asarray(a, dtype=np.float32) for a in data["actions"]], headers
+
     def act(self, images: Sequence[np.ndarray | bytes], instruction: str, proprio: np.ndarray, domain_id: int,
-            steps: int = 10) -> np.ndarray:
-        """Actions `[chunk_len, action_dim]` for one observation."""
-        return self.post_act(act_payload(images, instruction, proprio, domain_id, steps))[0]
+            steps: int = 10, seed: int | None = None) -> np.ndarray:
+        """Actions `[chunk_len, action_dim]` for one observation (`seed`: fixed noise, a server addition)."""
+        payload = act_payload(images, instruction, proprio, domain_id, steps)
+        if seed is not None:
+            payload["seed"] = int(seed)
+        return self.post_act(payload)[0]
 
     def health(self) -> dict[str, Any]:
         return self._request("/health")[0]

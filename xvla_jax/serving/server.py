@@ -9,12 +9,18 @@
     image0 [image1 image2] json-numpy uint8 [h, w, 3] RGB, or 1-D uint8 encoded PNG/JPEG bytes
     domain_id             int (a registry name also works)
     steps                 int, optional, default 10, 1..100
+    seed                  int, optional (an addition): 0..2**32-1 fixes this request's noise; else the server's stream
 
 Differences from the original, all on malformed input: errors are 400 (413 when over a size limit) with
 `{"error": <what and where>}` instead of a generic "Request failed"; image fields holding a file path are refused;
 encoded bytes are decoded to RGB (the original's `cv2.imdecode` fed BGR; `encoded_bgr=True` reproduces that).
-`GET /health` and `GET /metadata` are additions. One compiled policy serves all requests under a lock (the
-decode runs outside it); each request's latency is logged and returned in a `Server-Timing` header.
+`GET /health` and `GET /metadata` are additions, and so is the batched form: a JSON *array* of such payloads
+(at most `Limits.max_batch_items`) answers `{"actions": [<chunk>, ...]}` in the same order.
+
+With `create_app(..., batching=BatchConfig())` requests are batched dynamically (`serving/batching.py`): those
+arriving within `window_ms` of each other (up to `max_batch`) are decoded and preprocessed in parallel and sampled
+in one call of the compiled sampler, each with its own noise; without it (the default) one request at a time is
+served under a lock. Each request's latency is logged and returned in a `Server-Timing` header.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import logging
 import socket
 import threading
 import time
+from collections.abc import Mapping
 from typing import Any, Self
 
 import numpy as np
@@ -37,6 +44,7 @@ from starlette.requests import ClientDisconnect
 
 from xvla_jax import policy as _policy
 from xvla_jax.data import images as _images
+from xvla_jax.serving import batching as _batching
 from xvla_jax.serving import json_numpy as _jn
 
 log = logging.getLogger(__name__)
@@ -57,6 +65,7 @@ class Limits:
     min_steps: int = 1
     max_steps: int = 100
     default_steps: int = 10  # every official client sends 10
+    max_batch_items: int = 64  # observations in one batched (JSON array) request
 
 
 class RequestError(Exception):
@@ -164,40 +173,90 @@ def _error(message: str, status: int) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status)
 
 
+def parse_seed(payload: Mapping[str, Any]) -> int | None:
+    """The optional `seed` field: None, or an integer in 0..2**32-1."""
+    if payload.get("seed") is None:
+        return None
+    seed = _int_field(payload, "seed")
+    if not 0 <= seed < 2**32:
+        raise RequestError(f"seed={seed} is out of range 0..{2**32 - 1}")
+    return seed
+
+
+def _parse_body(body: bytes, limits: Limits, encoded_bgr: bool) -> tuple[list[tuple[dict, int, int | None]], bool]:
+    """The body → ([(observation, steps, seed)], batched form?)."""
+    try:
+        payload = json.loads(body)
+    except (ValueError, RecursionError) as e:  # UnicodeDecodeError is a ValueError
+        raise RequestError(f"request body is not valid JSON ({type(e).__name__}: {str(e)[:200]})") from None
+    if not isinstance(payload, list):
+        obs, steps = parse_act_request(payload, limits, encoded_bgr=encoded_bgr)
+        return [(obs, steps, parse_seed(payload))], False
+    if not 1 <= len(payload) <= limits.max_batch_items:
+        raise RequestError(f"a batched request holds 1..{limits.max_batch_items} observations, got {len(payload)}",
+                           413 if len(payload) else 400)
+    out = []
+    for i, p in enumerate(payload):
+        try:
+            obs, steps = parse_act_request(p, limits, encoded_bgr=encoded_bgr)
+            out.append((obs, steps, parse_seed(p)))
+        except RequestError as e:
+            raise RequestError(f"observations[{i}]: {e}", e.status) from None
+    return out, True
+
+
 def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr: bool = False,
-               warmup_steps: tuple[int, ...] = (10,)) -> FastAPI:
-    """FastAPI app serving `policy`; compiles (and runs once) the sampler for `warmup_steps` before returning."""
-    for n in warmup_steps:
-        policy.warmup(n)
-    lock = threading.Lock()  # one compiled model; JAX calls and the policy's rng stream are serialized
+               warmup_steps: tuple[int, ...] = (10,),
+               batching: _batching.BatchConfig | None = None) -> FastAPI:
+    """FastAPI app serving `policy`; compiles (and runs once) the sampler for `warmup_steps` (every batch-size
+    bucket when batching) before returning. `batching=BatchConfig()` turns dynamic batching on."""
+    batcher = None
+    if batching is not None:
+        batcher = _batching.Batcher(policy, batching)
+        batcher.warmup(tuple(warmup_steps))
+    else:
+        for n in warmup_steps:
+            policy.warmup(n)
+    lock = threading.Lock()  # unbatched: one compiled model; JAX calls and the policy's rng stream are serialized
     meta = {**policy.metadata(), "steps": {"default": limits.default_steps, "min": limits.min_steps,
                                            "max": limits.max_steps},
-            "limits": dataclasses.asdict(limits), "protocol": "X-VLA POST /act (json-numpy fields)"}
+            "limits": dataclasses.asdict(limits), "protocol": "X-VLA POST /act (json-numpy fields)",
+            "batching": dataclasses.asdict(batching) | {"buckets": list(batching.buckets)} if batching else None}
     app = FastAPI(title="xvla_jax action server")
+    app.state.batcher = batcher
+
+    def run_locked(obs: dict, steps: int, seed: int | None) -> tuple[np.ndarray, dict]:
+        with lock:
+            t = time.perf_counter()
+            actions = policy.predict(obs, num_steps=steps, seed=seed)
+            return actions, {**policy.last_timings, "queue_ms": 0.0, "batch": 1,
+                             "wait_ms": 1e3 * (time.perf_counter() - t)}
 
     def act(body: bytes) -> JSONResponse:
         t0 = time.perf_counter()
-        try:
-            payload = json.loads(body)
-        except (ValueError, RecursionError) as e:  # UnicodeDecodeError is a ValueError
-            raise RequestError(f"request body is not valid JSON ({type(e).__name__}: {str(e)[:200]})") from None
-        obs, steps = parse_act_request(payload, limits, encoded_bgr=encoded_bgr)
+        items, batched = _parse_body(body, limits, encoded_bgr)
         t1 = time.perf_counter()
-        with lock:
-            try:
-                actions = policy.predict(obs, num_steps=steps)
-            except _policy.PolicyInputError as e:
-                raise RequestError(str(e)) from None
-            timings = dict(policy.last_timings)
-        if not np.all(np.isfinite(actions)):  # a broken checkpoint, not a bad request; JSON cannot carry NaN
+        try:
+            if batcher is not None:
+                futures = [batcher.submit(obs, steps=steps, seed=seed) for obs, steps, seed in items]
+                results = [f.result() for f in futures]
+            else:
+                results = [run_locked(obs, steps, seed) for obs, steps, seed in items]
+        except _policy.PolicyInputError as e:
+            raise RequestError(str(e)) from None
+        chunks = [a for a, _ in results]
+        if not all(np.all(np.isfinite(a)) for a in chunks):  # a broken checkpoint, not a bad request
             raise RequestError("the model produced non-finite actions (NaN/Inf); check the checkpoint", 500)
         total = 1e3 * (time.perf_counter() - t0)
-        log.info("POST /act domain=%s steps=%d views=%d -> %s in %.1f ms (decode %.1f, preprocess %.1f, "
-                 "sample %.1f)", obs["domain"], steps, sum(i is not None for i in obs["images"]),
-                 list(actions.shape), total, 1e3 * (t1 - t0), timings["preprocess_ms"], timings["sample_ms"])
-        header = (f"decode;dur={1e3 * (t1 - t0):.2f}, preprocess;dur={timings['preprocess_ms']:.2f}, "
-                  f"sample;dur={timings['sample_ms']:.2f}, total;dur={total:.2f}")
-        return JSONResponse({"action": actions.tolist()}, headers={"Server-Timing": header})
+        info = results[0][1]
+        pre = sum(r[1]["preprocess_ms"] for r in results)
+        log.info("POST /act domain=%s steps=%d n=%d -> %s in %.1f ms (decode %.1f, preprocess %.1f, queue %.1f, "
+                 "sample %.1f, batch %d)", items[0][0]["domain"], items[0][1], len(items), list(chunks[0].shape),
+                 total, 1e3 * (t1 - t0), pre, info["queue_ms"], info["sample_ms"], info["batch"])
+        header = (f"decode;dur={1e3 * (t1 - t0):.2f}, preprocess;dur={pre:.2f}, queue;dur={info['queue_ms']:.2f}, "
+                  f"sample;dur={info['sample_ms']:.2f}, total;dur={total:.2f}, batch;desc={info['batch']}")
+        body = {"actions": [a.tolist() for a in chunks]} if batched else {"action": chunks[0].tolist()}
+        return JSONResponse(body, headers={"Server-Timing": header})
 
     @app.post("/act")
     async def act_endpoint(request: Request):
