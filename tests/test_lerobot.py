@@ -216,3 +216,23 @@ def test_errors_name_the_problem(tmp_path):
     os.remove(broken / "videos" / "chunk-000" / CAM / "episode_000001.mp4")
     with pytest.raises(rlds.DataReadError, match="missing video file .*episode_000001.mp4"):
         readers.open_reader(_spec("v2.1", data_dir=str(tmp_path), tfds_name="broken")).read(1)
+
+
+def test_delta_actions_and_proprio_selection_as_rlds():
+    spec = _spec(
+        "v3.0",
+        action_mode="auto",
+        real_action_dim=7,
+        standardize="auto",
+        action_kind="delta",
+        proprio_dims=(0, 1, 2),
+        proprio_standardize="auto",
+    )
+    ep = readers.open_reader(spec).read(1)
+    want = _episodes()[1]
+    T = len(want["action"])
+    np.testing.assert_array_equal(ep.frames, np.arange(T - 1))  # every frame with a next step, none "static"
+    np.testing.assert_allclose(ep.proprio[:, :3], want["observation.state"][:, :3], atol=1e-7)
+    assert not ep.proprio[:, 3:].any()
+    with pytest.raises(ValueError, match=r"proprio feature 'observation.state' has shape \(7,\); expected 1-D"):
+        readers.open_reader(_spec("v3.0", proprio_dims=(0, 9), proprio_standardize="auto"))

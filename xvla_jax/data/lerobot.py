@@ -174,6 +174,7 @@ class DomainReader:
     def __init__(self, spec: _config.DomainSpec, split: str | None = None):
         self.spec, self.split = spec, split or spec.split
         _standardize.check_kwargs(spec.standardize, spec.standardize_kwargs, f"domain {spec.name!r}: ")
+        _standardize.check_kwargs(*_rlds.proprio_standardization(spec), f"domain {spec.name!r} proprio: ")
         self.meta = Meta(root_dir(spec))
         if spec.version is not None and spec.version != self.meta.version:
             raise ValueError(f"{self.where}: version={spec.version!r} but the dataset is {self.meta.version!r}")
@@ -217,6 +218,14 @@ class DomainReader:
             if f is None:
                 raise KeyError(f"{self.where}: {what} feature {key!r} not in meta/info.json; features {sorted(feats)}")
             shape = tuple(f.get("shape", ()))
+            own = what == "proprio" and (s.proprio_dims or s.proprio_standardize is not None)
+            if own:  # selected dims / own standardization (rlds.standardize_proprio checks the width on read)
+                if len(shape) != 1 or (s.proprio_dims and max(s.proprio_dims) >= shape[0]):
+                    raise ValueError(
+                        f"{self.where}: proprio feature {key!r} has shape {shape}; expected 1-D with more than "
+                        f"max(proprio_dims)={max(s.proprio_dims, default=-1)} entries"
+                    )
+                continue
             if shape != (want,) or not str(f.get("dtype", "")).startswith("float"):
                 raise ValueError(
                     f"{self.where}: {what} feature {key!r} has shape {shape} dtype {f.get('dtype')}, expected "
@@ -261,7 +270,10 @@ class DomainReader:
             raise ValueError(f"{where}: 'timestamp' is not strictly increasing (first: {t[:4].tolist()})")
         raw_prop = self._matrix(rows[s.proprio_key], where, s.proprio_key) if s.proprio_key else None
         traj, prop = self._standardized(act, raw_prop, where)
-        frames = _resample.moving_frames(t, traj, s.qdur, min_future_steps=s.min_future_steps)
+        if s.action_kind == "delta":  # commands: a zero command is a real action, not a pause (as rlds)
+            frames = np.arange(max(T - s.min_future_steps, 0), dtype=np.int64)
+        else:
+            frames = _resample.moving_frames(t, traj, s.qdur, min_future_steps=s.min_future_steps)
         num_cand = max(T - s.min_future_steps, 0)
         images = {}
         if with_images:
@@ -313,9 +325,7 @@ class DomainReader:
             )
             prop = None
             if raw_prop is not None:
-                prop = _standardize.apply(
-                    s.standardize, raw_prop, s.standardize_kwargs, where=f"{where} {s.proprio_key!r}: ", **kw
-                )
+                prop = _rlds.standardize_proprio(s, raw_prop, where=f"{where} {s.proprio_key!r}: ")
         except ValueError as e:
             if s.on_bad_values == "error" or "expected last dim" in str(e):
                 raise
