@@ -236,3 +236,20 @@ def test_delta_actions_and_proprio_selection_as_rlds():
     assert not ep.proprio[:, 3:].any()
     with pytest.raises(ValueError, match=r"proprio feature 'observation.state' has shape \(7,\); expected 1-D"):
         readers.open_reader(_spec("v3.0", proprio_dims=(0, 9), proprio_standardize="auto"))
+
+
+def test_bad_values_are_skipped_and_counted(tmp_path):
+    eps = _episodes()[:3]
+    eps[1] = dict(eps[1], action=eps[1]["action"].copy())
+    eps[1]["action"][4, 2] = np.nan
+    lerobot_writer.write_dataset(str(tmp_path / "nan"), eps, fps=FPS, version="v3.0", codec="libx264")
+    spec = _spec("v3.0", data_dir=str(tmp_path), tfds_name="nan", name="lr_nan", eval_fraction=0.0)
+    r = readers.open_reader(spec)
+    with pytest.raises(rlds.BadEpisode, match=r"'action' has NaN/Inf \(first at frame 4, dim 2\)"):
+        r.read(1)
+    it = pipeline.make_train_iterator(_cfg(spec), batch_size=4, as_dict=True, prefetch=0)
+    assert {int(e) for _ in range(3) for e in next(it)["episode"]} <= {0, 2}
+    it.close()
+    assert pipeline.skip_counts()["lr_nan"]["bad_values"] >= 1
+    with pytest.raises(ValueError, match="on_bad_values='skip'"):
+        readers.open_reader(_spec("v3.0", data_dir=str(tmp_path), tfds_name="nan", on_bad_values="error")).read(1)
