@@ -1,0 +1,243 @@
+"""Reliability on real files (fast part): workdir lock, damaged checkpoints, start-up checks, SIGTERM before the
+loop, user errors, eval of a short held-out set. The end-to-end runs (two CLIs on one workdir, resume/eval after
+each kind of damage, SIGKILL at random moments) are in `test_reliability_slow.py`."""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from policy_fixtures import save_checkpoint, tiny_ckpt  # noqa: F401 - tiny_ckpt: the session-shared fixture
+from training_fixtures import micro_config, train_config
+
+from xvla_jax import checkpoint, train, user_errors
+from xvla_jax.training import config_values, workdir_lock
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# ----------------------------------------------------------------------------------------------- damage helpers
+def damage(step_dir: str, kind: str) -> None:
+    """Damage one checkpoint step the way disks and interrupted copies do."""
+    if kind in ("truncate", "zero"):
+        files = sorted(glob.glob(os.path.join(step_dir, "params", "ocdbt.process_0", "d", "*")), key=os.path.getsize)
+        big = files[-1]  # the largest params data file
+        n = os.path.getsize(big)
+        with open(big, "r+b") as f:
+            if kind == "truncate":
+                f.truncate(n // 2)
+            else:  # the first block, as after a crash that lost unflushed pages (a block in the middle of
+                # compressed data can decode to wrong numbers without an error: the checksum test covers that)
+                f.write(b"\0" * min(4096, n))
+    elif kind in ("no_meta", "no_params"):
+        shutil.rmtree(os.path.join(step_dir, kind[3:]))
+    else:
+        raise ValueError(kind)
+
+
+DAMAGE = ("truncate", "zero", "no_meta", "no_params")
+
+
+@pytest.fixture(scope="module")
+def two_steps(tmp_path_factory):
+    """A params + meta checkpoint at steps 1 and 2 (a small real param tree, no training)."""
+    wd = str(tmp_path_factory.mktemp("two_steps"))
+    rng = np.random.default_rng(0)
+    params = {"w": rng.normal(size=(64, 256)).astype(np.float32), "b": {"x": np.arange(7, dtype=np.float32)}}
+    for s in (1, 2):
+        checkpoint.save_inference(wd, s, {k: (v * s if k == "w" else v) for k, v in params.items()}, {"model": {}})
+    return wd, params
+
+
+@pytest.mark.parametrize("kind", DAMAGE)
+def test_damaged_latest_falls_back_or_names_intact_steps(two_steps, tmp_path, kind, caplog):
+    src, params = two_steps
+    wd = str(tmp_path / "wd")
+    shutil.copytree(src, wd)
+    damage(os.path.join(wd, "checkpoints", "2"), kind)
+    p, meta = checkpoint.restore_params(wd)  # newest that restores: step 1, with a warning naming step 2
+    assert meta["step"] == 1
+    np.testing.assert_array_equal(p["w"], params["w"])
+    assert "checkpoint step 2" in caplog.text and "falling back to step 1" in caplog.text
+    with pytest.raises(checkpoint.CheckpointDamagedError) as e:
+        checkpoint.restore_params(wd, 2)
+    msg = str(e.value)
+    assert f"step 2 in {wd}/checkpoints" in msg and "intact steps: [1]; pass --step 1" in msg
+    assert "\n" not in msg and "TensorStore({" not in msg
+    assert os.path.isdir(os.path.join(wd, "checkpoints", "2"))  # never deleted
+
+
+def test_every_step_damaged_is_one_clear_error(two_steps, tmp_path):
+    wd = str(tmp_path / "wd")
+    shutil.copytree(two_steps[0], wd)
+    damage(os.path.join(wd, "checkpoints", "2"), "no_meta")
+    damage(os.path.join(wd, "checkpoints", "1"), "truncate")
+    with pytest.raises(checkpoint.CheckpointDamagedError, match=r"no step restores: step 2: item 'meta' is missing; "
+                       r"step 1: reading params"):
+        checkpoint.restore_params(wd)
+
+
+# ----------------------------------------------------------------------------------------------- workdir lock
+_HOLDER = """
+import sys, time
+from xvla_jax.training import workdir_lock
+lock = workdir_lock.WorkdirLock(sys.argv[1]).acquire()
+print("locked", flush=True)
+time.sleep(60)
+"""
+
+
+def _holder(wd: str) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-c", _HOLDER, wd], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert p.stdout.readline().strip() == "locked"
+    return p
+
+
+def test_second_run_on_a_locked_workdir_refuses_at_once(tmp_path):
+    wd = str(tmp_path)
+    holder = _holder(wd)
+    try:
+        t0 = time.time()
+        with pytest.raises(workdir_lock.WorkdirLockedError) as e:
+            train.main(train_config(), wd)
+        assert time.time() - t0 < 5  # before any set-up
+        msg = str(e.value)
+        assert f"pid {holder.pid} on host" in msg and "is in use by another training run" in msg
+        assert not os.path.exists(os.path.join(wd, "checkpoints"))
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder died without releasing: the kernel dropped its flock; the file still names it -> taken over
+    lines = []
+    lock = workdir_lock.WorkdirLock(wd, say=lines.append).acquire()
+    assert len(lines) == 1 and "taking over a stale lock" in lines[0] and f"pid {holder.pid}" in lines[0]
+    with open(os.path.join(wd, workdir_lock.LOCK_NAME)) as f:
+        info = json.load(f)
+    assert info["pid"] == os.getpid() and {"host", "started", "command"} <= set(info)
+    with pytest.raises(workdir_lock.WorkdirLockedError):  # held: a second acquire (even this process) refuses
+        workdir_lock.WorkdirLock(wd).acquire()
+    lock.release()
+    lines.clear()
+    workdir_lock.WorkdirLock(wd, say=lines.append).acquire().release()  # clean release: no stale message
+    assert lines == []
+
+
+# ----------------------------------------------------------------------------------------------- start-up
+def test_impossible_values_refused_at_startup(tmp_path):
+    with pytest.raises(ValueError) as e:
+        train.main(train_config(num_steps=-1, **{"checkpoint.every": -5, "eval.every": -1}), str(tmp_path))
+    msg = str(e.value)
+    assert "3 impossible config value(s)" in msg
+    assert "config.num_steps=-1: expected >= 1" in msg and "config.checkpoint.every=-5: expected >= 0" in msg
+    assert not os.path.exists(os.path.join(tmp_path, "checkpoints"))
+    assert config_values.problems(train_config()) == []
+
+
+def test_sigterm_during_data_setup_exits_cleanly(tmp_path, monkeypatch, capsys):
+    def iterator_then_sigterm(*a, **k):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler raises here, long before this ends
+        raise AssertionError("SIGTERM did not stop the start-up")
+
+    monkeypatch.setattr(train, "train_iterator", iterator_then_sigterm)
+    out = train.main(train_config(), str(tmp_path))
+    assert out["interrupted"] and out["step"] == 0
+    assert "SIGTERM during start-up, before training began: exiting; nothing was lost (no checkpoint yet)" in (
+        capsys.readouterr().out)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handler restored
+    workdir_lock.WorkdirLock(str(tmp_path)).acquire().release()  # lock released
+
+
+def test_user_error_is_one_line_exit_2(capsys, monkeypatch):
+    def bad():
+        raise KeyError("dataset 'x': no split 'test'")
+
+    monkeypatch.delenv(user_errors.DEBUG_ENV, raising=False)
+    with pytest.raises(SystemExit) as e:
+        user_errors.run(bad, prog="xvla_jax.train")
+    assert e.value.code == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0] == "xvla_jax.train: error: dataset 'x': no split 'test'" and "Traceback" not in "".join(err)
+    with pytest.raises(KeyError):
+        user_errors.run(bad, prog="p", debug=True)
+    monkeypatch.setenv(user_errors.DEBUG_ENV, "1")
+    with pytest.raises(KeyError):
+        user_errors.run(bad, prog="p")
+    with pytest.raises(ZeroDivisionError):  # a bug is not a user error: its traceback stays
+        user_errors.run(lambda: 1 / 0, prog="p")
+
+
+@pytest.fixture(scope="module")
+def tiny_two_steps(tiny_ckpt, tmp_path_factory):  # noqa: F811
+    """The tiny model's checkpoint (step 1) plus a second step 2."""
+    wd = str(tmp_path_factory.mktemp("tiny_two") / "wd")
+    shutil.copytree(tiny_ckpt[0], wd)
+    save_checkpoint(wd, tiny_ckpt[1], step=2)
+    return wd
+
+
+def test_eval_cli_damaged_step_is_one_line(tiny_two_steps, tmp_path, capsys):
+    from xvla_jax import eval as _eval
+
+    wd = str(tmp_path / "wd")
+    shutil.copytree(tiny_two_steps, wd)
+    damage(os.path.join(wd, "checkpoints", "2"), "truncate")
+    with pytest.raises(SystemExit) as e:
+        _eval.main(["--workdir", wd, "--step", "2"])
+    assert e.value.code == 2
+    # (pytest may print unraisable-exception warnings of earlier tests on stderr too)
+    first, = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("xvla_jax.eval: error:")]
+    assert first.startswith(f"xvla_jax.eval: error: checkpoint step 2 in {wd}/checkpoints cannot be restored")
+    assert first.endswith("(intact steps: [1]; pass --step 1)")
+
+
+# ----------------------------------------------------------------------------------------------- serving
+def test_serve_skips_a_damaged_latest_step(tiny_two_steps, tmp_path, caplog):
+    from xvla_jax import serve
+
+    wd = str(tmp_path / "wd")
+    shutil.copytree(tiny_two_steps, wd)
+    damage(os.path.join(wd, "checkpoints", "2"), "zero")
+    pol = serve.load_policy(wd)
+    assert pol.meta["step"] == 1 and "checkpoint step 2" in caplog.text
+    with pytest.raises(SystemExit) as e:
+        serve.main(["--checkpoint", wd, "--step", "2", "--warmup-steps", "--log-level", "warning"])
+    assert e.value.code == 2
+
+
+# ----------------------------------------------------------------------------------------------- eval
+def test_eval_uses_a_short_remainder_and_refuses_nothing(tmp_path):
+    """Held-out frames fewer than the eval batch: padded + masked (every real sample counted once)."""
+    import jax.numpy as jnp
+    from data_fixtures import make_cfg, synthetic_dict
+    from training_fixtures import make_setup
+
+    from xvla_jax.data import pipeline
+
+    cfg = make_cfg(synthetic_dict())
+    cfg = cfg.replace(domains=[cfg.domains[0]])  # one domain: 2 held-out episodes x 2 frames = 4 samples
+    setup = make_setup(micro_config(num_views=cfg.num_views, image_size=cfg.image_size, text_len=cfg.text_len))
+    seen = []
+
+    def fake_eval_fn(params, b, rng):
+        seen.append(int(b.actions.shape[0]))
+        return {"l1": jnp.abs(b.actions).mean(axis=(1, 2)), "domain_id": b.observation.domain_id}
+
+    def batches():
+        return pipeline.make_eval_iterator(cfg, batch_size=8, frames_per_episode=2, drop_remainder=False)
+
+    host = [np.asarray(b.actions) for b in batches()]
+    assert [len(a) for a in host] == [4]
+    res = train.evaluate(setup, fake_eval_fn, None, batches(), {cfg.domains[0].domain_id: "d"}, 0, batch_size=8)
+    assert seen == [8]  # padded to the compiled size
+    assert res["d"] == pytest.approx(float(np.abs(host[0]).mean(axis=(1, 2)).mean()), rel=1e-6)
+    with pytest.raises(ValueError, match="nothing to evaluate: no held-out samples"):
+        train.evaluate(setup, fake_eval_fn, None, [], {}, 0, batch_size=8)
