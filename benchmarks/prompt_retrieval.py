@@ -91,6 +91,7 @@ def main(argv=None):
     p.add_argument("--out", required=True)
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--shots", type=int, default=8)
+    p.add_argument("--with-worst", action="store_true", help="a third run copying the last-ranked trained domain")
     a = p.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
     data = write_new_domain(a.out, os.path.join(a.pretrained, "synthetic", "tokenizer"))
@@ -106,6 +107,15 @@ def main(argv=None):
         ),
         "fresh": finetune(a.pretrained, data, os.path.join(a.out, "ft_fresh"), a.steps, f"new_domain={NEW_ID}"),
     }
+    if a.with_worst:  # does the ranking matter, or does copying any trained domain's rows help as much?
+        worst = [r for r in res["ranking"] if r["domain"] != prompts.FRESH][-1]
+        runs[f"copy {worst['domain']}"] = finetune(
+            a.pretrained,
+            data,
+            os.path.join(a.out, "ft_worst"),
+            a.steps,
+            f"new_domain={NEW_ID},copy_from={worst['domain_id']}",
+        )
     fresh_losses = [r["train/loss"] for r in runs["fresh"] if "train/loss" in r]
     levels = sorted({round(float(np.quantile(fresh_losses, q)), 4) for q in (0.1, 0.3, 0.5)}, reverse=True)
     table = {lvl: {n: steps_to(rows, lvl) for n, rows in runs.items()} for lvl in levels}
@@ -139,7 +149,7 @@ def main(argv=None):
         json.dump(out, f, indent=1)
     print("steps to reach a training loss (fine-tuning the new domain):")
     for lvl, v in table.items():
-        print(f"  loss <= {lvl:<8} retrieved {v['retrieved']}  fresh {v['fresh']}")
+        print(f"  loss <= {lvl:<8} " + "  ".join(f"{n} {v[n]}" for n in runs))
     print(json.dumps({k: out[k] for k in ("best", "steps_to_loss", "plot")}))
 
 
