@@ -1,6 +1,7 @@
 """Action-server request latency on this machine: p50/p95 of `POST /act` and where the time goes.
 
     python benchmarks/serve_latency.py [--variant small] [--requests 50] [--steps 10] [--json]
+    python benchmarks/serve_latency.py --variant tiny --sweep 1,2,4,8,16 [--window-ms 5] [--max-batch 16]
 
 Builds a randomly initialized model of `--variant` (no download), saves it as an inference checkpoint, serves it
 on a loopback port and sends LIBERO-style requests (two 256x256 uint8 views as json-numpy strings, 20-d proprio,
@@ -8,6 +9,11 @@ domain 3, steps 10) with the stdlib client. Per request the server's `Server-Tim
 decode (JSON + base64 + image arrays), preprocess (resize to the model's image size, tokenize, proprio) and sample
 (the compiled sampler); the rest is HTTP and response encoding. With `--json` the last line is
 `{"p50_ms": .., "p95_ms": .., ...}`.
+
+`--sweep` runs a concurrency sweep instead: for each client count, that many client processes (each with its body
+JSON-encoded once) send `--requests-per-client` requests back to back (a closed loop), against the server with one request at a time
+under a lock ("lock") and with dynamic batching ("batch"); it prints throughput (requests/s), p50/p95 latency and
+the mean batch size per row, and the ratios the batching targets refer to (at 8 clients vs 1 client).
 """
 
 from __future__ import annotations
@@ -25,7 +31,8 @@ def _timings(header: str) -> dict[str, float]:
     out = {}
     for part in header.split(","):
         name, _, dur = part.strip().partition(";dur=")
-        out[name] = float(dur)
+        if dur:  # "batch;desc=n" carries no duration
+            out[name] = float(dur)
     return out
 
 
@@ -37,6 +44,14 @@ def main(argv=None) -> dict:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--image-size", type=int, default=256, help="side of the client's camera images")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--sweep", default=None, help="comma-separated client counts, e.g. 1,2,4,8,16")
+    p.add_argument("--requests-per-client", type=int, default=20)
+    p.add_argument("--window-ms", type=float, default=5.0, help="batching window (sweep)")
+    p.add_argument("--max-batch", type=int, default=16, help="largest batch (sweep)")
+    p.add_argument("--modes", default="lock,batch", help="sweep modes: lock (unbatched), batch")
+    p.add_argument("--transport", choices=("http", "inprocess"), default="http",
+                   help="sweep clients: processes over HTTP, or threads calling the server's policy path directly "
+                        "(no HTTP/JSON: what batching does for the sampler alone)")
     args = p.parse_args(argv)
 
     import jax
@@ -63,14 +78,20 @@ def main(argv=None) -> dict:
     t_build = time.perf_counter() - t
     t = time.perf_counter()
     pol = policy.Policy.from_checkpoint(workdir)
-    app = server.create_app(pol, warmup_steps=(args.steps,))
-    t_load = time.perf_counter() - t
-
     rng = np.random.default_rng(0)
     s = args.image_size
     payloads = [client.act_payload([rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for _ in range(2)],
                                    "put the bowl on the plate", rng.normal(size=20), 3, args.steps)
                 for _ in range(4)]
+    if args.sweep:
+        res = _sweep(args, pol, server)
+        tmp.cleanup()
+        if args.json:
+            print(json.dumps(res))
+        return res
+    app = server.create_app(pol, warmup_steps=(args.steps,))
+    t_load = time.perf_counter() - t
+
     totals, parts = [], []
     with server.BackgroundServer(app) as srv:
         c = client.Client(srv.host, srv.port)
@@ -110,6 +131,126 @@ def main(argv=None) -> dict:
     if args.json:
         print(json.dumps(res))
     return res
+
+
+def _client_process(host, port, image_size, steps, seed, n_req, barrier, results) -> None:
+    """One robot: its own process (its own GIL), its body JSON-encoded once, `n_req` requests back to back."""
+    from xvla_jax.serving import client
+
+    rng = np.random.default_rng(seed)
+    s = image_size
+    payload = client.act_payload([rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for _ in range(2)],
+                                 "put the bowl on the plate", rng.normal(size=20), 3, steps)
+    body = json.dumps(payload).encode()
+    c = client.Client(host, port)
+    c.post_act_body(body)  # connection and server code paths warm
+    barrier.wait()
+    lat = []
+    for _ in range(n_req):
+        t0 = time.perf_counter()
+        c.post_act_body(body)
+        lat.append(1e3 * (time.perf_counter() - t0))
+    results.put(lat)
+
+
+def _closed_loop(srv, args, n: int) -> tuple[list[float], float]:
+    """`n` client processes each sending `--requests-per-client` requests → (latencies in ms, wall seconds)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process running JAX threads
+    barrier, results = ctx.Barrier(n + 1), ctx.Queue()
+    procs = [ctx.Process(target=_client_process, args=(srv.host, srv.port, args.image_size, args.steps, i,
+                                                       args.requests_per_client, barrier, results))
+             for i in range(n)]
+    for pr in procs:
+        pr.start()
+    barrier.wait(timeout=300)
+    t0 = time.perf_counter()
+    lat = [x for _ in procs for x in results.get(timeout=600)]
+    wall = time.perf_counter() - t0
+    for pr in procs:
+        pr.join()
+    return lat, wall
+
+
+def _in_process_loop(pol, batcher, args, n: int) -> tuple[list[float], float]:
+    """`n` threads each sending `--requests-per-client` observations straight to the batcher (or, unbatched, to
+    `Policy.predict` under one lock) → (latencies in ms, wall seconds)."""
+    import threading
+
+    rng = np.random.default_rng(0)
+    s = args.image_size
+    obs = {"images": [rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for _ in range(2)],
+           "instruction": "put the bowl on the plate", "proprio": rng.normal(size=20), "domain": 3}
+    lock, lat, start = threading.Lock(), [], threading.Barrier(n + 1)
+
+    def one():
+        if batcher is not None:
+            return batcher.submit(obs, steps=args.steps).result()
+        with lock:
+            return pol.predict(obs, num_steps=args.steps)
+
+    def run():
+        one()
+        start.wait()
+        mine = []
+        for _ in range(args.requests_per_client):
+            t0 = time.perf_counter()
+            one()
+            mine.append(1e3 * (time.perf_counter() - t0))
+        lat.extend(mine)  # list.extend is atomic under the GIL
+
+    threads = [threading.Thread(target=run) for _ in range(n)]
+    for th in threads:
+        th.start()
+    start.wait()
+    t0 = time.perf_counter()
+    for th in threads:
+        th.join()
+    return lat, time.perf_counter() - t0
+
+
+def _sweep(args, pol, server) -> dict:
+    """Throughput and latency for each client count, unbatched and batched."""
+    from xvla_jax.serving import batching
+
+    counts = [int(c) for c in args.sweep.split(",")]
+    rows = []
+    for mode in args.modes.split(","):
+        cfg = batching.BatchConfig(window_ms=args.window_ms, max_batch=args.max_batch) if mode == "batch" else None
+        t = time.perf_counter()
+        app = server.create_app(pol, warmup_steps=(args.steps,), batching=cfg)
+        t_warm = time.perf_counter() - t
+        with server.BackgroundServer(app) as srv:
+            for n in counts:
+                batches_before = len(app.state.batcher.batch_sizes) if app.state.batcher else 0
+                if args.transport == "http":
+                    lat, wall = _closed_loop(srv, args, n)
+                else:
+                    lat, wall = _in_process_loop(pol, app.state.batcher, args, n)
+                sizes = app.state.batcher.batch_sizes[batches_before:] if app.state.batcher else [1]
+                row = {"mode": mode, "clients": n, "requests": len(lat), "throughput_rps": round(len(lat) / wall, 2),
+                       "p50_ms": round(float(np.percentile(lat, 50)), 1),
+                       "p95_ms": round(float(np.percentile(lat, 95)), 1),
+                       "mean_batch": round(float(np.mean(sizes)), 2), "warmup_s": round(t_warm, 1)}
+                rows.append(row)
+                print(f"{mode:5s} clients {n:3d}: {row['throughput_rps']:7.1f} req/s  p50 {row['p50_ms']:7.1f} ms  "
+                      f"p95 {row['p95_ms']:7.1f} ms  mean batch {row['mean_batch']:.2f}", flush=True)
+        if app.state.batcher:
+            app.state.batcher.close()
+    ratios = {}
+    for mode in {r["mode"] for r in rows}:
+        by_n = {r["clients"]: r for r in rows if r["mode"] == mode}
+        if 1 in by_n and 8 in by_n:
+            ratios[mode] = {"throughput_8_over_1": round(by_n[8]["throughput_rps"] / by_n[1]["throughput_rps"], 2),
+                            "p95_8_over_1": round(by_n[8]["p95_ms"] / by_n[1]["p95_ms"], 2)}
+            print(f"{mode}: at 8 clients throughput x{ratios[mode]['throughput_8_over_1']} and p95 "
+                  f"x{ratios[mode]['p95_8_over_1']} of one client's")
+    import jax
+
+    return {"rows": rows, "ratios": ratios, "transport": args.transport, "variant": args.variant, "steps": args.steps,
+            "window_ms": args.window_ms, "max_batch": args.max_batch, "backend": jax.default_backend(),
+            "cpu_count": os.cpu_count(), "load_avg": os.getloadavg()}
 
 
 if __name__ == "__main__":

@@ -77,6 +77,11 @@ class Client:
         data, headers = self._request("/act", json.dumps(payload).encode())
         return np.asarray(data["action"], dtype=np.float32), headers
 
+    def post_act_body(self, body: bytes) -> tuple[np.ndarray, dict[str, str]]:
+        """POST an already JSON-encoded `/act` body (encode once, send many: benchmarks, replay)."""
+        data, headers = self._request("/act", body)
+        return np.asarray(data["action"], dtype=np.float32), headers
+
     def post_act_batch(self, payloads: Sequence[dict[str, Any]]) -> tuple[list[np.ndarray], dict[str, str]]:
         """POST several payloads as one batched request (a JSON array) → (actions per payload, headers)."""
         data, headers = self._request("/act", json.dumps(list(payloads)).encode())
