@@ -34,9 +34,9 @@ def damage(step_dir: str, kind: str) -> None:
         with open(big, "r+b") as f:
             if kind == "truncate":
                 f.truncate(n // 2)
-            else:  # the first block, as after a crash that lost unflushed pages (a block in the middle of
-                # compressed data can decode to wrong numbers without an error: the checksum test covers that)
-                f.write(b"\0" * min(4096, n))
+            else:  # a block in the middle: a read error, or numbers that fail the saved checksums
+                f.seek(n // 3)
+                f.write(b"\0" * min(4096, n - n // 3))
     elif kind in ("no_meta", "no_params"):
         shutil.rmtree(os.path.join(step_dir, kind[3:]))
     else:
@@ -83,6 +83,19 @@ def test_every_step_damaged_is_one_clear_error(two_steps, tmp_path):
     with pytest.raises(checkpoint.CheckpointDamagedError, match=r"no step restores: step 2: item 'meta' is missing; "
                        r"step 1: reading params"):
         checkpoint.restore_params(wd)
+
+
+def test_params_that_decode_to_other_numbers_fail_their_checksum(two_steps, tmp_path, caplog):
+    """Damage that raises no read error (here: step 2's params files replaced by other valid ones)."""
+    src, params = two_steps
+    wd, other = str(tmp_path / "wd"), str(tmp_path / "other")
+    shutil.copytree(src, wd)
+    checkpoint.save_inference(other, 2, {"w": params["w"] + 1e-3, "b": params["b"]}, {"model": {}})
+    shutil.rmtree(os.path.join(wd, "checkpoints", "2", "params"))
+    shutil.copytree(os.path.join(other, "checkpoints", "2", "params"), os.path.join(wd, "checkpoints", "2", "params"))
+    p, meta = checkpoint.restore_params(wd)
+    assert meta["step"] == 1 and "params_checksums" not in meta
+    assert "params ['w'] do not match the checksums saved with them" in caplog.text
 
 
 # ----------------------------------------------------------------------------------------------- workdir lock

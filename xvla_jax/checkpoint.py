@@ -102,6 +102,43 @@ def _short_reason(e: BaseException) -> str:
     return f"{type(e).__name__}: {msg}" if type(e) is not Exception else msg
 
 
+def _leaf_checksum(x):
+    import jax.numpy as jnp
+
+    bits = {1: jnp.uint8, 2: jnp.uint16, 4: jnp.uint32}[np.dtype(x.dtype).itemsize]
+    u = x if np.dtype(x.dtype).kind == "u" else jax.lax.bitcast_convert_type(x, bits)
+    return jnp.sum(u.astype(jnp.uint32), dtype=jnp.uint32)  # wraps mod 2**32: any changed bit pattern shows
+
+
+_checksum_fn = jax.jit(lambda flat: {k: _leaf_checksum(v) for k, v in flat.items()})
+
+
+def checksums(params: Any) -> dict[str, int]:
+    """`{path: uint32 sum of the bit patterns}` of every param leaf, computed where the arrays live (a collective).
+
+    Saved in `meta`: a zeroed block inside compressed data can decode without any error to different numbers;
+    restores compare these and report such a step as damaged instead of training or serving on it.
+    """
+    flat = {k: v for k, v in _sharding.tree_paths(params).items() if np.dtype(v.dtype).itemsize in (1, 2, 4)}
+    return {k: int(v) for k, v in jax.device_get(_checksum_fn(flat)).items()}
+
+
+def verify_checksums(directory: str, step: int, params: Any, meta: Mapping[str, Any]) -> None:
+    """Raises `CheckpointDamagedError` when restored params differ from the checksums saved in `meta`."""
+    want = meta.get("params_checksums")
+    if not want:  # written before checksums existed, or by another tool
+        return
+    got = checksums(params)
+    bad = sorted(k for k in want if got.get(k) != want[k])
+    if bad:
+        raise CheckpointDamagedError(directory, step, f"params {bad[:5]}{' ...' if len(bad) > 5 else ''} do not "
+                                     f"match the checksums saved with them (data files corrupted)")
+
+
+def _public_meta(meta: dict) -> dict:
+    return {k: v for k, v in meta.items() if k != "params_checksums"}
+
+
 def _flat_shapes(tree) -> dict[str, Any]:
     return _sharding.tree_paths(tree)
 
@@ -145,9 +182,13 @@ class Manager:
         return self._reading(step, ("data",), lambda: dict(
             self._m.restore(step, args=ocp.args.Composite(data=ocp.args.JsonRestore())).data))
 
-    def meta(self, step: int) -> dict:
+    def raw_meta(self, step: int) -> dict:
+        """The saved meta dict, including the params checksums `meta` leaves out."""
         return self._reading(step, ("meta",), lambda: dict(
             self._m.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta))
+
+    def meta(self, step: int) -> dict:
+        return _public_meta(self.raw_meta(step))
 
     def param_metadata(self, step: int) -> dict[str, Any]:
         """Flat `{path: metadata with .shape/.dtype}` of the saved params."""
@@ -167,7 +208,8 @@ class Manager:
         """Starts an async save of `step` (returns once the arrays are copied to host); a collective."""
         from xvla_jax.data import sharded as _sharded
 
-        items = {"params": ocp.args.StandardSave(params), "meta": ocp.args.JsonSave(dict(meta, step=int(step)))}
+        meta = dict(meta, step=int(step), params_checksums=checksums(params))
+        items = {"params": ocp.args.StandardSave(params), "meta": ocp.args.JsonSave(meta)}
         if train_state is not None:
             items["train_state"] = ocp.args.StandardSave(train_state)
         if data_iter is not None:
@@ -192,10 +234,12 @@ class Manager:
         if data_iter is not None:
             items["data"] = ocp.args.JsonRestore()  # a step without it is reported as damaged by `_reading`
         out = self._reading(step, tuple(items), lambda: self._m.restore(int(step), args=ocp.args.Composite(**items)))
+        meta = dict(out.meta)
+        verify_checksums(self.directory, step, out.params, meta)
         if data_iter is not None:
             _sharded.restore_state(data_iter, dict(out.data), where=f"checkpoint step {step} in {self.directory}")
         ts = out.train_state if abstract_train_state is not None else None
-        return out.params, ts, dict(out.meta)
+        return out.params, ts, _public_meta(meta)
 
     def restore_newest(self, *, abstract_params: Any, abstract_train_state: Any | None = None,
                        data_iter: Any | None = None) -> tuple[int, Any, Any, dict, list[CheckpointDamagedError]]:
@@ -333,7 +377,8 @@ def damaged_step_error(m: Manager, e: CheckpointDamagedError) -> CheckpointDamag
 
 
 def restore_step_params(m: Manager, workdir: str, step: int, shardings: Any, *, merge_lora: bool = True):
-    meta = m.meta(step)
+    """(params, meta) of `step` of an open Manager (see `restore_params`); damage raises CheckpointDamagedError."""
+    meta = m.raw_meta(step)
     adapters_only = bool((meta.get("lora") or {}).get("adapters_only"))
     target = shardings
     md = m._reading(step, ("params",), lambda: m._m.item_metadata(step)["params"])
@@ -345,6 +390,8 @@ def restore_step_params(m: Manager, workdir: str, step: int, shardings: Any, *, 
                             md, shardings)
     params = m._reading(step, ("params",), lambda: m._m.restore(
         step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract))).params)
+    verify_checksums(m.directory, step, params, meta)
+    meta = _public_meta(meta)
     if adapters_only and merge_lora:
         from xvla_jax.training import lora as _lora
 
