@@ -83,7 +83,7 @@ def write_dataset(out: str, fmt: str, episodes: int, steps: int, size: int = 224
 
 
 def write_lerobot_dataset(out: str, codec: str, episodes: int, steps: int, size: int = 224) -> dict:
-    """The same episodes as a LeRobot v3.0 dataset: 3 MP4 camera streams (LeRobot's g=2, crf 30), 8 episodes per file."""
+    """The same episodes as LeRobot v3.0: 3 MP4 camera streams (LeRobot's g=2, crf 30), 8 episodes per file."""
     from xvla_jax.data import lerobot_writer
 
     rng = np.random.default_rng(0)
@@ -93,27 +93,27 @@ def write_lerobot_dataset(out: str, codec: str, episodes: int, steps: int, size:
         a = np.stack(
             [np.r_[0.01 * s, 0.02 * s, 0.3, np.pi, 0, 0.01 * s, float(s > steps // 2)] for s in range(steps)]
         ).astype(np.float32)
-        views = {
-            f"observation.images.{c}": np.stack([np.roll(b, s, axis=1) for s in range(steps)]) for c, b in zip(CAMS, base)
-        }
+        views = {}
+        for c, b in zip(CAMS, base):
+            views[f"observation.images.{c}"] = np.stack([np.roll(b, s, axis=1) for s in range(steps)])
         eps.append({"action": a, "observation.state": a, "task": "pick up the red block", **views})
     name = f"bench_{codec}"
     root = os.path.join(out, name)
     lerobot_writer.write_dataset(root, eps, version="v3.0", fps=30, codec=codec, episodes_per_file=8)
     tokenizer.train_word_level(["pick up the red block"], os.path.join(out, "tok"))
-    return dict(
-        name=name,
-        tfds_name=name,
-        data_dir=out,
-        domain_id=0,
-        format="lerobot",
-        control_hz=30.0,
-        qdur=1.0,
-        main_camera="observation.images.image",
-        aux_cameras=["observation.images.wrist", "observation.images.side"],
-        standardize="ee_euler",
-        eval_fraction=0.0,
-    )
+    return {
+        "name": name,
+        "tfds_name": name,
+        "data_dir": out,
+        "domain_id": 0,
+        "format": "lerobot",
+        "control_hz": 30.0,
+        "qdur": 1.0,
+        "main_camera": "observation.images.image",
+        "aux_cameras": ["observation.images.wrist", "observation.images.side"],
+        "standardize": "ee_euler",
+        "eval_fraction": 0.0,
+    }
 
 
 LEROBOT_CODECS = {"lerobot_av1": "libsvtav1", "lerobot_h264": "libx264"}

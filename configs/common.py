@@ -95,6 +95,11 @@ def base_config() -> ml_collections.ConfigDict:
     # (a relative dir is inside the workdir).
     c.synthetic = dict(dir="", episodes=48, image_size=64)
     c.fake_data = False  # random batches from the model's inputs_spec instead of data (tests, benchmarks)
+    # Skipped data in aggregate (data/skips.py): totals per dataset and reason at start-up and at each save.
+    c.skips = dict(
+        scan_episodes=64,  # start-up pass over the first N training episodes of each dataset (-1 = all, 0 = off)
+        max_share=0.5,  # warn loudly when a dataset loses more than this share of its episodes or frames
+    )
 
     # Initialise from a checkpoint (two-step adaptation / LoRA base). Ignored when the workdir has a checkpoint.
     c.init = dict(

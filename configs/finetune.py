@@ -9,9 +9,9 @@ warm-up (`warmup_steps`) back to the base LR for joint training, optionally cosi
 prompt rows and per-domain tables can start fresh (`init.fresh_domains`) or from another domain's rows
 (`init.copy_domains={"<new id>": <source id>}`), or from the domain that prompt retrieval ranked first:
 
-    python -m xvla_jax.prompts retrieve --workdir /ckpt/xvla-pt --data /data/new_robot/data_config.json
-    python -m xvla_jax.train --config configs/finetune.py:init_from=retrieved,retrieval=/ckpt/xvla-pt/retrieval-new.json,\\
-        data=/data/new_robot/data_config.json --workdir /runs/ft
+    python -m xvla_jax.prompts retrieve --workdir /ckpt/pt --data /data/new/data_config.json   # domain "new"
+    python -m xvla_jax.train --config configs/finetune.py:init_from=retrieved,retrieval=/ckpt/pt/retrieval-new.json,\\
+        data=/data/new/data_config.json --workdir /runs/ft
 
 `data` is a `data_config.json` (a `DataConfig` dict, e.g. the one `python -m xvla_jax.data.synthetic` writes);
 variant `demo` fine-tunes the demo run on the synthetic data.

@@ -29,6 +29,7 @@ import numpy as np
 from xvla_jax import checkpoint as _checkpoint
 from xvla_jax import distributed as _distributed
 from xvla_jax import sharding as _sharding
+from xvla_jax.data import skips as _skips
 from xvla_jax.models import config as _model_config
 from xvla_jax.models import xvla as _xvla
 from xvla_jax.training import config_values as _config_values
@@ -154,6 +155,30 @@ def schedule_notice(prev_config, config, ocfg) -> str | None:
     what = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items())
     return (f"WARNING: LR schedule changed on resume ({what}): the learning rate from here on follows the new "
             f"schedule, not the one this checkpoint was trained with (set optimizer.total_steps to keep it)")
+
+
+def startup_skips(config, dcfg) -> dict | None:
+    """Skip totals of a first pass over each dataset (`data/skips.py`), printed; loud past skips.max_share."""
+    _skips.COUNTS.reset()  # the running counts of this run (one process may run main several times)
+    n = int(config.skips.scan_episodes)
+    if dcfg is None or n == 0 or not _distributed.is_main_process():
+        return None
+    report = _skips.scan(dcfg, n)
+    for line in _skips.lines(report, "start-up scan of " + (f"the first {n} episodes" if n > 0 else "all episodes")):
+        _say(line)
+    for line in _skips.warnings(report, float(config.skips.max_share)):
+        _say(line)
+    return report
+
+
+def report_running_skips(dcfg, watch, step: int) -> dict | None:
+    """This process's skip totals so far: printed at each save (with new loud warnings), kept in the meta."""
+    if dcfg is None:
+        return None
+    report = _skips.COUNTS.report()
+    for line in _skips.lines(report, f"read so far, step {step}") + watch.new_warnings(report):
+        _say(line)
+    return report
 
 
 def _barrier(name: str) -> None:
@@ -453,6 +478,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
 
         w = pipeline.mixture_weights(dcfg)
         _say("data mixture: " + ", ".join(f"{d.name} (id {d.domain_id}) {w[d.name]:.3f}" for d in dcfg.domains))
+    skip_scan = startup_skips(config, dcfg)
     mgr = _checkpoint.Manager(workdir, keep=int(config.checkpoint.keep) or None,
                               keep_period=int(config.checkpoint.keep_period) or None,
                               async_save=bool(config.checkpoint.async_save))
@@ -479,6 +505,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
     _say(f"workdir: {workdir}")
 
     meta = build_meta(config, mcfg, dcfg, workdir)
+    meta["data_skips"] = {"scan": skip_scan}
     latest = mgr.latest_step()
     lora = bool(config.lora.enabled)
     if latest is not None:
@@ -529,6 +556,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
 
     # -- loop --
     guard.disarm()  # from here SIGTERM saves and stops (`_Preempted`), never interrupts a save
+    skip_watch = _skips.Watch(float(config.skips.max_share))
     writer = _metrics.Writer(os.path.join(workdir, "tb"), enabled=bool(config.tensorboard),
                              jsonl=os.path.join(workdir, "metrics.jsonl"))
     acc = _metrics.Accumulator()
@@ -567,14 +595,18 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
                     vals.update({"steps_per_s": n_log / dt, "samples_per_s": n_log * batch_size / dt,
                                  "data_wait_s": data_wait / n_log})
                     writer.scalars(step, vals, prefix="train/")
+                    if dcfg is not None:
+                        writer.scalars(step, _skips.scalars(_skips.COUNTS.report()), prefix="data/skips/")
                     last_train = vals
                     if pbar is not None:
                         pbar.set_postfix(loss=f"{vals['loss']:.4f}", steps_s=f"{vals['steps_per_s']:.2f}")
                         pbar.update(n_log)
                     t_log, n_log, data_wait = time.time(), 0, 0.0
                 if save_now:
+                    running = report_running_skips(dcfg, skip_watch, step)
                     mgr.save(step, params=params_item(config, setup, state),
-                             train_state=train_state_item(state, lora), data_iter=it, meta=meta)
+                             train_state=train_state_item(state, lora), data_iter=it,
+                             meta=dict(meta, data_skips=dict(meta["data_skips"], running=running)))
                 if do_eval and not stop and ((ev_every and step % ev_every == 0) or step == num_steps):
                     last_eval = run_eval(step)
                 if stop:

@@ -1,7 +1,7 @@
 """Convert a TFDS tfrecord RLDS dataset (the Open-X download format) to array_record for random access.
 
     python -m xvla_jax.data.convert --src DATA/bridge/1.0.0 --dst OUT [--method tf|bytes]
-    python -m xvla_jax.data.convert --from lerobot LEROBOT_DIR --out DATA_DIR   # LeRobot v2.1/v3.0 (data.lerobot_convert)
+    python -m xvla_jax.data.convert --from lerobot LEROBOT_DIR --out DATA_DIR   # LeRobot v2.1/v3.0 datasets
 
 Each tfrecord record (one serialized episode) is copied unchanged into an array_record shard of the same
 name (`*.tfrecord-XXXXX-of-YYYYY` -> `*.array_record-XXXXX-of-YYYYY`); `features.json` is copied and

@@ -31,6 +31,7 @@ from xvla_jax.data import readers as _readers
 from xvla_jax.data import rlds as _rlds
 from xvla_jax.data import samples as _samples
 from xvla_jax.data import shuffle as _shuffle
+from xvla_jax.data import skips as _skips
 from xvla_jax.data import stats as _stats
 from xvla_jax.data import tokenizer as _tokenizer
 
@@ -92,7 +93,9 @@ class _EpisodeSamples:
         cfg: _config.DataConfig,
         norm: dict | None,
         k: int,
+        counter: _skips.SkipCounter | None = _skips.COUNTS,  # None: not counted (eval re-reads held-out data)
     ):
+        self.counter = counter
         self.reader, self.spec = reader, reader.spec
         self.chunk_len, self.text_len, self.tok_path = cfg.chunk_len, cfg.text_len, cfg.tokenizer_path
         self.norm, self.k = norm, k
@@ -103,6 +106,8 @@ class _EpisodeSamples:
             ep = self.reader.read(int(index))
         except _rlds.BadEpisode as e:
             _rlds.COUNTERS[(self.spec.name, e.reason)] += 1
+            if self.counter is not None:
+                self.counter.skipped(self.spec.name, e.reason)
             self._bad_in_a_row += 1
             if self._bad_in_a_row == 1 or self._bad_in_a_row % 100 == 0:
                 log.warning("skipping: %s", e)
@@ -114,6 +119,8 @@ class _EpisodeSamples:
             return None
         self._bad_in_a_row = 0
         _rlds.COUNTERS[(self.spec.name, "static")] += ep.num_static
+        if self.counter is not None:
+            self.counter.episode(self.spec.name, candidates=len(ep.frames) + ep.num_static, static=ep.num_static)
         return ep
 
     def _samples(self, ep, frames):
@@ -318,7 +325,7 @@ def eval_samples(
             _, idx = _rlds.split_indices(spec, len(reader))
         if not idx:
             continue
-        fn = _EpisodeSamples(reader, cfg, _norm_for(spec, stats and stats[spec.name]), k)
+        fn = _EpisodeSamples(reader, cfg, _norm_for(spec, stats and stats[spec.name]), k, counter=None)
         per_domain.append([(fn, i) for i in list(idx)[process_index::process_count]])
     if not per_domain:
         raise ValueError("no held-out episodes: give domains an eval_split or eval_fraction > 0")
