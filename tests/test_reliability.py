@@ -93,7 +93,7 @@ def test_params_that_decode_to_other_numbers_fail_their_checksum(two_steps, tmp_
     checkpoint.save_inference(other, 2, {"w": params["w"] + 1e-3, "b": params["b"]}, {"model": {}})
     shutil.rmtree(os.path.join(wd, "checkpoints", "2", "params"))
     shutil.copytree(os.path.join(other, "checkpoints", "2", "params"), os.path.join(wd, "checkpoints", "2", "params"))
-    p, meta = checkpoint.restore_params(wd)
+    _p, meta = checkpoint.restore_params(wd)
     assert meta["step"] == 1 and "params_checksums" not in meta
     assert "params ['w'] do not match the checksums saved with them" in caplog.text
 
@@ -254,3 +254,72 @@ def test_eval_uses_a_short_remainder_and_refuses_nothing(tmp_path):
     assert res["d"] == pytest.approx(float(np.abs(host[0]).mean(axis=(1, 2)).mean()), rel=1e-6)
     with pytest.raises(ValueError, match="nothing to evaluate: no held-out samples"):
         train.evaluate(setup, fake_eval_fn, None, [], {}, 0, batch_size=8)
+
+
+# ----------------------------------------------------------------------------------------------- skip counts
+def _quat(T, moving=None, x0=0.0):
+    """ee_quat actions of T steps; only the steps in `moving` (default all) advance the position."""
+    moving = range(T) if moving is None else moving
+    x, out = x0, []
+    for i in range(T):
+        x += 0.05 if i in moving else 0.0
+        out.append(np.r_[x, 0, 0.3, 0, 0, 0, 1, 0])
+    return out
+
+
+@pytest.fixture(scope="module")
+def skip_dataset():
+    """Real array_record episodes: 2 good, NaN, empty, one-step, and 2 nearly static (moving at 3 of 40 steps)."""
+    from data_fixtures import step, write_custom
+
+    nan = _quat(12)
+    nan[4] = np.r_[np.nan, 0, 0.3, 0, 0, 0, 1, 0]
+    eps = [_quat(12), [step(a) for a in nan], [], _quat(1), _quat(40, moving={5, 20, 30}), _quat(12, x0=3.0),
+           _quat(40, moving={2, 12, 33})]
+    eps = [e if not e or isinstance(e[0], dict) else [step(a) for a in e] for e in eps]
+    return write_custom("skips", eps)
+
+
+def _skip_spec(data_dir, **kw):
+    from xvla_jax.data import config as _data_config
+
+    d = {"name": "skips", "tfds_name": "skips", "data_dir": data_dir, "domain_id": 0, "standardize": "ee_quat",
+             "eval_fraction": 0.0, "qdur": 0.3, "control_hz": 10.0}
+    return _data_config.DomainSpec.from_dict(dict(d, **kw))
+
+
+def test_skip_counts_per_dataset_and_reason(skip_dataset):
+    from data_fixtures import synthetic_dict
+
+    from xvla_jax.data import config as _data_config
+    from xvla_jax.data import pipeline, skips
+
+    cfg = _data_config.DataConfig(domains=(_skip_spec(skip_dataset),), image_size=16, shuffle_window=8,
+                                  frames_per_episode=4, tokenizer_path=synthetic_dict()["tokenizer_path"],
+                                  read_threads=0)  # reads inline: no reader thread still counting later
+    rep = skips.scan(cfg, -1)["skips"]
+    assert rep["episodes"] == 7 and rep["skipped"] == {"bad_values": 1, "empty": 1, "one_step": 1}
+    assert rep["frames"] == 11 + 39 + 11 + 39  # candidates of the 4 read episodes (T - min_future_steps)
+    assert rep["static"] >= 2 * (39 - 3 * 3)  # each nearly-static episode moves within ~3 qdur windows only
+    assert rep["episode_share"] == pytest.approx(3 / 7)
+    assert len(skips.scan(cfg, 2)) == 1 and skips.scan(cfg, 2)["skips"]["episodes"] == 2  # first N only
+    lines = skips.lines({"skips": rep}, "test")
+    assert lines[0].startswith("data skips (test): skips: 3 of 7 episodes skipped (bad_values 1, empty 1, one_step 1)")
+    loud = skips.warnings({"skips": rep}, 0.4)
+    assert len(loud) == 2 and "loses 43% of its episodes" in loud[0] and "of its candidate frames" in loud[1]
+    assert skips.warnings({"skips": rep}, 0.9) == []
+    watch = skips.Watch(0.4)
+    assert len(watch.new_warnings({"skips": rep})) == 2 and watch.new_warnings({"skips": rep}) == []
+    # the training pipeline counts what it reads (same reasons), and eval reads are not counted
+    skips.COUNTS.reset()
+    it = iter(pipeline.train_samples(cfg))
+    for _ in range(30):
+        next(it)
+    run = skips.COUNTS.report()["skips"]
+    assert set(run["skipped"]) == {"bad_values", "empty", "one_step"} and run["static"] > 0
+    n = skips.COUNTS.report()["skips"]["episodes"]
+    list(pipeline.make_eval_iterator(cfg.replace(domains=[_skip_spec(skip_dataset, eval_fraction=0.5)]),
+                                     batch_size=2, drop_remainder=False))
+    assert skips.COUNTS.report()["skips"]["episodes"] == n
+    sc = skips.scalars({"skips": rep})
+    assert sc["skips/skipped_empty"] == 1 and sc["skips/episode_share"] == pytest.approx(3 / 7)

@@ -29,7 +29,7 @@ _MINIMA: dict[str, tuple[float, str]] = {
     "data.num_shards": (0, ">= 0 (0 = the checkpoint's, else the process count)"),
     "data.read_threads": (0, ">= 0"),
     "data.prefetch": (0, ">= 0"),
-    "data.skip_scan_episodes": (-1, ">= -1 (-1 = every episode, 0 = no scan)"),
+    "skips.scan_episodes": (-1, ">= -1 (-1 = every episode, 0 = no scan)"),
     "synthetic.episodes": (1, ">= 1"),
     "synthetic.image_size": (1, ">= 1"),
     "optimizer.lr": (0.0, ">= 0"),
@@ -41,7 +41,7 @@ _MINIMA: dict[str, tuple[float, str]] = {
     "optimizer.warmup_steps": (0, ">= 0"),
     "optimizer.total_steps": (0, ">= 0 (0 = num_steps)"),
 }
-_FRACTIONS = ("optimizer.b1", "optimizer.b2", "optimizer.min_lr_ratio", "data.max_skip_share")
+_FRACTIONS = ("optimizer.b1", "optimizer.b2", "optimizer.min_lr_ratio", "skips.max_share")
 
 
 def _get(config: Any, key: str):
