@@ -139,21 +139,26 @@ class Meta:
         `cache` keeps the last two tables read (v3.0 files run to 100 MB; episodes are read file by file).
         """
         path = self.data_file(ep)
-        table = cache.get(path)
+        wanted = sorted({*columns, "episode_index", "frame_index"} & set(self.features) | set(columns))
+        key = (path, tuple(wanted))  # only the columns read: image columns stay on disk for stats
+        table = cache.get(key)
         if table is None:
             if not os.path.isfile(path):
                 raise _rlds.DataReadError(f"{where}: episode {ep}: missing data file {path}")
             try:
-                table = _pq().read_table(path)
+                schema = _pq().read_schema(path)
+                missing = [c for c in columns if c not in schema.names]
+                if missing:
+                    raise KeyError(f"{where}: {path} lacks columns {missing}; columns {schema.names}")
+                table = _pq().read_table(path, columns=[c for c in wanted if c in schema.names])
+            except KeyError:
+                raise
             except Exception as e:
                 raise _rlds.DataReadError(f"{where}: cannot read {path}: {e} (truncated or corrupt?)") from e
-            cache[path] = table
+            cache[key] = table
             while len(cache) > 2:
                 cache.popitem(last=False)
-        cache.move_to_end(path)
-        missing = [c for c in columns if c not in table.column_names]
-        if missing:
-            raise KeyError(f"{where}: {path} lacks columns {missing}; columns {table.column_names}")
+        cache.move_to_end(key)
         if self.version == "v3.0":
             import pyarrow.compute as pc
 
