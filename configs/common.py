@@ -78,6 +78,9 @@ def base_config() -> ml_collections.ConfigDict:
     # Data: DataConfig fields (data/config.py) except image_size/text_len/num_views/num_domains (from the model).
     c.data = ml_collections.ConfigDict()
     c.data.domains = []  # list of DomainSpec dicts
+    # The same from the command line (replaces `domains` and the synthetic set): a JSON list of DomainSpec dicts or
+    # {"domains": [...], "tokenizer_path": ...}, inline or a path to a .json file (README "Your own dataset").
+    c.data.domains_json = ""
     c.data.tokenizer_path = ""
     c.data.frames_per_episode = 8
     c.data.shuffle_window = 512

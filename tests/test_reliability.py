@@ -323,3 +323,23 @@ def test_skip_counts_per_dataset_and_reason(skip_dataset):
     assert skips.COUNTS.report()["skips"]["episodes"] == n
     sc = skips.scalars({"skips": rep})
     assert sc["skips/skipped_empty"] == 1 and sc["skips/episode_share"] == pytest.approx(3 / 7)
+
+
+# ----------------------------------------------------------------------------------------------- own dataset
+def test_own_dataset_from_the_command_line(skip_dataset, tmp_path):
+    from data_fixtures import synthetic_dict
+
+    tok = synthetic_dict()["tokenizer_path"]
+    spec = {"name": "mine", "tfds_name": "skips", "data_dir": skip_dataset, "domain_id": 1, "standardize": "ee_quat"}
+    path = tmp_path / "mine.json"
+    path.write_text(json.dumps({"domains": [spec], "tokenizer_path": tok}))
+    for value in (json.dumps([spec]), str(path)):
+        c = train_config(fake_data=False, **{"data.domains_json": value, "data.tokenizer_path": tok,
+                                             "synthetic.dir": "synthetic"})
+        dcfg = train.data_config(c, train.model_config(c), str(tmp_path))
+        assert [(d.name, d.domain_id, d.standardize) for d in dcfg.domains] == [("mine", 1, "ee_quat")]
+        assert dcfg.tokenizer_path == tok and not os.path.exists(tmp_path / "synthetic")  # no synthetic set
+    for bad, msg in (("[1]", "must be a JSON object"), ("{", "not valid JSON"), ("nofile.json", "neither inline"),
+                     ("[]", "non-empty list")):
+        with pytest.raises((ValueError, FileNotFoundError), match=msg):
+            train.domains_from_json(bad)

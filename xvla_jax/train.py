@@ -82,6 +82,11 @@ def data_config(config, mcfg: _model_config.XVLAConfig, workdir: str = "."):
     d.pop("prefetch", None)
     d.pop("num_shards", None)
     syn = _plain(config.synthetic)
+    own = domains_from_json(d.pop("domains_json", ""))
+    if own is not None:  # the user's datasets from the command line replace the config's (and the synthetic set)
+        d["domains"] = own["domains"]
+        d["tokenizer_path"] = d["tokenizer_path"] or own.get("tokenizer_path", "")
+        syn["dir"] = ""
     if syn.get("dir"):
         syn["dir"] = os.path.join(workdir, syn["dir"])  # a relative dir lives in the workdir
         path = os.path.join(syn["dir"], "data_config.json")
@@ -179,6 +184,33 @@ def report_running_skips(dcfg, watch, step: int) -> dict | None:
     for line in _skips.lines(report, f"read so far, step {step}") + watch.new_warnings(report):
         _say(line)
     return report
+
+
+def domains_from_json(text: str) -> dict | None:
+    """`config.data.domains_json`: a JSON list of DomainSpec dicts, or `{"domains": [...], "tokenizer_path": ...}`
+    (the shape of a `data_config.json`), inline or as a path to a .json file; None when empty."""
+    text = (text or "").strip()
+    if not text:
+        return None
+    where = "config.data.domains_json"
+    if not text.startswith(("[", "{")):
+        if not os.path.isfile(text):
+            raise FileNotFoundError(f"{where}={text!r}: neither inline JSON (starting with [ or {{) nor a file")
+        where = f"{where} file {text}"
+        with open(text) as f:
+            text = f.read()
+    try:
+        value = json.loads(text)
+    except ValueError as e:
+        raise ValueError(f"{where}: not valid JSON ({e})") from None
+    if isinstance(value, list):
+        value = {"domains": value}
+    if not isinstance(value, dict) or not isinstance(value.get("domains"), list) or not value["domains"]:
+        raise ValueError(f"{where}: expected a non-empty list of DomainSpec dicts (name, tfds_name, data_dir, "
+                         f"domain_id, standardize, ...) or an object with such a \"domains\" list")
+    if not all(isinstance(x, dict) for x in value["domains"]):
+        raise ValueError(f"{where}: every entry of the domains list must be a JSON object (a DomainSpec dict)")
+    return value
 
 
 def _barrier(name: str) -> None:
