@@ -114,3 +114,19 @@ def test_plot_cli_on_a_trained_run(tmp_path):
     out = plot.main(["--workdir", wd])
     assert {"curves.png", "prompts_tsne.png", "prompts_cosine.png", "index.html"} <= set(os.listdir(out["out"]))
     assert len(out["prompt_cosine"]["names"]) == 4
+
+
+def test_cli_without_checkpoint_shows_curves_and_sim_gifs(tmp_path):
+    wd = tmp_path / "wd"
+    os.makedirs(wd / "sim_eval" / "step_40")
+    (wd / "sim_eval" / "step_40" / "reach_seed0_success.gif").write_bytes(b"GIF89a")
+    (wd / "metrics.jsonl").write_text(
+        "".join(json.dumps({"step": s, "train/loss": 1.0 / (s + 1)}) + "\n" for s in range(3))
+    )
+    out = plot.main(["--workdir", str(wd)])
+    with open(out["page"]) as f:
+        text = f.read()
+    assert '<img src="curves.png"' in text and '<img src="../sim_eval/step_40/reach_seed0_success.gif"' in text
+    assert "chunks" not in out and "prompt_cosine" not in out  # no checkpoint: no model pictures
+    with pytest.raises(FileNotFoundError, match="neither metrics.jsonl nor a checkpoint"):
+        plot.main(["--workdir", str(tmp_path / "empty")])

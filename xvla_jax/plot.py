@@ -10,9 +10,10 @@ Writes PNGs (matplotlib, Agg: no display needed) and `index.html` showing them, 
                   `--seeds` sampled chunks (coloured), in the domain's aligned (unnormalized) action space
   prompts_tsne.png  every soft-prompt token of the trained domains in 2-D (t-SNE, scikit-learn), by domain
   prompts_cosine.png  domain x domain cosine similarity of the mean prompts
-Other commands add their outputs to the same page with `register(workdir, path, title)` (listed under
-"Other outputs", e.g. an eval JSON or a sim-eval video; `plot` also lists `<workdir>/eval*.json` and
-`<workdir>/sim_eval*`). Needs the `plot` extra: `pip install 'xvla_jax[plot]'`.
+The rollout GIFs of `python -m xvla_jax.sim.eval` (`<workdir>/sim_eval/step_*/*.gif`) are shown on the page;
+other outputs are linked under "Other outputs": `<workdir>/eval*.json` (e.g. `python -m xvla_jax.eval --json >
+W/eval.json`) and anything a command adds with `register(workdir, path, title)`. Needs the `plot` extra:
+`pip install 'xvla_jax[plot]'`.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from typing import Any
 import numpy as np
 
 LINKS_FILE = "plot_links.json"
+MAX_GIFS = 24
 EE6D_NAMES = [f"{a}{n}" for a in ("", "R.") for n in ("x", "y", "z", "r0", "r1", "r2", "r3", "r4", "r5", "grip")]
 
 
@@ -203,7 +205,7 @@ def register(workdir: str, path: str, title: str) -> None:
 def _other_outputs(workdir: str) -> list[dict]:
     links = _links(workdir)
     known = {x["path"] for x in links}
-    for p in sorted(glob.glob(os.path.join(workdir, "eval*.json")) + glob.glob(os.path.join(workdir, "sim_eval*"))):
+    for p in sorted(glob.glob(os.path.join(workdir, "eval*.json"))):
         if p not in known:
             links.append({"path": p, "title": os.path.basename(p)})
     return links
@@ -333,6 +335,10 @@ def main(argv=None) -> dict:
         res = prompt_maps(table, names, os.path.join(out, "prompts_tsne.png"), os.path.join(out, "prompts_cosine.png"))
         summary["prompt_cosine"] = {"names": res["names"], "matrix": res["cosine"].round(4).tolist()}
         sections.append((f"Soft prompts (step {step})", ["prompts_tsne.png", "prompts_cosine.png"], ""))
+    gifs = sorted(glob.glob(os.path.join(a.workdir, "sim_eval", "step_*", "*.gif")))  # `python -m xvla_jax.sim.eval`
+    if gifs:
+        rel = [os.path.relpath(g, out) for g in gifs[-MAX_GIFS:]]
+        sections.append(("Simulation rollouts (sim_eval)", rel, f"{len(gifs)} GIFs, the newest {len(rel)} shown"))
     if not sections:
         raise FileNotFoundError(f"{a.workdir}: neither metrics.jsonl nor a checkpoint to plot")
     summary["page"] = write_page(out, f"xvla_jax run {os.path.abspath(a.workdir)}", sections, _other_outputs(a.workdir))
