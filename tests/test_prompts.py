@@ -111,3 +111,61 @@ def test_format_table_lists_the_ranking():
     }
     text = prompts.format_table(res)
     assert "1    b" in text and "2    (fresh row)" in text and "retrieval=/r.json" in text
+
+
+@pytest.mark.slow  # ~20 s on 2 shared cores: compiles the micro model's loss
+def test_retrieve_end_to_end_on_lerobot_shots(tmp_path, monkeypatch):
+    """retrieve() glue on a micro model and a LeRobot dataset: every row scored on the same shots, JSON written."""
+    from flax import nnx
+    from training_fixtures import micro_config
+
+    from xvla_jax import plot
+    from xvla_jax.data import lerobot_writer, tokenizer
+    from xvla_jax.models import xvla
+
+    rng = np.random.default_rng(0)
+    eps = []
+    for e in range(3):
+        T = 12
+        act = np.concatenate([np.cumsum(rng.normal(0, 0.02, (T, 3)), 0), np.tile([np.pi, 0, 0, 1], (T, 1))], 1)
+        eps.append(
+            {
+                "action": act.astype(np.float32),
+                "observation.images.top": rng.integers(0, 255, (T, 64, 64, 3), dtype=np.uint8),
+                "task": "pick up the cube",
+            }
+        )
+    lerobot_writer.write_dataset(str(tmp_path / "new"), eps, version="v3.0", codec="libx264")
+    tokenizer.train_word_level(["pick up the cube"], str(tmp_path / "tok"))
+    dom = {
+        "name": "new",
+        "tfds_name": "new",
+        "data_dir": str(tmp_path),
+        "domain_id": 3,
+        "format": "lerobot",
+        "main_camera": "observation.images.top",
+        "standardize": "ee_euler",
+        "qdur": 0.2,
+    }
+    (tmp_path / "data_config.json").write_text(json.dumps({"domains": [dom], "tokenizer_path": str(tmp_path / "tok")}))
+    cfg = micro_config()
+    with nnx.use_eager_sharding(False):
+        model = xvla.XVLA(cfg, rngs=nnx.Rngs(0))
+    meta = {
+        "model": cfg.to_dict(),
+        "step": 7,
+        "tokenizer": str(tmp_path / "tok"),
+        "data": {"chunk_len": 30},
+        "domains": {"a": {"domain_id": 0}, "b": {"domain_id": 1}, "c": {"domain_id": 2}},
+    }
+    monkeypatch.setattr(plot, "restore", lambda workdir, step: (model, meta))
+    res = prompts.retrieve(
+        str(tmp_path / "pre"), str(tmp_path), shots=2, frames=4, seeds=2, out=str(tmp_path / "r.json")
+    )
+    losses = [r["loss"] for r in res["ranking"]]
+    assert [r["domain"] for r in res["ranking"]] and sorted(losses) == losses and len(set(losses)) == 4
+    assert {r["domain"] for r in res["ranking"]} == {"a", "b", "c", prompts.FRESH}
+    assert res["shots"] == {"batches": 2, "samples": 8, "seeds": 2} and res["init_step"] == 7
+    assert res["copy_domains"] == {"3": res["best"]["domain_id"]} and res["best"]["domain"] != prompts.FRESH
+    with open(tmp_path / "r.json") as f:
+        assert json.load(f)["ranking"] == res["ranking"]
