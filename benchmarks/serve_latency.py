@@ -48,6 +48,7 @@ def main(argv=None) -> dict:
     p.add_argument("--requests-per-client", type=int, default=20)
     p.add_argument("--window-ms", type=float, default=5.0, help="batching window (sweep)")
     p.add_argument("--max-batch", type=int, default=16, help="largest batch (sweep)")
+    p.add_argument("--hold-ms", type=float, default=25.0, help="batching hold for arrived requests (sweep)")
     p.add_argument("--modes", default="lock,batch", help="sweep modes: lock (unbatched), batch")
     p.add_argument("--transport", choices=("http", "inprocess"), default="http",
                    help="sweep clients: processes over HTTP, or threads calling the server's policy path directly "
@@ -217,25 +218,30 @@ def _sweep(args, pol, server) -> dict:
     counts = [int(c) for c in args.sweep.split(",")]
     rows = []
     for mode in args.modes.split(","):
-        cfg = batching.BatchConfig(window_ms=args.window_ms, max_batch=args.max_batch) if mode == "batch" else None
+        cfg = (batching.BatchConfig(window_ms=args.window_ms, max_batch=args.max_batch, hold_ms=args.hold_ms)
+               if mode == "batch" else None)
         t = time.perf_counter()
         app = server.create_app(pol, warmup_steps=(args.steps,), batching=cfg)
         t_warm = time.perf_counter() - t
         with server.BackgroundServer(app) as srv:
             for n in counts:
                 batches_before = len(app.state.batcher.batch_sizes) if app.state.batcher else 0
+                cpu0 = time.process_time()  # this process: the server (and, in process, the client threads)
                 if args.transport == "http":
                     lat, wall = _closed_loop(srv, args, n)
                 else:
                     lat, wall = _in_process_loop(pol, app.state.batcher, args, n)
+                cpu_ms = 1e3 * (time.process_time() - cpu0) / len(lat)
                 sizes = app.state.batcher.batch_sizes[batches_before:] if app.state.batcher else [1]
                 row = {"mode": mode, "clients": n, "requests": len(lat), "throughput_rps": round(len(lat) / wall, 2),
                        "p50_ms": round(float(np.percentile(lat, 50)), 1),
                        "p95_ms": round(float(np.percentile(lat, 95)), 1),
-                       "mean_batch": round(float(np.mean(sizes)), 2), "warmup_s": round(t_warm, 1)}
+                       "mean_batch": round(float(np.mean(sizes)), 2), "server_cpu_ms_per_request": round(cpu_ms, 2),
+                       "warmup_s": round(t_warm, 1), "load_avg_1m": round(os.getloadavg()[0], 1)}
                 rows.append(row)
                 print(f"{mode:5s} clients {n:3d}: {row['throughput_rps']:7.1f} req/s  p50 {row['p50_ms']:7.1f} ms  "
-                      f"p95 {row['p95_ms']:7.1f} ms  mean batch {row['mean_batch']:.2f}", flush=True)
+                      f"p95 {row['p95_ms']:7.1f} ms  mean batch {row['mean_batch']:5.2f}  server CPU "
+                      f"{cpu_ms:5.1f} ms/request  (load {row['load_avg_1m']})", flush=True)
         if app.state.batcher:
             app.state.batcher.close()
     ratios = {}
@@ -249,7 +255,7 @@ def _sweep(args, pol, server) -> dict:
     import jax
 
     return {"rows": rows, "ratios": ratios, "transport": args.transport, "variant": args.variant, "steps": args.steps,
-            "window_ms": args.window_ms, "max_batch": args.max_batch, "backend": jax.default_backend(),
+            "window_ms": args.window_ms, "max_batch": args.max_batch, "hold_ms": args.hold_ms, "backend": jax.default_backend(),
             "cpu_count": os.cpu_count(), "load_avg": os.getloadavg()}
 
 

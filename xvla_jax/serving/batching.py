@@ -7,8 +7,11 @@
 Each request is preprocessed in its caller's thread (the server's worker threads, so image resizing and
 tokenization run in parallel), then queued. One worker thread takes the first queued request, waits up to
 `window_ms` for more (or until `max_batch`), and samples the batch in one call, padded to the next power of two
-so at most log2(max_batch) + 1 executables exist per step count. Requests asking for different `steps` in one
-window are sampled in separate calls.
+so at most log2(max_batch) + 1 executables exist per step count. Past the window it keeps waiting, up to
+`hold_ms` after the first request, while requests that already arrived are still being decoded or preprocessed
+(`incoming()`): closed-loop clients all come back right after a batch, and without the hold the batch would
+close on whichever got through preprocessing first. Requests asking for different `steps` in one window are
+sampled in separate calls.
 
 Noise: every request gets its own PRNG key, `jax.random.key(seed)` when it names a seed, else the next key of
 the policy's stream; the keyed sampler draws each sample's noise from its key alone, so a request's actions do
@@ -18,6 +21,7 @@ not depend on what it was batched with, and a lone request draws exactly what `P
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import logging
 import queue
@@ -41,11 +45,13 @@ class BatchConfig:
 
     window_ms: float = 5.0  # after the first request of a batch arrives, wait at most this long for more
     max_batch: int = 16  # sample at once at most this many requests
+    hold_ms: float = 25.0  # ... and up to this long for requests already arrived but still being preprocessed
 
     def __post_init__(self):
-        if self.window_ms < 0 or self.max_batch < 1:
+        if self.window_ms < 0 or self.max_batch < 1 or self.hold_ms < self.window_ms:
             raise ValueError(
-                f"BatchConfig: window_ms ({self.window_ms}) must be >= 0 and max_batch ({self.max_batch}) >= 1"
+                f"BatchConfig: window_ms ({self.window_ms}) must be >= 0, max_batch ({self.max_batch}) >= 1 and "
+                f"hold_ms ({self.hold_ms}) >= window_ms"
             )
 
     @property
@@ -78,6 +84,8 @@ class Batcher:
         self.policy, self.config = policy, config
         self._queue: queue.Queue[_Request | None] = queue.Queue()
         self._stream_lock = threading.Lock()  # the policy's noise stream advances once per unseeded request
+        self._incoming = 0  # requests between arrival and queueing (decode, preprocess), under _count_lock
+        self._count_lock = threading.Lock()
         self._thread = threading.Thread(target=self._loop, name="xvla-batcher", daemon=True)
         self._closed = False
         self.batch_sizes: list[int] = []  # requests per sampler call (the benchmark reads it)
@@ -91,6 +99,17 @@ class Batcher:
                 self.policy.warmup(n, b, keyed=True)
                 log.info("batcher: warmed steps=%d batch=%d in %.1fs", n, b, time.perf_counter() - t)
 
+    @contextlib.contextmanager
+    def incoming(self):
+        """Mark a request as arrived while it is decoded (the server wraps its parsing and `submit` in this)."""
+        with self._count_lock:
+            self._incoming += 1
+        try:
+            yield
+        finally:
+            with self._count_lock:
+                self._incoming -= 1
+
     def submit(
         self, observation: Mapping[str, Any], *, steps: int = 10, seed: int | None = None
     ) -> concurrent.futures.Future:
@@ -100,16 +119,17 @@ class Batcher:
         """
         if self._closed:
             raise RuntimeError("Batcher.submit: the batcher is closed")
-        t0 = time.perf_counter()
-        obs, doms = self.policy.preprocess([observation])
-        if seed is not None:
-            key = jax.random.key(int(seed))
-        else:
-            with self._stream_lock:
-                key = self.policy.next_rng()
-        req = _Request(obs, doms[0], int(steps), key, concurrent.futures.Future(), 1e3 * (time.perf_counter() - t0))
-        req.t_queued = time.perf_counter()
-        self._queue.put(req)
+        with self.incoming():
+            t0 = time.perf_counter()
+            obs, doms = self.policy.preprocess([observation])
+            if seed is not None:
+                key = jax.random.key(int(seed))
+            else:
+                with self._stream_lock:
+                    key = self.policy.next_rng()
+            ms = 1e3 * (time.perf_counter() - t0)
+            req = _Request(obs, doms[0], int(steps), key, concurrent.futures.Future(), ms, time.perf_counter())
+            self._queue.put(req)
         return req.future
 
     def close(self, timeout: float = 10.0) -> None:
@@ -126,12 +146,16 @@ class Batcher:
             if first is None:
                 return
             batch, stop = [first], False
-            deadline = time.perf_counter() + self.config.window_ms / 1e3
+            t_first = time.perf_counter()
+            deadline, hold = t_first + self.config.window_ms / 1e3, t_first + self.config.hold_ms / 1e3
             while len(batch) < self.config.max_batch:
-                try:
-                    item = self._queue.get(timeout=max(0.0, deadline - time.perf_counter()))
-                except queue.Empty:
+                now = time.perf_counter()
+                if now >= deadline and (self._incoming == 0 or now >= hold):
                     break
+                try:  # past the window: poll while arrived requests are still being preprocessed
+                    item = self._queue.get(timeout=deadline - now if now < deadline else 5e-4)
+                except queue.Empty:
+                    continue
                 if item is None:
                     stop = True
                     break

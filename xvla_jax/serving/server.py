@@ -234,13 +234,16 @@ def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr
 
     def act(body: bytes) -> JSONResponse:
         t0 = time.perf_counter()
-        items, batched = _parse_body(body, limits, encoded_bgr)
-        t1 = time.perf_counter()
         try:
             if batcher is not None:
-                futures = [batcher.submit(obs, steps=steps, seed=seed) for obs, steps, seed in items]
+                with batcher.incoming():  # arrived: an open batch waits for it while it is decoded
+                    items, batched = _parse_body(body, limits, encoded_bgr)
+                    t1 = time.perf_counter()
+                    futures = [batcher.submit(obs, steps=steps, seed=seed) for obs, steps, seed in items]
                 results = [f.result() for f in futures]
             else:
+                items, batched = _parse_body(body, limits, encoded_bgr)
+                t1 = time.perf_counter()
                 results = [run_locked(obs, steps, seed) for obs, steps, seed in items]
         except _policy.PolicyInputError as e:
             raise RequestError(str(e)) from None
