@@ -178,7 +178,7 @@ def test_user_error_is_one_line_exit_2(capsys, monkeypatch):
         user_errors.run(bad, prog="xvla_jax.train")
     assert e.value.code == 2
     err = capsys.readouterr().err.splitlines()
-    assert err[0] == "xvla_jax.train: error: dataset 'x': no split 'test'" and "Traceback" not in "".join(err)
+    assert err == ["xvla_jax.train: error (--debug or XVLA_DEBUG=1 for the traceback): dataset 'x': no split 'test'"]
     with pytest.raises(KeyError):
         user_errors.run(bad, prog="p", debug=True)
     monkeypatch.setenv(user_errors.DEBUG_ENV, "1")
@@ -207,8 +207,9 @@ def test_eval_cli_damaged_step_is_one_line(tiny_two_steps, tmp_path, capsys):
         _eval.main(["--workdir", wd, "--step", "2"])
     assert e.value.code == 2
     # (pytest may print unraisable-exception warnings of earlier tests on stderr too)
-    first, = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("xvla_jax.eval: error:")]
-    assert first.startswith(f"xvla_jax.eval: error: checkpoint step 2 in {wd}/checkpoints cannot be restored")
+    first, = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("xvla_jax.eval: error")]
+    assert f"error (--debug or XVLA_DEBUG=1 for the traceback): checkpoint step 2 in {wd}/checkpoints cannot be " \
+           "restored" in first
     assert first.endswith("(intact steps: [1]; pass --step 1)")
 
 

@@ -689,10 +689,14 @@ def _parse_flags(argv):
 
     try:
         return flags.FLAGS(argv)
-    except flags.Error as e:
-        if user_errors.debug_enabled("--debug" in argv):
+    except (flags.Error, AttributeError, KeyError, TypeError, ValueError) as e:  # ml_collections: an unknown key
+        if user_errors.debug_enabled("--debug" in argv):  # is an AttributeError, a bad value a TypeError
             raise
-        print(f"xvla_jax.train: error: {e}", file=sys.stderr, flush=True)
+        what = "" if isinstance(e, flags.Error) else (
+            f"a --config.* override does not fit the config ({type(e).__name__}: {user_errors.message(e)}); every "
+            f"key is listed in configs/common.py; ")
+        print(user_errors.report(ValueError(what or str(e)), "xvla_jax.train").rstrip("; "), file=sys.stderr,
+              flush=True)
         sys.exit(user_errors.EXIT_USER_ERROR)
 
 

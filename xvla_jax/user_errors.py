@@ -53,8 +53,8 @@ def message(e: BaseException) -> str:
 
 
 def report(e: BaseException, prog: str) -> str:
-    """`<prog>: error: <message>` (the message's own detail lines follow it)."""
-    return f"{prog}: error: {message(e)}"
+    """`<prog>: error: <message>`: the message comes last, so it is the last line a user (or a log tail) sees."""
+    return f"{prog}: error (--debug or {DEBUG_ENV}=1 for the traceback): {message(e)}"
 
 
 def run(fn: Callable[[], Any], *, prog: str, debug: bool = False) -> Any:
@@ -65,5 +65,4 @@ def run(fn: Callable[[], Any], *, prog: str, debug: bool = False) -> Any:
         return fn()
     except user_error_types() as e:
         print(report(e, prog), file=sys.stderr, flush=True)
-        print(f"({prog}: --debug or {DEBUG_ENV}=1 shows the traceback)", file=sys.stderr, flush=True)
         sys.exit(EXIT_USER_ERROR)

@@ -1,0 +1,303 @@
+"""Reliability end to end (slow): two CLI runs on one workdir, resume / eval / serve after each kind of damage,
+SIGKILL at 10 random moments (async saves included) then a bit-identical resume, SIGTERM during restore and
+compile, user errors of the CLI (one line, exit code 2), training on one's own dataset from the command line.
+
+This module is also the config file of its CLI runs: `--config tests/test_reliability_slow.py:steps=N`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+if HERE not in sys.path:  # loaded by ml_collections as a config file too
+    sys.path.insert(0, HERE)
+
+from test_reliability import DAMAGE, _quat, damage
+from training_fixtures import train_config
+
+from xvla_jax import checkpoint, train
+
+pytestmark = pytest.mark.slow
+
+
+def get_config(arg: str | None = None):
+    """The micro model on fake data (CLI runs of these tests): `:steps=N,every=K`."""
+    from configs import common
+
+    a = common.parse_arg(arg, steps=8, every=2)
+    return train_config(num_steps=a.steps, **{"checkpoint.every": a.every})
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compile_cache(tmp_path_factory):
+    # identical train steps across main() calls and CLI subprocesses are compiled once (this module only)
+    d = str(tmp_path_factory.mktemp("jax_cache"))
+    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    jax.config.update("jax_compilation_cache_dir", d)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = d
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    yield
+    jax.config.update("jax_compilation_cache_dir", old[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
+    os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
+    os.environ.pop("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", None)
+
+
+def _cmd(workdir: str, *extra: str, steps: int = 8, every: int = 2) -> list[str]:
+    return [sys.executable, "-m", "xvla_jax.train", "--config", f"{__file__}:steps={steps},every={every}",
+            "--workdir", workdir, *extra]
+
+
+def _env(**kw) -> dict:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1", **kw)
+    env.pop("XVLA_DEBUG", None)
+    return env
+
+
+def _run(cmd: list[str], **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, check=False, **kw)
+
+
+def _jsonl(path: str) -> list[dict]:
+    with open(path) as f:
+        return [json.loads(ln) for ln in f]
+
+
+def _params(workdir: str, step: int | None = None):
+    p, meta = checkpoint.restore_params(workdir, step)
+    return meta["step"], jax.tree.leaves(p)
+
+
+def _same(a, b) -> bool:
+    return all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+# ----------------------------------------------------------------------------------------------- two runs
+def test_two_cli_runs_on_one_workdir(tmp_path):
+    wd = str(tmp_path / "wd")
+    first = subprocess.Popen(_cmd(wd, steps=300, every=50), cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in first.stdout:
+            if "train step compiled" in line:
+                break
+        t0 = time.time()
+        second = _run(_cmd(wd, steps=300, every=50), cwd=ROOT, env=_env(), capture_output=True, text=True,
+                                timeout=120)
+        assert second.returncode == 2, second.stderr[-2000:]
+        err = [ln for ln in second.stderr.splitlines() if ln.strip()]
+        assert "Traceback" not in second.stderr, second.stderr
+        assert f"is in use by another training run: pid {first.pid} on host" in err[-1]
+        assert time.time() - t0 < 60
+        rest = first.stdout.read()
+        assert first.wait(timeout=300) == 0, rest[-3000:]
+    finally:
+        if first.poll() is None:
+            first.kill()
+    steps = [row["step"] for row in _jsonl(os.path.join(wd, "metrics.jsonl"))]
+    assert steps == sorted(steps) and len(steps) == len(set(steps)) and steps[-1] == 300
+    assert checkpoint.latest_step(wd) == 300
+    assert not [d for d in os.listdir(os.path.join(wd, "checkpoints")) if "tmp" in d]
+
+
+# ----------------------------------------------------------------------------------------------- damage
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A 4-step fake-data run with checkpoints at 2 and 4, and the same run continued to 6 steps."""
+    base = str(tmp_path_factory.mktemp("trained") / "wd")
+    train.main(train_config(num_steps=4, **{"eval.num_batches": 1}), base)
+    full = str(tmp_path_factory.mktemp("full") / "wd")
+    train.main(train_config(num_steps=6), full)
+    return base, _params(full)
+
+
+@pytest.mark.parametrize("kind", DAMAGE)
+def test_damaged_latest_step_resume_eval_serve(trained, tmp_path, kind, capsys, caplog):
+    from data_fixtures import synthetic_dict
+
+    from xvla_jax import eval as _eval
+    from xvla_jax import serve
+
+    base, (full_step, full_params) = trained
+    wd = str(tmp_path / "wd")
+    shutil.copytree(base, wd)
+    damage(os.path.join(wd, "checkpoints", "4"), kind)
+    # eval: the newest intact step, with a warning; the damaged step by name: one clear error
+    res = _eval.evaluate_workdir(wd)
+    assert res["step"] == 2 and np.isfinite(res["l1"]["mean"])
+    assert "checkpoint step 4" in caplog.text and "falling back to step 2" in caplog.text
+    with pytest.raises(checkpoint.CheckpointDamagedError, match=r"step 4 .*\(intact steps: \[2\]; pass --step 2\)"):
+        _eval.evaluate_workdir(wd, 4)
+    # serve: the same
+    pol = serve.load_policy(wd, tokenizer=synthetic_dict()["tokenizer_path"])
+    assert pol.meta["step"] == 2
+    with pytest.raises(checkpoint.CheckpointDamagedError, match=r"intact steps: \[2\]"):
+        serve.load_policy(wd, 4, tokenizer=synthetic_dict()["tokenizer_path"])
+    # resume: from step 2, the damaged step moved aside (not deleted), and the same params as never damaged
+    capsys.readouterr()
+    out = train.main(train_config(num_steps=6), wd)
+    said = capsys.readouterr().out
+    assert out["step"] == 6 and "resuming from step 2 instead" in said and "cannot be restored" in said
+    assert os.path.isdir(os.path.join(wd, checkpoint.DAMAGED_DIRNAME, "4"))
+    step, params = _params(wd)
+    assert step == full_step == 6 and _same(params, full_params)
+
+
+# ----------------------------------------------------------------------------------------------- SIGKILL
+def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
+    """10 kills: during start-up, restore, steps and async saves (a save every step); params at the end are
+    bit-identical to an uninterrupted run."""
+    steps = 60
+    ref = str(tmp_path / "ref")
+    r = _run(_cmd(ref, steps=steps, every=1), cwd=ROOT, env=_env(), capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    wd = str(tmp_path / "wd")
+    rng = random.Random(12)
+    table = []
+    for k in range(10):
+        before = checkpoint.latest_step(wd) if os.path.isdir(wd) else None
+        p = subprocess.Popen(_cmd(wd, steps=steps, every=1), cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, text=True)
+        if k % 3 == 0:  # start-up: imports, mesh, lock, restore
+            time.sleep(rng.uniform(0.5, 6.0))
+            moment = "start-up"
+        else:  # in the loop, between and during the per-step async saves
+            for line in p.stdout:
+                if "train step compiled" in line:
+                    break
+            time.sleep(rng.uniform(0.0, 1.5))
+            moment = "loop"
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        after = checkpoint.latest_step(wd) if os.path.isdir(os.path.join(wd, "checkpoints")) else None
+        tmp_left = [d for d in os.listdir(os.path.join(wd, "checkpoints")) if "tmp" in d] if after is not None else []
+        table.append((k, moment, before, after, len(tmp_left)))
+        assert after is None or before is None or after >= before
+    print("\nkill | moment | latest before | latest after | tmp dirs left")
+    for row in table:
+        print(" | ".join(map(str, row)))
+    r = _run(_cmd(wd, steps=steps, every=1), cwd=ROOT, env=_env(), capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert _params(wd)[0] == _params(ref)[0] == steps
+    assert _same(_params(wd)[1], _params(ref)[1])
+    assert any(row[3] is not None and row[3] > 0 for row in table)  # some kills came after saves
+
+
+# ----------------------------------------------------------------------------------------------- SIGTERM
+@pytest.mark.parametrize("where", ["restore", "compile"])
+def test_sigterm_during_restore_or_compile(trained, tmp_path, monkeypatch, capsys, where):
+    from xvla_jax.training import step as _step
+
+    wd = str(tmp_path / "wd")
+    shutil.copytree(trained[0], wd)
+    target = (checkpoint.Manager, "restore_newest") if where == "restore" else (_step, "compile_train_step")
+    original = getattr(*target)
+
+    def sigterm_then(*a, **k):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)
+        return original(*a, **k)
+
+    monkeypatch.setattr(*target, sigterm_then)
+    out = train.main(train_config(num_steps=6), wd)
+    assert out["interrupted"] and out["step"] == 4
+    assert "nothing was lost (the newest checkpoint is still step 4)" in capsys.readouterr().out
+    assert checkpoint.latest_step(wd) == 4 and sorted(os.listdir(os.path.join(wd, "checkpoints"))) == ["2", "4"]
+
+
+def test_sigterm_cli_during_startup(tmp_path):
+    p = subprocess.Popen(_cmd(str(tmp_path / "wd")), cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    for line in p.stdout:
+        if line.startswith("workdir:"):  # set-up done, compile next
+            break
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0 and "Traceback" not in err, err[-3000:]
+    assert "SIGTERM during start-up, before training began: exiting; nothing was lost (no checkpoint yet)" in out
+
+
+# ----------------------------------------------------------------------------------------------- user errors
+def test_cli_user_errors_one_line_exit_2(tmp_path):
+    wd = str(tmp_path / "wd")
+    r = _run(_cmd(wd, "--config.num_steps=-1", "--config.checkpoint.every=-5"), cwd=ROOT, env=_env(),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "config.num_steps=-1: expected >= 1" in lines[0], r.stderr
+    assert "config.checkpoint.every=-5" in lines[0]
+    r = _run(_cmd(wd, "--config.num_steps=-1", "--debug"), cwd=ROOT, env=_env(), capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode != 0 and "Traceback" in r.stderr
+    r = _run(_cmd(wd, "--config.optimizer.lr_typo=1"), cwd=ROOT, env=_env(), capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "lr_typo" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cli_nan_error_mode_message_is_last_line(tmp_path):
+    from data_fixtures import step, synthetic_dict, write_custom
+
+    nan = _quat(12)
+    nan[4] = np.r_[np.nan, 0, 0.3, 0, 0, 0, 1, 0]
+    d = write_custom("nan_error", [[step(a) for a in nan]] * 3)
+    spec = {"name": "n", "tfds_name": "nan_error", "data_dir": d, "domain_id": 0, "standardize": "ee_quat",
+            "eval_fraction": 0.0, "qdur": 0.3, "control_hz": 10.0, "on_bad_values": "error"}
+    r = _run(_cmd(str(tmp_path / "wd"), "--config.fake_data=False", "--config.skips.scan_episodes=0",
+                            f"--config.data.domains_json={json.dumps([spec])}",
+                            f"--config.data.tokenizer_path={synthetic_dict()['tokenizer_path']}"),
+                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2, r.stderr[-3000:]
+    last = [ln for ln in r.stderr.splitlines() if ln.strip()][-1]
+    assert "key 'action' has NaN/Inf (first at step 4, dim 0)" in last and "Traceback" not in r.stderr
+
+
+# ----------------------------------------------------------------------------------------------- own dataset
+def test_train_on_own_dataset_from_cli_with_skip_totals(tmp_path):
+    """`--config.data.domains_json` on a dataset with NaN, empty, one-step and nearly static episodes: totals at
+    start-up, a loud warning, counts in the checkpoint meta and the metrics; then eval of it."""
+    from data_fixtures import step, synthetic_dict, write_custom
+
+    from xvla_jax import eval as _eval
+
+    nan = _quat(12)
+    nan[4] = np.r_[np.nan, 0, 0.3, 0, 0, 0, 1, 0]
+    eps = [_quat(12), nan, [], _quat(1), _quat(40, moving={5, 20, 30}), _quat(12, x0=3.0), _quat(40, moving={2}),
+           _quat(12, x0=1.0), _quat(12, x0=2.0)]
+    d = write_custom("own", [[step(a) for a in e] for e in eps])
+    spec = {"name": "mine", "tfds_name": "own", "data_dir": d, "domain_id": 1, "standardize": "ee_quat",
+            "eval_fraction": 0.2, "qdur": 0.3, "control_hz": 10.0}
+    wd = str(tmp_path / "wd")
+    r = _run(_cmd(wd, "--config.fake_data=False", f"--config.data.domains_json={json.dumps([spec])}",
+                            f"--config.data.tokenizer_path={synthetic_dict()['tokenizer_path']}",
+                            "--config.data.frames_per_episode=2", "--config.data.shuffle_window=8",
+                            "--config.skips.max_share=0.3", "--config.eval.num_batches=1",
+                            "--config.eval.frames_per_episode=3", steps=4),
+                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "data skips (start-up scan of the first 64 episodes): mine: 3 of 7 episodes skipped" in r.stdout
+    assert "WARNING: dataset 'mine' loses 43% of its episodes" in r.stdout
+    assert "data skips (read so far, step 4): mine:" in r.stdout
+    with checkpoint.Manager(wd, read_only=True) as m:
+        meta = m.meta(4)
+    assert meta["data_skips"]["scan"]["mine"]["skipped"] == {"bad_values": 1, "empty": 1, "one_step": 1}
+    assert meta["data_skips"]["running"]["mine"]["episodes"] > 0
+    rows = _jsonl(os.path.join(wd, "metrics.jsonl"))
+    assert any("data/skips/mine/episode_share" in row for row in rows)
+    res = _eval.evaluate_workdir(wd)  # the held-out episodes: fewer frames than one eval batch, still evaluated
+    assert set(res["l1"]) == {"mine", "mean"} and np.isfinite(res["l1"]["mine"])
