@@ -311,3 +311,23 @@ def test_remat_gives_the_same_values_and_gradients(inputs):
     for a, b in zip(jax.tree.leaves(grads[0][1]), jax.tree.leaves(grads[1][1])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4)  # recompute reorders sums
     assert remat.vision.stage1.remat and not plain.vision.stage1.remat
+
+
+@pytest.mark.parametrize("padding", [0, 1])
+def test_depthwise_conv_paths_agree_in_value_and_gradient(padding):
+    """The CPU formulation (shifted multiply-adds) and XLA's grouped convolution compute the same conv."""
+    x = jax.random.normal(jax.random.key(0), (2, 9, 11, 6))
+    k = jax.random.normal(jax.random.key(1), (3, 3, 1, 6))
+    outs = {}
+    for impl in davit.DEPTHWISE_IMPLS:
+        def f(x, k, impl=impl):
+            return davit.depthwise_conv(x, k, padding, impl=impl)
+
+        y = f(x, k)
+        g = jax.grad(lambda x, k: jnp.sum(jnp.sin(f(x, k))), argnums=(0, 1))(x, k)
+        outs[impl] = (y, *g)
+    assert outs["shifted"][0].shape == (2, 9 + 2 * padding - 2, 11 + 2 * padding - 2, 6)
+    for a, b in zip(outs["shifted"], outs["xla"]):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="impl='nope'"):
+        davit.depthwise_conv(x, k, padding, impl="nope")

@@ -124,64 +124,7 @@ def test_drop_path_rates_match(models):
                 assert ours[i][j][k] == pytest.approx(ref, abs=1e-7), (i, j, k)
 
 
-# -- the whole policy: native Florence-2 + a PyTorch SoftPromptedTransformer (REFERENCE §1.2), LeRobot layout -------
-
-class _TorchDomainLinear(torch.nn.Module):
-    def __init__(self, din, dout, k):
-        super().__init__()
-        self.din, self.dout = din, dout
-        self.fc = torch.nn.Embedding(k, din * dout)
-        self.bias = torch.nn.Embedding(k, dout)
-
-    def forward(self, x, d):
-        return x @ self.fc(d).view(-1, self.din, self.dout) + self.bias(d)[:, None]
-
-
-class _TorchBlock(torch.nn.Module):
-    def __init__(self, d, heads):
-        super().__init__()
-        self.heads = heads
-        self.norm1, self.norm2 = torch.nn.LayerNorm(d), torch.nn.LayerNorm(d)
-        self.attn = torch.nn.Module()
-        self.attn.qkv, self.attn.proj = torch.nn.Linear(d, 3 * d), torch.nn.Linear(d, d)
-        self.mlp = torch.nn.Module()
-        self.mlp.fc1, self.mlp.fc2 = torch.nn.Linear(d, 4 * d), torch.nn.Linear(4 * d, d)
-
-    def forward(self, x):
-        b, s, d = x.shape
-        q, k, v = self.attn.qkv(self.norm1(x)).reshape(b, s, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        a = torch.nn.functional.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, s, d)
-        x = x + self.attn.proj(a)
-        h = torch.nn.functional.gelu(self.mlp.fc1(self.norm2(x)), approximate="tanh")
-        return x + self.mlp.fc2(h)
-
-
-class _TorchSoftPromptedTransformer(torch.nn.Module):
-    def __init__(self, t):
-        super().__init__()
-        d, k = t.hidden_size, t.num_domains
-        self.t = t
-        self.blocks = torch.nn.ModuleList(_TorchBlock(d, t.num_heads) for _ in range(t.depth))
-        self.vlm_proj, self.aux_visual_proj = torch.nn.Linear(t.vl_dim, d), torch.nn.Linear(t.vl_dim, d)
-        self.pos_emb = torch.nn.Parameter(0.02 * torch.randn(1, t.max_len_seq, d))
-        self.norm = torch.nn.LayerNorm(d)
-        self.action_encoder = _TorchDomainLinear(t.dim_action + t.dim_time + t.dim_proprio, d, k)
-        self.action_decoder = _TorchDomainLinear(d, t.dim_action, k)
-        self.soft_prompt_hub = torch.nn.Embedding(k, t.len_soft_prompts * d)
-
-    def forward(self, domain_id, vlm_features, aux_visual_inputs, action_with_noise, proprio, t):
-        b, n = action_with_noise.shape[:2]
-        half = self.t.dim_time // 2
-        freqs = torch.exp(-np.log(100.0) * torch.arange(half, dtype=torch.float32) / half)
-        temb = torch.cat([torch.cos(t[:, None] * freqs), torch.sin(t[:, None] * freqs)], -1)
-        tok = torch.cat([action_with_noise, proprio[:, None].expand(b, n, -1), temb[:, None].expand(b, n, -1)], -1)
-        x = torch.cat([self.action_encoder(tok, domain_id), self.vlm_proj(vlm_features),
-                       self.aux_visual_proj(aux_visual_inputs)], 1)
-        x = x + self.pos_emb[:, :x.shape[1]]
-        x = torch.cat([x, self.soft_prompt_hub(domain_id).view(b, self.t.len_soft_prompts, -1)], 1)
-        for blk in self.blocks:
-            x = blk(x)
-        return self.action_decoder(self.norm(x[:, :n]), domain_id)
+# -- the whole policy: native Florence-2 + the PyTorch SoftPromptedTransformer of `xvla_jax.peers.torch_xvla` ----
 
 
 def test_whole_policy_matches_torch_after_conversion(models):
@@ -195,14 +138,11 @@ def test_whole_policy_matches_torch_after_conversion(models):
     fields = {k: (list(v) if isinstance(v, tuple) else v) for k, v in enc.cfg.to_dict().items()}
     cfg = _config.variant("tiny", encoder={"kind": "florence2", **fields}, image_size=64, text_len=TEXT_LEN,
                           num_views=2)
+    from xvla_jax.peers import torch_xvla
+
     torch.manual_seed(1)
-    tt = _TorchSoftPromptedTransformer(cfg.transformer).eval()
-    with torch.no_grad():
-        for name, p in tt.named_parameters():
-            if "norm" in name:
-                p.copy_((1.0 if name.endswith("weight") else 0.0) + 0.1 * torch.randn_like(p))
-            elif name.endswith("bias") or name.endswith("bias.weight"):
-                p.copy_(0.05 * torch.randn_like(p))
+    tt = torch_xvla.SoftPromptedTransformer(cfg.transformer).eval()
+    torch_xvla.perturb(tt)
     sd = {f"model.vlm.{k}": v.numpy() for k, v in tm.state_dict().items() if not k.startswith("language_model.decoder.")}
     sd.update({f"model.transformer.{k}": v.detach().numpy() for k, v in tt.state_dict().items()})
     params, how = convert.convert_tensors(sd, cfg)
@@ -243,3 +183,50 @@ def test_whole_policy_matches_torch_after_conversion(models):
         a_hat[..., [9, 19]] = torch.sigmoid(a_hat[..., [9, 19]])
     print("whole policy max abs diff", float(np.abs(np.asarray(got) - a_hat.numpy()).max()))
     np.testing.assert_allclose(np.asarray(got), a_hat.numpy(), atol=ATOL, rtol=0)
+
+
+def test_reference_policy_matches_ours_in_train_loss_and_sampling():
+    """`peers.torch_xvla.build` (what benchmarks/peer_speed.py times) holds the same policy: loss and chunks agree."""
+    from xvla_jax import batch as _batch
+    from xvla_jax.models import config as _config
+    from xvla_jax.models import xvla
+    from xvla_jax.peers import torch_xvla
+
+    enc = dict(kind="florence2", size="tiny", window_size=4, dropout=0.1, attention_dropout=0.1,
+               activation_dropout=0.1, drop_path_rate=0.1)
+    cfg = _config.variant("tiny", encoder=enc, image_size=64, text_len=TEXT_LEN, num_views=2)
+    tm, params = torch_xvla.build(cfg, seed=3)
+    tm.eval()
+    graphdef, state = nnx.split(xvla.abstract(cfg))
+    nnx.replace_by_pure_dict(state, jax.tree.map(jnp.asarray, params))
+    model = nnx.merge(graphdef, state)
+    r = np.random.default_rng(5)
+    b, tc = 3, cfg.transformer
+    images = r.integers(0, 256, (b, 2, 64, 64, 3), dtype=np.uint8)
+    mask = np.array([[True, True], [True, False], [True, True]])
+    ids = r.integers(0, 1024, (b, TEXT_LEN)).astype(np.int32)
+    proprio = r.standard_normal((b, 20)).astype(np.float32)
+    domain = np.array([0, 3, 1], np.int32)
+    noise = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
+    actions = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
+    actions[..., [9, 19]] = r.integers(0, 2, (b, tc.num_actions, 2))
+    t = np.array([0.1, 0.5, 0.9], np.float32)
+    obs = _batch.Observation(images=jnp.asarray(images), image_mask=jnp.asarray(mask), text_ids=jnp.asarray(ids),
+                             proprio=jnp.asarray(proprio), domain_id=jnp.asarray(domain))
+    T = torch.from_numpy
+    with torch.no_grad():
+        ref_loss = float(tm.compute_loss(T(images), T(mask), T(ids), T(proprio), T(domain), T(actions), T(t), T(noise)))
+    ref = tm.sample_actions(T(images), T(mask), T(ids), T(proprio), T(domain), T(noise), num_steps=3).numpy()
+
+    def our_loss(m, o):
+        from xvla_jax.models import action_space, flow
+
+        x_t = flow.interpolate(jnp.asarray(actions), jnp.asarray(noise), jnp.asarray(t))
+        vl, aux = m.encode_observation(o)
+        pred = m.denoise(o, vl, aux, x_t, jnp.asarray(t))
+        return jnp.mean(action_space.loss("ee6d", pred, jnp.asarray(actions), None, real_dim=20)[0])
+
+    got_loss = float(jax.jit(our_loss)(model, obs))
+    got = jax.jit(lambda m, o, x: m.sample_actions(jax.random.key(0), o, num_steps=3, noise=x))(model, obs, noise)
+    assert got_loss == pytest.approx(ref_loss, rel=1e-5)
+    np.testing.assert_allclose(np.asarray(got), ref, atol=ATOL, rtol=0)

@@ -31,6 +31,38 @@ def drop_path(x: jax.Array, rate, *, train: bool, rng: jax.Array | None) -> jax.
     return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
 
 
+def _depthwise_shifted(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Array:
+    """Depthwise conv as k² shifted multiply-adds over the zero-padded map (`kernel [k, k, 1, C]`)."""
+    k = kernel.shape[0]
+    h, w = x.shape[1] + 2 * padding - k + 1, x.shape[2] + 2 * padding - k + 1
+    xp = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    y = None
+    for i in range(k):
+        for j in range(k):
+            term = xp[:, i:i + h, j:j + w, :] * kernel[i, j, 0]
+            y = term if y is None else y + term
+    return y
+
+
+def _depthwise_xla(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Array:
+    return jax.lax.conv_general_dilated(x, kernel, (1, 1), ((padding, padding), (padding, padding)),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=x.shape[-1])
+
+
+# XLA:CPU lowers grouped convolutions (and their gradients) to a slow generic loop; accelerators (cuDNN, TPU
+# convolution units) run them natively. Both compute the same sums; `impl="auto"` picks by backend at trace time.
+DEPTHWISE_IMPLS = {"shifted": _depthwise_shifted, "xla": _depthwise_xla}
+
+
+def depthwise_conv(x: jax.Array, kernel: jax.Array, padding: int, impl: str = "auto") -> jax.Array:
+    """Stride-1 depthwise conv on NHWC, kernel `[k, k, 1, C]`, symmetric zero padding."""
+    if impl == "auto":
+        impl = "shifted" if jax.default_backend() == "cpu" else "xla"
+    if impl not in DEPTHWISE_IMPLS:
+        raise ValueError(f"depthwise_conv impl={impl!r}; expected 'auto' or one of {sorted(DEPTHWISE_IMPLS)}")
+    return DEPTHWISE_IMPLS[impl](x, kernel, padding)
+
+
 class Conv(nnx.Module):
     """2-D convolution on NHWC with torch-style symmetric padding; kernel `[k, k, in/groups, out]`."""
 
@@ -43,6 +75,9 @@ class Conv(nnx.Module):
 
     def __call__(self, x: jax.Array) -> jax.Array:
         p = self.padding
+        if self.groups == x.shape[-1] and self.stride == 1:
+            y = depthwise_conv(x.astype(self.dtype), self.kernel[...].astype(self.dtype), p)
+            return y + self.bias[...].astype(self.dtype)
         y = jax.lax.conv_general_dilated(
             x.astype(self.dtype), self.kernel[...].astype(self.dtype), (self.stride, self.stride), ((p, p), (p, p)),
             dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=self.groups)

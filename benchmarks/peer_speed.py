@@ -1,0 +1,288 @@
+"""Our train step and sampler against the PyTorch X-VLA (transformers Florence-2 + torch action transformer).
+
+    python benchmarks/peer_speed.py [--shapes a,b] [--dtype float32,bfloat16] [--rounds 2] [--steps 3] [--json]
+
+Both sides hold the same weights (the torch model's state dict through our converter) and run the same inputs.
+Shape a: DaViT 32/64/128/256 × depth 1 (window 7), BART d256 × 2 (vocab 1024), action transformer 256 × 4 with
+8 prompts, one 224-px view, 16 text tokens, chunk 32, batch 8 (8.9M parameters). Shape b: the released 0.9B
+(Florence-2-large + 1024 × 24), 3 views, 50 text tokens, chunk 30, batch `--b-batch` (default 2: two fp32 train
+states of 0.9B do not fit 24 GiB together, so at b the two sides run one after the other in the same process,
+ours first, instead of alternating).
+
+Train step = forward + backward + clip + AdamW (both sides in train mode, dropout on); times are medians of
+`--steps` steady-state steps per round, `--rounds` rounds alternating ours / torch. Compile time is jit lowering +
+XLA compile of the train step. MFU = XLA cost-analysis FLOPs of the step ÷ step time ÷ the measured peak of a
+jitted 2048² fp32 matmul on this machine. With `--json` each result is one JSON line. Needs the `parity` extra.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+SHAPE_A = dict(
+    encoder=dict(kind="florence2", embed_dim=[32, 64, 128, 256], depths=[1, 1, 1, 1], num_heads=[1, 2, 4, 8],
+                 num_groups=[1, 2, 4, 8], window_size=7, projection_dim=256, d_model=256, encoder_layers=2,
+                 encoder_attention_heads=4, encoder_ffn_dim=1024, vocab_size=1024, max_position_embeddings=128),
+    image_size=224, text_len=16, num_views=1,
+    transformer=dict(hidden_size=256, depth=4, num_heads=8, len_soft_prompts=8, num_actions=32, num_domains=30))
+
+
+def _args():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--shapes", default="a,b", help="comma list of a (small Florence-2) and b (0.9B)")
+    p.add_argument("--dtype", default="float32", help="our compute dtypes to time (comma list: float32,bfloat16)")
+    p.add_argument("--batch", type=int, default=8, help="train batch at shape a")
+    p.add_argument("--b-batch", type=int, default=2, help="train batch at shape b")
+    p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--sample-batches", default="1,8")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = all cores)")
+    p.add_argument("--json", action="store_true")
+    return p.parse_args()
+
+
+def _emit(res: dict, as_json: bool) -> None:
+    print(json.dumps(res) if as_json else "  ".join(f"{k}={v}" for k, v in res.items()), flush=True)
+
+
+def model_config(shape: str, dtype: str):
+    from xvla_jax.models import config as mconfig
+
+    if shape == "a":
+        return mconfig.variant("small", dtype=dtype, **SHAPE_A)
+    if shape == "b":
+        return mconfig.variant("0.9b", dtype=dtype)
+    raise ValueError(f"unknown shape {shape!r}; expected 'a' or 'b'")
+
+
+def matmul_peak_flops(n: int = 2048, reps: int = 10) -> float:
+    """FLOP/s of a jitted n×n fp32 matmul (best of `reps`): the roof the MFU figures are measured against."""
+    import jax
+    import jax.numpy as jnp
+
+    x = jnp.ones((n, n), jnp.float32)
+    f = jax.jit(lambda a: a @ a)
+    f(x).block_until_ready()
+    best = min(_timed(lambda: f(x).block_until_ready()) for _ in range(reps))
+    return 2 * n**3 / best
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def _median(xs):
+    xs = sorted(xs)
+    return xs[len(xs) // 2] if len(xs) % 2 else 0.5 * (xs[len(xs) // 2 - 1] + xs[len(xs) // 2])
+
+
+def host_batch(cfg, batch: int, seed: int = 0):
+    """One numpy batch: random images/text/proprio, ee6d-shaped targets with gripper channels in {0, 1}."""
+    import numpy as np
+
+    from xvla_jax.training import fake_data
+
+    b = fake_data.make_batch(cfg, batch, seed, 0, num_domains=cfg.transformer.num_domains)
+    rng = np.random.default_rng(seed)
+    vocab = int(cfg.encoder.get("vocab_size", 51289))
+    text = rng.integers(0, vocab, b.observation.text_ids.shape).astype(np.int32)
+    actions = b.actions.copy()
+    if cfg.action_mode == "ee6d":
+        actions[..., [9, 19]] = rng.integers(0, 2, actions[..., [9, 19]].shape)
+    return b.replace(observation=b.observation.replace(text_ids=text), actions=actions)
+
+
+class Ours:
+    """Our compiled train step and sampler on one device, from given params."""
+
+    def __init__(self, cfg, params, batch: int):
+        import jax
+
+        from xvla_jax import sharding
+        from xvla_jax.training import optimizer, state, step
+
+        self.cfg = cfg
+        mesh = sharding.make_mesh([("data", 1), ("fsdp", 1), ("tensor", 1)], devices=jax.devices()[:1])
+        self.s = state.setup(cfg, optimizer.OptimizerConfig(), mesh, sharding.DEFAULT_RULES)
+        self.state = state.create(self.s, jax.device_put(params, self.s.model_param_shardings), 0)
+        t = time.perf_counter()
+        lowered = step.lower_train_step(self.s, batch)
+        self.compiled = lowered.compile()
+        self.compile_s = time.perf_counter() - t
+        cost = self.compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        self.flops = float(cost.get("flops", 0.0))
+        self.batch = step.put_batch(self.s, host_batch(cfg, batch))
+        self._samplers = {}
+        self.step()  # warm-up
+
+    def step(self):
+        import jax
+
+        self.state, m = self.compiled(self.state, self.batch)
+        jax.block_until_ready(m["loss"])
+        return float(m["loss"])
+
+    def sampler(self, b: int):
+        """(compile seconds, a callable timing one 10-step chunk at batch b)."""
+        import jax
+        import numpy as np
+        from flax import nnx
+
+        from xvla_jax.models import xvla
+        from xvla_jax.training import state
+
+        graphdef = nnx.graphdef(xvla.abstract(self.cfg))
+        params = state.model_params(self.s, self.state)
+        obs = jax.tree.map(jax.numpy.asarray, host_batch(self.cfg, b, seed=1).observation)
+
+        def sample(p, o, key):
+            return nnx.merge(graphdef, p).sample_actions(key, o, num_steps=10)
+
+        t = time.perf_counter()
+        fn = jax.jit(sample).lower(params, obs, jax.random.key(0)).compile()
+        compile_s = time.perf_counter() - t
+        key = jax.random.key(0)
+        fn(params, obs, key).block_until_ready()
+        return compile_s, lambda: np.asarray(fn(params, obs, key))
+
+
+class Torch:
+    """The PyTorch reference: AdamW(0.9, 0.95) + clip_grad_norm_(1.0) on the same weights."""
+
+    def __init__(self, cfg, model, batch: int):
+        import torch
+
+        self.torch, self.model, self.cfg = torch, model.train(), cfg
+        self.opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95), eps=1e-8, weight_decay=0.0)
+        b = host_batch(cfg, batch)
+        o = b.observation
+        T = torch.from_numpy
+        self.inputs = (T(o.images), T(o.image_mask), T(o.text_ids), T(o.proprio), T(o.domain_id), T(b.actions))
+        self.step()  # warm-up
+
+    def step(self):
+        torch = self.torch
+        b = self.inputs[0].shape[0]
+        t = torch.remainder(torch.rand(()) + torch.arange(b) / b, 1 - 1e-5)
+        noise = torch.randn_like(self.inputs[-1])
+        loss = self.model.compute_loss(*self.inputs, t, noise)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
+        self.opt.step()
+        return float(loss)
+
+    def sampler(self, b: int):
+        torch = self.torch
+        model = self.model
+        o = host_batch(self.cfg, b, seed=1).observation
+        T = torch.from_numpy
+        args = (T(o.images), T(o.image_mask), T(o.text_ids), T(o.proprio), T(o.domain_id))
+        noise = torch.randn(b, self.cfg.transformer.num_actions, self.cfg.transformer.dim_action)
+
+        def run():
+            model.eval()
+            try:
+                return model.sample_actions(*args, noise, num_steps=10)
+            finally:
+                model.train()
+
+        run()
+        return 0.0, run
+
+
+def compare(shape: str, dtype: str, batch: int, rounds: int, steps: int, sample_batches, peak: float,
+            alternate: bool) -> list[dict]:
+    import jax
+    import numpy as np
+    import torch
+
+    from xvla_jax.peers import torch_xvla
+
+    cfg = model_config(shape, dtype)
+    ref_cfg = model_config(shape, "float32")  # the reference runs fp32 (its CPU bf16 path is not what users run)
+    model, params = torch_xvla.build(ref_cfg)
+    params = jax.tree.map(np.asarray, params)
+    n_params = int(sum(x.size for x in jax.tree.leaves(params)))
+    ours = Ours(cfg, params, batch)
+    ours_flops, ours_compile = ours.flops, ours.compile_s
+    sides = {"ours": ours}
+    if alternate:
+        sides["torch"] = Torch(ref_cfg, model, batch)
+    times = {k: [] for k in ("ours", "torch")}
+    samp = {}
+
+    def measure(name, side):
+        for _ in range(steps):
+            times[name].append(_timed(side.step))
+
+    def measure_sampling(name, side):
+        for b in sample_batches:
+            c, fn = side.sampler(b)
+            ts = [_timed(fn) for _ in range(max(steps, 3))]
+            samp[(name, b)] = (c, _median(ts))
+
+    for _ in range(rounds):
+        for name, side in sides.items():
+            measure(name, side)
+    for name, side in sides.items():
+        measure_sampling(name, side)
+    if not alternate:  # free our state before building the torch optimizer state (0.9B: memory)
+        del sides, ours.state, ours
+        gc.collect()
+        tside = Torch(ref_cfg, model, batch)
+        for _ in range(rounds):
+            measure("torch", tside)
+        measure_sampling("torch", tside)
+    del model
+    gc.collect()
+    o, t = _median(times["ours"]), _median(times["torch"])
+    res = [{"shape": shape, "what": "train_step", "dtype": dtype, "batch": batch, "params": n_params,
+            "ours_s": round(o, 4), "torch_s": round(t, 4), "ratio": round(o / t, 3),
+            "ours_all_s": [round(x, 3) for x in times["ours"]], "torch_all_s": [round(x, 3) for x in times["torch"]],
+            "compile_s": round(ours_compile, 1), "step_gflop": round(ours_flops / 1e9, 2),
+            "mfu": round(ours_flops / o / peak, 3), "peak_gflops": round(peak / 1e9, 1),
+            "alternating": alternate, "device": jax.devices()[0].device_kind, "torch_threads": torch.get_num_threads()}]
+    for b in sample_batches:
+        (c, so), (_, st) = samp[("ours", b)], samp[("torch", b)]
+        res.append({"shape": shape, "what": "sample_10_steps", "dtype": dtype, "batch": b, "ours_s": round(so, 4),
+                    "torch_s": round(st, 4), "ratio": round(so / st, 3), "compile_s": round(c, 1)})
+    return res
+
+
+def main():
+    a = _args()
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    try:
+        import torch  # noqa: F401
+        import transformers  # noqa: F401
+    except ImportError as e:
+        print(f"peer_speed: skipped, the PyTorch side needs the 'parity' extra (pip install -e '.[parity]'): {e}",
+              file=sys.stderr)
+        sys.exit(0)
+    import torch
+
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    peak = matmul_peak_flops()
+    _emit({"what": "matmul_peak", "n": 2048, "gflops": round(peak / 1e9, 1)}, a.json)
+    sample_batches = [int(x) for x in a.sample_batches.split(",") if x]
+    for shape in filter(None, a.shapes.split(",")):
+        for dtype in filter(None, a.dtype.split(",")):
+            batch = a.batch if shape == "a" else a.b_batch
+            for r in compare(shape, dtype, batch, a.rounds, a.steps, sample_batches, peak, alternate=shape == "a"):
+                _emit(r, a.json)
+
+
+if __name__ == "__main__":
+    main()
