@@ -26,6 +26,7 @@ def test_env_observation_layout_and_action_checks():
         assert obs["image"].shape == (SIZE, SIZE, 3) and obs["image"].dtype == np.uint8
         assert obs["state"].shape == (_fetch.STATE_DIM,) and obs["instruction"] == _fetch.TASKS["push"].instruction
         s = obs["state"]
+        np.testing.assert_allclose(env.goal_marker(), s[_fetch.STATE_FIELDS["goal"]], atol=1e-5)  # goal is visible
         np.testing.assert_allclose(s[_fetch.STATE_FIELDS["rel"]], s[4:7] - s[0:3], atol=1e-5)
         obs2, ok = env.step([1.0, 0.0, 0.0, 0.0])
         assert obs2["state"][0] > s[0] and not ok and env.steps == 1  # +x command moves the hand along +x

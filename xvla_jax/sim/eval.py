@@ -58,9 +58,11 @@ def run_task(
         done = [False] * episodes
         success = [False] * episodes
         while not all(done):
-            active = [i for i in range(episodes) if not done[i]]
-            chunks = act_fn([obs[i] for i in active])
-            for i, chunk in zip(active, chunks):
+            # Every episode's latest observation (finished ones too): a constant batch compiles the policy once.
+            chunks = act_fn(obs)
+            for i, chunk in enumerate(chunks):
+                if done[i]:
+                    continue
                 chunk = np.asarray(chunk)
                 if chunk.ndim != 2 or chunk.shape[-1] < _fetch.ACTION_DIM:
                     raise ValueError(

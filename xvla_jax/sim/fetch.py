@@ -118,6 +118,9 @@ class FetchEnv:
             self._env.close()
 
     def render(self) -> np.ndarray:
+        # Fetch moves the goal marker to the episode's goal only in its own render path: do it for ours too,
+        # or every frame shows the marker at its model default (on the robot base) and the goal is invisible.
+        self._u._render_callback()
         self._renderer.update_scene(self._u.data, camera=self._cam)
         return self._renderer.render().copy()
 
@@ -150,6 +153,13 @@ class FetchEnv:
         self._obs = obs
         self.steps += 1
         return self._observation(obs), bool(info.get("is_success", 0.0) > 0.5)
+
+    def goal_marker(self) -> np.ndarray:
+        """World position of the rendered goal marker (equals the goal after `render`)."""
+        import mujoco
+
+        site = mujoco.mj_name2id(self._u.model, mujoco.mjtObj.mjOBJ_SITE, "target0")
+        return np.asarray(self._u.data.site_xpos[site], np.float32).copy()
 
     @property
     def done(self) -> bool:
