@@ -77,6 +77,19 @@ class _Request:
     t_queued: float = 0.0
 
 
+class Arrival:
+    """A request between its arrival and its queueing (body read, decode, preprocess); `done()` is idempotent."""
+
+    def __init__(self, batcher: Batcher):
+        self._batcher, self._open = batcher, True
+        batcher._count(+1)
+
+    def done(self) -> None:
+        if self._open:
+            self._open = False
+            self._batcher._count(-1)
+
+
 class Batcher:
     """The queue and the worker thread; `submit` is thread-safe, everything else runs in the worker."""
 
@@ -99,16 +112,22 @@ class Batcher:
                 self.policy.warmup(n, b, keyed=True)
                 log.info("batcher: warmed steps=%d batch=%d in %.1fs", n, b, time.perf_counter() - t)
 
+    def arrival(self) -> Arrival:
+        """Count a request as arrived until `done()`: an open batch waits (up to `hold_ms`) for it meanwhile."""
+        return Arrival(self)
+
     @contextlib.contextmanager
     def incoming(self):
-        """Mark a request as arrived while it is decoded (the server wraps its parsing and `submit` in this)."""
-        with self._count_lock:
-            self._incoming += 1
+        """`arrival()` as a context manager."""
+        a = self.arrival()
         try:
             yield
         finally:
-            with self._count_lock:
-                self._incoming -= 1
+            a.done()
+
+    def _count(self, delta: int) -> None:
+        with self._count_lock:
+            self._incoming += delta
 
     def submit(
         self, observation: Mapping[str, Any], *, steps: int = 10, seed: int | None = None

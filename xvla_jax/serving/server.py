@@ -232,14 +232,17 @@ def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr
             return actions, {**policy.last_timings, "queue_ms": 0.0, "batch": 1,
                              "wait_ms": 1e3 * (time.perf_counter() - t)}
 
-    def act(body: bytes) -> JSONResponse:
+    def act(body: bytes, arrival: _batching.Arrival | None = None) -> JSONResponse:
         t0 = time.perf_counter()
         try:
             if batcher is not None:
-                with batcher.incoming():  # arrived: an open batch waits for it while it is decoded
+                try:
                     items, batched = _parse_body(body, limits, encoded_bgr)
                     t1 = time.perf_counter()
                     futures = [batcher.submit(obs, steps=steps, seed=seed) for obs, steps, seed in items]
+                finally:
+                    if arrival is not None:
+                        arrival.done()  # queued (or refused): no longer something an open batch should wait for
                 results = [f.result() for f in futures]
             else:
                 items, batched = _parse_body(body, limits, encoded_bgr)
@@ -264,9 +267,11 @@ def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr
     @app.post("/act")
     async def act_endpoint(request: Request):
         t0 = time.perf_counter()
+        # Arrived from the first byte: an open batch waits for this request while its body is read and decoded.
+        arrival = batcher.arrival() if batcher is not None else None
         try:
             body = await _read_body(request, limits)
-            return await run_in_threadpool(act, body)
+            return await run_in_threadpool(act, body, arrival)
         except RequestError as e:
             log.warning("POST /act -> %d in %.1f ms: %s", e.status, 1e3 * (time.perf_counter() - t0), e)
             return _error(str(e), e.status)
@@ -277,6 +282,9 @@ def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr
         except Exception as e:
             log.exception("POST /act failed")
             return _error(f"internal error: {type(e).__name__}: {e}", 500)
+        finally:
+            if arrival is not None:
+                arrival.done()
 
     @app.get("/health")
     def health():
