@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from policy_fixtures import save_checkpoint, tiny_ckpt  # noqa: F401 - tiny_ckpt: the session-shared fixture
+from policy_fixtures import save_checkpoint, tiny_ckpt, tiny_policy  # noqa: F401 - the session-shared fixtures
 from training_fixtures import micro_config, train_config
 
 from xvla_jax import checkpoint, train, user_errors
@@ -344,3 +344,23 @@ def test_own_dataset_from_the_command_line(skip_dataset, tmp_path):
                      ("[]", "non-empty list")):
         with pytest.raises((ValueError, FileNotFoundError), match=msg):
             train.domains_from_json(bad)
+
+
+# ----------------------------------------------------------------------------------------------- server
+def test_client_disconnecting_mid_body_is_one_info_line(tiny_policy, caplog):  # noqa: F811
+    import logging
+    import socket
+
+    from xvla_jax.serving import server as _server
+
+    app = _server.create_app(tiny_policy, warmup_steps=())
+    with _server.BackgroundServer(app) as s, caplog.at_level(logging.INFO, logger=_server.log.name):
+        with socket.create_connection((s.host, s.port)) as c:
+            c.sendall(b"POST /act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n"
+                      b"\r\n{\"proprio\": ")
+        deadline = time.time() + 10
+        while "disconnected" not in caplog.text and time.time() < deadline:
+            time.sleep(0.05)
+    recs = [r for r in caplog.records if r.name == _server.log.name]
+    assert any(r.levelno == logging.INFO and "disconnected" in r.getMessage() for r in recs), caplog.text
+    assert not any(r.levelno >= logging.ERROR or r.exc_info for r in recs)
