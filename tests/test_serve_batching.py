@@ -58,13 +58,15 @@ def test_batched_requests_keep_per_request_noise(batched_server, tiny_policy):  
         t.start()
     for t in threads:
         t.join(60)
-    assert batcher.batch_sizes[n_calls:] == [2]  # both concurrent requests went through one sampler call
+    assert sum(batcher.batch_sizes[n_calls:]) == 2  # (one call of 2 unless the scheduler kept them apart)
     for i in (1, 2):
         np.testing.assert_allclose(got[i], alone[i], atol=1e-5)  # the companion does not change a request's noise
 
+    n_calls = len(batcher.batch_sizes)
     chunks, headers = c.post_act_batch([payload(2, seed=102), payload(0, seed=100), payload(1, seed=101)])
+    assert batcher.batch_sizes[n_calls:] == [2, 1]  # max_batch 2: the batched form fills one call, then the rest
     for a, i in zip(chunks, (2, 0, 1)):
-        np.testing.assert_allclose(a, alone[i], atol=1e-5)
+        np.testing.assert_allclose(a, alone[i], atol=1e-5)  # batched with others = alone
     assert "batch;desc=" in headers["server-timing"]
 
 

@@ -7,11 +7,12 @@
 Each request is preprocessed in its caller's thread (the server's worker threads, so image resizing and
 tokenization run in parallel), then queued. One worker thread takes the first queued request, waits up to
 `window_ms` for more (or until `max_batch`), and samples the batch in one call, padded to the next power of two
-so at most log2(max_batch) + 1 executables exist per step count. Past the window it keeps waiting, up to
-`hold_ms` after the first request, while requests that already arrived are still being decoded or preprocessed
-(`incoming()`): closed-loop clients all come back right after a batch, and without the hold the batch would
-close on whichever got through preprocessing first. Requests asking for different `steps` in one window are
-sampled in separate calls.
+so at most log2(max_batch) + 1 executables exist per step count. The window opens only under traffic (another
+request arriving or queued, or the previous batch held several), so a lone client waits for nobody. Past the
+window it keeps waiting, up to `hold_ms` after the first request, while requests that already arrived are still
+being read, decoded or preprocessed (`arrival()`): closed-loop clients all come back right after a batch, and
+without the hold the batch would close on whichever got through preprocessing first. Requests asking for
+different `steps` in one window are sampled in separate calls.
 
 Noise: every request gets its own PRNG key, `jax.random.key(seed)` when it names a seed, else the next key of
 the policy's stream; the keyed sampler draws each sample's noise from its key alone, so a request's actions do
@@ -102,6 +103,7 @@ class Batcher:
         self._thread = threading.Thread(target=self._loop, name="xvla-batcher", daemon=True)
         self._closed = False
         self.batch_sizes: list[int] = []  # requests per sampler call (the benchmark reads it)
+        self._last_batch = 0  # size of the previous batch (the worker's only state across batches)
         self._thread.start()
 
     def warmup(self, steps: tuple[int, ...] = (10,)) -> None:
@@ -166,7 +168,11 @@ class Batcher:
                 return
             batch, stop = [first], False
             t_first = time.perf_counter()
-            deadline, hold = t_first + self.config.window_ms / 1e3, t_first + self.config.hold_ms / 1e3
+            # A lone client (nothing else arriving, the last batch a single request) is not kept waiting for
+            # company that is not coming: the window opens only when there is traffic to batch.
+            busy = self._incoming > 0 or not self._queue.empty() or self._last_batch > 1
+            window = self.config.window_ms / 1e3 if busy else 0.0
+            deadline, hold = t_first + window, t_first + self.config.hold_ms / 1e3
             while len(batch) < self.config.max_batch:
                 now = time.perf_counter()
                 if now >= deadline and (self._incoming == 0 or now >= hold):
@@ -179,6 +185,7 @@ class Batcher:
                     stop = True
                     break
                 batch.append(item)
+            self._last_batch = len(batch)
             for steps in sorted({r.steps for r in batch}):
                 self._run([r for r in batch if r.steps == steps], steps)
             if stop:
