@@ -98,6 +98,31 @@ def test_params_that_decode_to_other_numbers_fail_their_checksum(two_steps, tmp_
     assert "params ['w'] do not match the checksums saved with them" in caplog.text
 
 
+def test_resume_skips_a_train_state_that_fails_its_checksum(tmp_path):
+    import jax
+
+    def put(tree):
+        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(
+            jax.devices()[0])), tree)
+
+    params = {"w": np.ones((8, 8), np.float32)}
+    ts = {"step": np.int32(0), "mu": np.zeros((8, 8), np.float32)}
+    wd, other = str(tmp_path / "wd"), str(tmp_path / "other")
+    for s in (1, 2):
+        with checkpoint.Manager(wd, keep=None, async_save=False) as m:
+            m.save(s, params=params, train_state=dict(ts, step=np.int32(s)), meta={"model": {}})
+    with checkpoint.Manager(other, keep=None, async_save=False) as m:
+        m.save(2, params=params, train_state=dict(ts, step=np.int32(2), mu=ts["mu"] + 1), meta={"model": {}})
+    shutil.rmtree(os.path.join(wd, "checkpoints", "2", "train_state"))
+    shutil.copytree(os.path.join(other, "checkpoints", "2", "train_state"),
+                    os.path.join(wd, "checkpoints", "2", "train_state"))
+    with checkpoint.Manager(wd, read_only=True) as m:
+        step, _, got, meta, damaged = m.restore_newest(abstract_params=put(params), abstract_train_state=put(ts))
+    assert step == 1 and int(got["step"]) == 1 and [e.step for e in damaged] == [2]
+    assert "train_state ['mu'] do not match the checksums" in str(damaged[0])
+    assert not any(k.endswith("_checksums") for k in meta)
+
+
 # ----------------------------------------------------------------------------------------------- workdir lock
 _HOLDER = """
 import sys, time

@@ -113,30 +113,37 @@ def _leaf_checksum(x):
 _checksum_fn = jax.jit(lambda flat: {k: _leaf_checksum(v) for k, v in flat.items()})
 
 
+def _summable(x) -> bool:
+    try:
+        return np.dtype(x.dtype).itemsize in (1, 2, 4)  # 8-byte leaves (x64 off) and typed PRNG keys: skipped
+    except TypeError:
+        return False
+
+
 def checksums(params: Any) -> dict[str, int]:
     """`{path: uint32 sum of the bit patterns}` of every param leaf, computed where the arrays live (a collective).
 
     Saved in `meta`: a zeroed block inside compressed data can decode without any error to different numbers;
     restores compare these and report such a step as damaged instead of training or serving on it.
     """
-    flat = {k: v for k, v in _sharding.tree_paths(params).items() if np.dtype(v.dtype).itemsize in (1, 2, 4)}
+    flat = {k: v for k, v in _sharding.tree_paths(params).items() if _summable(v)}
     return {k: int(v) for k, v in jax.device_get(_checksum_fn(flat)).items()}
 
 
-def verify_checksums(directory: str, step: int, params: Any, meta: Mapping[str, Any]) -> None:
-    """Raises `CheckpointDamagedError` when restored params differ from the checksums saved in `meta`."""
-    want = meta.get("params_checksums")
+def verify_checksums(directory: str, step: int, tree: Any, meta: Mapping[str, Any], item: str = "params") -> None:
+    """Raises `CheckpointDamagedError` when a restored item differs from the checksums saved in `meta`."""
+    want = meta.get(f"{item}_checksums")
     if not want:  # written before checksums existed, or by another tool
         return
-    got = checksums(params)
+    got = checksums(tree)
     bad = sorted(k for k in want if got.get(k) != want[k])
     if bad:
-        raise CheckpointDamagedError(directory, step, f"params {bad[:5]}{' ...' if len(bad) > 5 else ''} do not "
+        raise CheckpointDamagedError(directory, step, f"{item} {bad[:5]}{' ...' if len(bad) > 5 else ''} do not "
                                      f"match the checksums saved with them (data files corrupted)")
 
 
 def _public_meta(meta: dict) -> dict:
-    return {k: v for k, v in meta.items() if k != "params_checksums"}
+    return {k: v for k, v in meta.items() if k not in ("params_checksums", "train_state_checksums")}
 
 
 def _flat_shapes(tree) -> dict[str, Any]:
@@ -209,6 +216,8 @@ class Manager:
         from xvla_jax.data import sharded as _sharded
 
         meta = dict(meta, step=int(step), params_checksums=checksums(params))
+        if train_state is not None:
+            meta["train_state_checksums"] = checksums(train_state)
         items = {"params": ocp.args.StandardSave(params), "meta": ocp.args.JsonSave(meta)}
         if train_state is not None:
             items["train_state"] = ocp.args.StandardSave(train_state)
@@ -236,6 +245,8 @@ class Manager:
         out = self._reading(step, tuple(items), lambda: self._m.restore(int(step), args=ocp.args.Composite(**items)))
         meta = dict(out.meta)
         verify_checksums(self.directory, step, out.params, meta)
+        if abstract_train_state is not None:
+            verify_checksums(self.directory, step, out.train_state, meta, item="train_state")
         if data_iter is not None:
             _sharded.restore_state(data_iter, dict(out.data), where=f"checkpoint step {step} in {self.directory}")
         ts = out.train_state if abstract_train_state is not None else None
