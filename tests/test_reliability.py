@@ -389,3 +389,21 @@ def test_client_disconnecting_mid_body_is_one_info_line(tiny_policy, caplog):  #
     recs = [r for r in caplog.records if r.name == _server.log.name]
     assert any(r.levelno == logging.INFO and "disconnected" in r.getMessage() for r in recs), caplog.text
     assert not any(r.levelno >= logging.ERROR or r.exc_info for r in recs)
+
+
+def test_nothing_to_evaluate_fails_at_startup(tmp_path, monkeypatch):
+    from data_fixtures import step, synthetic_dict, write_custom
+
+    from xvla_jax.training import step as _step
+
+    monkeypatch.setattr(_step, "compile_train_step", lambda *a, **k: pytest.fail("got to the compile"))
+
+    d = write_custom("bad_heldout", [[step(a) for a in _quat(12)]] * 3 + [[]])  # held out: the empty episode
+    spec = {"name": "h", "tfds_name": "bad_heldout", "data_dir": d, "domain_id": 0, "standardize": "ee_quat",
+            "eval_fraction": 0.25, "qdur": 0.3, "control_hz": 10.0}
+    c = train_config(fake_data=False, **{"data.domains_json": json.dumps([spec]), "eval.num_batches": 1,
+                                         "data.tokenizer_path": synthetic_dict()["tokenizer_path"],
+                                         "skips.scan_episodes": 0})
+    with pytest.raises(ValueError, match="eval: no held-out samples"):
+        train.main(c, str(tmp_path))
+    assert checkpoint.latest_step(str(tmp_path)) is None

@@ -270,6 +270,20 @@ def eval_iterator(config, mcfg, dcfg, local_batch: int):
                                        frames_per_episode=int(ev.frames_per_episode), drop_remainder=False)
 
 
+def probe_eval_data(config, mcfg, dcfg, local_batch: int) -> None:
+    """Fails at start-up, not at the first evaluation hours later, when there is nothing to evaluate."""
+    it = eval_iterator(config, mcfg, dcfg, local_batch)
+    try:
+        next(iter(it))
+    except StopIteration:
+        raise ValueError("eval: no held-out samples (every held-out episode was skipped or has no moving frames, "
+                         "or there are none); give the domains held-out episodes (eval_fraction / eval_split) or "
+                         "set eval.num_batches=0") from None
+    finally:
+        if hasattr(it, "close"):
+            it.close()
+
+
 def domain_names(mcfg, dcfg) -> dict[int, str]:
     if dcfg is None:
         return {i: f"domain_{i}" for i in range(mcfg.transformer.num_domains)}
@@ -518,6 +532,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
     if dcfg is not None:
         _say(f"data shards: {num_shards} ({num_shards // jax.process_count()} per process)")
     it = train_iterator(config, mcfg, dcfg, local_batch, num_shards)
+    if dcfg is not None and int(config.eval.num_batches) > 0:
+        probe_eval_data(config, mcfg, dcfg, eval_bs // jax.process_count())
     names = domain_names(mcfg, dcfg)
 
     # -- state --
