@@ -15,7 +15,8 @@ from xvla_jax.serving import client as _client
 from xvla_jax.serving import server as _server
 
 STEPS = 2
-CONFIG = _batching.BatchConfig(window_ms=300.0, max_batch=2, hold_ms=300.0)  # a long window: concurrent test requests meet
+# A long window: concurrent test requests meet.
+CONFIG = _batching.BatchConfig(window_ms=300.0, max_batch=2, hold_ms=300.0)
 
 
 def payload(i: int, **extra) -> dict:
