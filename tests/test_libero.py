@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -11,6 +13,12 @@ from policy_fixtures import tiny_ckpt  # noqa: F401
 
 from xvla_jax.actions import rot6d as _rot6d
 from xvla_jax.sim import libero as _libero
+
+
+def test_module_imports_neither_jax_nor_the_simulator():  # the episode workers stay light
+    code = "import sys, xvla_jax.sim.libero; print([m for m in ('jax', 'libero', 'robosuite') if m in sys.modules])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
 
 
 def test_cameras_and_proprio_follow_the_xvla_client():
