@@ -331,6 +331,7 @@ def test_skip_counts_per_dataset_and_reason(skip_dataset):
     assert len(skips.scan(cfg, 2)) == 1 and skips.scan(cfg, 2)["skips"]["episodes"] == 2  # first N only
     lines = skips.lines({"skips": rep}, "test")
     assert lines[0].startswith("data skips (test): skips: 3 of 7 episodes skipped (bad_values 1, empty 1, one_step 1)")
+    assert skips.line({"skips": rep}, "now").startswith("data skips (now): skips 3/7 episodes skipped, ")
     loud = skips.warnings({"skips": rep}, 0.4)
     assert len(loud) == 2 and "loses 43% of its episodes" in loud[0] and "of its candidate frames" in loud[1]
     assert skips.warnings({"skips": rep}, 0.9) == []

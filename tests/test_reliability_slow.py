@@ -292,7 +292,7 @@ def test_train_on_own_dataset_from_cli_with_skip_totals(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "data skips (start-up scan of the first 64 episodes): mine: 3 of 7 episodes skipped" in r.stdout
     assert "WARNING: dataset 'mine' loses 43% of its episodes" in r.stdout
-    assert "data skips (read so far, step 4): mine:" in r.stdout
+    assert "data skips (read so far, step 4): mine " in r.stdout
     with checkpoint.Manager(wd, read_only=True) as m:
         meta = m.meta(4)
     assert meta["data_skips"]["scan"]["mine"]["skipped"] == {"bad_values": 1, "empty": 1, "one_step": 1}

@@ -181,7 +181,7 @@ def report_running_skips(dcfg, watch, step: int) -> dict | None:
     if dcfg is None:
         return None
     report = _skips.COUNTS.report()
-    for line in _skips.lines(report, f"read so far, step {step}") + watch.new_warnings(report):
+    for line in [_skips.line(report, f"read so far, step {step}")] + watch.new_warnings(report):
         _say(line)
     return report
 

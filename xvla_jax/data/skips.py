@@ -105,6 +105,16 @@ def lines(report: dict[str, dict[str, Any]], what: str) -> list[str]:
     return out
 
 
+def line(report: dict[str, dict[str, Any]], what: str) -> str:
+    """All datasets in one line: `data skips (<what>): a 0/24 episodes skipped, 21.8% frames static; b ...`."""
+    parts = [
+        f"{ds} {sum(e['skipped'].values())}/{e['episodes']} episodes skipped, {100 * e['frame_share']:.1f}% "
+        f"frames static"
+        for ds, e in report.items()
+    ]
+    return f"data skips ({what}): " + ("; ".join(parts) or "nothing read yet")
+
+
 def _warnings(report: dict[str, dict[str, Any]], max_share: float) -> list[tuple[tuple[str, str], str]]:
     out = []
     for ds, e in report.items():
