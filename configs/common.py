@@ -117,6 +117,7 @@ def base_config() -> ml_collections.ConfigDict:
         adapters_only=False,  # `params` checkpoints hold adapters + fully-trained modules, not merged weights
     )
 
+    c.compile_cache = "auto"  # persistent XLA cache: auto (user cache dir) | workdir | off | a directory
     c.log_every = 10  # host sync, NaN/Inf check, TensorBoard, progress-bar update
     c.progress_bar = True
     c.tensorboard = True

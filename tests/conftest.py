@@ -5,7 +5,24 @@ import os
 os.environ["JAX_PLATFORMS"] = "cpu"
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in _flags:
-    os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=8").strip()
+    _flags = (_flags + " --xla_force_host_platform_device_count=8").strip()
+# Test programs are tiny: compiling them dominates the suite and LLVM's optimizer is half of each compile, while
+# their run time is negligible. Same HLO, same numerics checks; XVLA_TEST_FULL_OPT=1 restores the default.
+if os.environ.get("XVLA_TEST_FULL_OPT") != "1" and "xla_backend_optimization_level" not in _flags:
+    _flags += " --xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = _flags
+# One fresh persistent compilation cache per test session (subprocesses inherit it): identical programs compiled
+# by several tests (the tiny train step, samplers) are compiled once. Nothing is reused across sessions.
+if "XVLA_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
+    import tempfile
+
+    _cache = tempfile.mkdtemp(prefix="xvla_test_cache_")
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+    os.environ["XVLA_CACHE_DIR"] = _cache
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.environ["XVLA_CACHE_DIR"], "jax_compilation"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
 import pytest  # noqa: E402
 

@@ -202,6 +202,12 @@ def test_window_attention_pads_with_zeros_without_mask():
     np.testing.assert_allclose(y, ref[:, :5, :4], rtol=1e-4, atol=1e-5)
     # Masking the pads would change the cells of the partial windows.
     assert np.abs(y[0, 4, 0]).sum() > 0
+    # An exactly tiled 6x6 map takes the partition-first path: the same numbers as the padded path gives.
+    x6 = np.random.default_rng(4).standard_normal((2, 6, 6, c)).astype(np.float32)
+    windows6 = x6.reshape(2, 2, 3, 2, 3, c).transpose(0, 1, 3, 2, 4, 5).reshape(8, 9, c)
+    y6, win6 = jax.jit(lambda m, a, w: (m(a), m.attn(w)))(layer, jnp.asarray(x6), jnp.asarray(windows6))
+    ref6 = np.asarray(win6).reshape(2, 2, 2, 3, 3, c).transpose(0, 1, 3, 2, 4, 5).reshape(2, 6, 6, c)
+    np.testing.assert_allclose(np.asarray(y6), ref6, rtol=1e-4, atol=1e-5)
 
 
 def test_channel_attention_matches_numpy():

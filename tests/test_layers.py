@@ -73,3 +73,24 @@ def test_stacked_blocks_scan_one_block_and_match_a_python_loop():
     jaxpr = jax.make_jaxpr(lambda a: stack(a))(x)
     assert sum(e.primitive.name == "scan" for e in jaxpr.jaxpr.eqns) == 1
     assert stack.blocks.attn.qkv_kernel.shape == (3, 16, 3, 2, 8)
+
+
+def test_keep_mask_rate_independence_and_sharding_invariance():
+    """The hash-based dropout mask keeps the right share, decorrelates keys and neighbours, and ignores sharding."""
+    shape = (64, 128, 32)
+    m0 = np.asarray(layers.keep_mask(jax.random.key(0), shape, 0.9))
+    m1 = np.asarray(layers.keep_mask(jax.random.key(1), shape, 0.9))
+    n = m0.size
+    assert abs(m0.mean() - 0.9) < 4 * math.sqrt(0.09 / n)
+    assert abs(np.asarray(layers.keep_mask(jax.random.key(2), shape, 0.25)).mean() - 0.25) < 0.005
+    both = (m0 & m1).mean()  # independent keys: P(both kept) = 0.81
+    assert abs(both - 0.81) < 0.005
+    a, b = m0.reshape(-1)[:-1].astype(float), m0.reshape(-1)[1:].astype(float)
+    assert abs(np.corrcoef(a, b)[0, 1]) < 0.01  # neighbours (same row) are uncorrelated
+    folded = np.asarray(layers.keep_mask(jax.random.fold_in(jax.random.key(0), 1), shape, 0.9))
+    assert (folded != m0).mean() > 0.15
+    mesh = jax.make_mesh((len(jax.devices()),), ("x",))
+    sharded = jax.jit(lambda k: layers.keep_mask(k, shape, 0.9),
+                      out_shardings=jax.NamedSharding(mesh, jax.P("x")))(jax.random.key(0))
+    np.testing.assert_array_equal(np.asarray(sharded), m0)
+    assert layers.keep_mask(jax.random.key(0), (0, 3), 0.5).shape == (0, 3)

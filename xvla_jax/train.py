@@ -32,6 +32,7 @@ from xvla_jax import sharding as _sharding
 from xvla_jax.data import skips as _skips
 from xvla_jax.models import config as _model_config
 from xvla_jax.models import xvla as _xvla
+from xvla_jax.training import compile_cache as _compile_cache
 from xvla_jax.training import config_values as _config_values
 from xvla_jax.training import fake_data as _fake_data
 from xvla_jax.training import finetune as _finetune
@@ -514,6 +515,9 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
     if int(config.eval.num_batches) > 0:
         _sharding.check_batch_size(eval_bs, mesh, rules, what="eval.batch_size")
     _say(f"{info.describe()}; platform {jax.devices()[0].platform}; mesh: {dict(mesh.shape)}")
+    cache_dir = _compile_cache.enable(str(config.compile_cache), workdir, say=_say)
+    _say(f"compile cache: {cache_dir} (--config.compile_cache=off to disable)" if cache_dir
+         else "compile cache: off")
 
     # -- data --
     dcfg = data_config(config, mcfg, workdir)

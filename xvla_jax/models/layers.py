@@ -31,13 +31,38 @@ def param(rngs: nnx.Rngs, init, shape: Sequence[int], axes: Axes) -> nnx.Param:
     return nnx.Param(init(rngs.params(), tuple(shape), jnp.float32), out_sharding=tuple(axes))
 
 
+def _mix32(x: jax.Array) -> jax.Array:
+    """A bijective 32-bit integer hash with full avalanche (Wellons' "lowbias32")."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def keep_mask(rng: jax.Array, shape: Sequence[int], keep_prob: float) -> jax.Array:
+    """Boolean `shape` mask, True with probability `keep_prob`, from a counter-based hash of the element index.
+
+    Dropout masks are the bulk of a train step's random numbers (millions per step). Threefry costs ~10 ns per
+    element on CPU and inlines a large integer program per call (slow compiles); a keyed hash of the flat index
+    costs a few integer ops, needs no state, and, being a function of the global index, gives the same mask under
+    any sharding. Its statistics are ample for dropout; sampling noise still uses `jax.random`.
+    """
+    seed = jax.random.key_data(rng).reshape(-1).astype(jnp.uint32)
+    size = math.prod(shape)
+    idx = jax.lax.iota(jnp.uint32, size).reshape(shape) if size else jnp.zeros(shape, jnp.uint32)
+    bits = _mix32(_mix32(idx ^ seed[0]) + seed[-1])
+    threshold = min(int(round(keep_prob * 2.0**32)), 2**32 - 1)
+    return bits < jnp.uint32(threshold)
+
+
 def dropout(x: jax.Array, rate: float, *, train: bool, rng: jax.Array | None) -> jax.Array:
     """Inverted dropout; identity in eval mode or at rate 0."""
     if not train or rate == 0.0:
         return x
     if rng is None:
         raise ValueError("dropout in train mode needs an rng key (pass rng= to the model call)")
-    keep = jax.random.bernoulli(rng, 1.0 - rate, x.shape)
+    keep = keep_mask(rng, x.shape, 1.0 - rate)
     return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
 
 

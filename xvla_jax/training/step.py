@@ -20,21 +20,10 @@ from xvla_jax.training import schedule as _schedule
 from xvla_jax.training import state as _state
 
 
-def model_rng(key: jax.Array) -> jax.Array:
-    """The step's key re-wrapped as an `rbg` key for the model's noise, flow times, dropout and drop-path.
-
-    Threefry bits are pure integer arithmetic inlined into the program (thousands of HLO ops for the dropout masks
-    of one step: slow to compile, slow on CPU); `rbg` lowers each draw to one RngBitGenerator op. The state keeps
-    its threefry key, so checkpoints and resume are unchanged and the stream stays a function of (seed, step).
-    """
-    data = jax.random.key_data(key)
-    return jax.random.wrap_key_data(jnp.concatenate([data, data ^ jnp.uint32(0x9E3779B9)]), impl="rbg")
-
-
 def train_step(graphdef, tx: optax.GradientTransformation, sched: _schedule.ScheduleConfig, assemble,
                state: _state.TrainState, batch: _batch.Batch) -> tuple[_state.TrainState, dict[str, jax.Array]]:
     """One optimizer update on the batch-mean flow-matching loss; metrics are replicated scalars."""
-    rng = model_rng(jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step))
+    rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
 
     def loss_fn(params):
         model = nnx.merge(graphdef, assemble(params, state.frozen))

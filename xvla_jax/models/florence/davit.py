@@ -104,7 +104,8 @@ class WindowAttention(nnx.Module):
 
     Same numbers as padding the input: a zero pad token's q, k, v are just the qkv bias, so qkv is computed on the
     real tokens and the padded q/k/v slots are filled with the bias; the output projection runs on the cropped map.
-    That skips the pad tokens' matmuls (at 224 px, large: 576 vs 196 tokens per stage-2 map).
+    That skips the pad tokens' matmuls (at 224 px, large: 576 vs 196 tokens per stage-2 map). When the map tiles
+    exactly, the input is partitioned instead (a third of the transposed bytes, forward and backward).
     """
 
     def __init__(self, dim: int, num_heads: int, window: int, *, dtype, rngs: nnx.Rngs):
@@ -112,9 +113,13 @@ class WindowAttention(nnx.Module):
         self.window = window
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        b, h, w, _ = x.shape
+        b, h, w, c = x.shape
         ws, a = self.window, self.attn
         dt = a.dtype
+        if h % ws == 0 and w % ws == 0:  # no padding: partition the C-wide input, not the 3C-wide qkv
+            win = x.astype(dt).reshape(b, h // ws, ws, w // ws, ws, c).transpose(0, 1, 3, 2, 4, 5)
+            o = a(win.reshape(-1, ws * ws, c))  # [windows, ws*ws, C]
+            return o.reshape(b, h // ws, w // ws, ws, ws, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, h, w, c)
         qkv = jnp.einsum("bxyd,dcnk->bxycnk", x.astype(dt), a.qkv_kernel[...].astype(dt))
         qkv = jnp.pad(qkv, ((0, 0), (0, -h % ws), (0, -w % ws), (0, 0), (0, 0), (0, 0)))
         qkv = qkv + a.qkv_bias[...].astype(dt)
