@@ -105,9 +105,10 @@ def _short_reason(e: BaseException) -> str:
 def _leaf_checksum(x):
     import jax.numpy as jnp
 
-    bits = {1: jnp.uint8, 2: jnp.uint16, 4: jnp.uint32}[np.dtype(x.dtype).itemsize]
-    u = x if np.dtype(x.dtype).kind == "u" else jax.lax.bitcast_convert_type(x, bits)
-    return jnp.sum(u.astype(jnp.uint32), dtype=jnp.uint32)  # wraps mod 2**32: any changed bit pattern shows
+    dt = np.dtype(x.dtype)
+    bits = {1: jnp.uint8, 2: jnp.uint16, 4: jnp.uint32}[dt.itemsize]
+    u = x.astype(bits) if dt.kind in "ub" else jax.lax.bitcast_convert_type(x, bits)
+    return jnp.sum(u.astype(jnp.uint32), dtype=jnp.uint32)  # wraps mod 2**32; changes that cancel out are rare
 
 
 _checksum_fn = jax.jit(lambda flat: {k: _leaf_checksum(v) for k, v in flat.items()})
