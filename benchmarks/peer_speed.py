@@ -3,11 +3,9 @@
     python benchmarks/peer_speed.py [--shapes a,b] [--dtype float32,bfloat16] [--rounds 2] [--steps 3] [--json]
 
 Both sides hold the same weights (the torch model's state dict through our converter) and run the same inputs.
-Shape a: DaViT 32/64/128/256 × depth 1 (window 7), BART d256 × 2 (vocab 1024), action transformer 256 × 4 with
-8 prompts, one 224-px view, 16 text tokens, chunk 32, batch 8 (8.9M parameters). Shape b: the released 0.9B
-(Florence-2-large + 1024 × 24), 3 views, 50 text tokens, chunk 30, batch `--b-batch` (default 2: two fp32 train
-states of 0.9B do not fit 24 GiB together, so at b the two sides run one after the other in the same process,
-ours first, instead of alternating).
+Shapes (benchmarks/shapes.py): a = a small Florence-2 policy (8.9M parameters, one 224-px view, batch `--batch`,
+default 8); b = the released 0.9B, batch `--b-batch` (default 2: two fp32 train states of 0.9B do not fit 24 GiB
+together, so at b the two sides run one after the other in the same process, ours first, instead of alternating).
 
 Train step = forward + backward + clip + AdamW (both sides in train mode, dropout on); times are medians of
 `--steps` steady-state steps per round, `--rounds` rounds alternating ours / torch. Compile time is jit lowering +
@@ -25,14 +23,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-SHAPE_A = dict(
-    encoder=dict(kind="florence2", embed_dim=[32, 64, 128, 256], depths=[1, 1, 1, 1], num_heads=[1, 2, 4, 8],
-                 num_groups=[1, 2, 4, 8], window_size=7, projection_dim=256, d_model=256, encoder_layers=2,
-                 encoder_attention_heads=4, encoder_ffn_dim=1024, vocab_size=1024, max_position_embeddings=128),
-    image_size=224, text_len=16, num_views=1,
-    transformer=dict(hidden_size=256, depth=4, num_heads=8, len_soft_prompts=8, num_actions=32, num_domains=30))
-
+from shapes import host_batch, model_config  # noqa: E402
 
 def _args():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -50,16 +43,6 @@ def _args():
 
 def _emit(res: dict, as_json: bool) -> None:
     print(json.dumps(res) if as_json else "  ".join(f"{k}={v}" for k, v in res.items()), flush=True)
-
-
-def model_config(shape: str, dtype: str):
-    from xvla_jax.models import config as mconfig
-
-    if shape == "a":
-        return mconfig.variant("small", dtype=dtype, **SHAPE_A)
-    if shape == "b":
-        return mconfig.variant("0.9b", dtype=dtype)
-    raise ValueError(f"unknown shape {shape!r}; expected 'a' or 'b'")
 
 
 def matmul_peak_flops(n: int = 2048, reps: int = 10) -> float:
@@ -83,22 +66,6 @@ def _timed(fn) -> float:
 def _median(xs):
     xs = sorted(xs)
     return xs[len(xs) // 2] if len(xs) % 2 else 0.5 * (xs[len(xs) // 2 - 1] + xs[len(xs) // 2])
-
-
-def host_batch(cfg, batch: int, seed: int = 0):
-    """One numpy batch: random images/text/proprio, ee6d-shaped targets with gripper channels in {0, 1}."""
-    import numpy as np
-
-    from xvla_jax.training import fake_data
-
-    b = fake_data.make_batch(cfg, batch, seed, 0, num_domains=cfg.transformer.num_domains)
-    rng = np.random.default_rng(seed)
-    vocab = int(cfg.encoder.get("vocab_size", 51289))
-    text = rng.integers(0, vocab, b.observation.text_ids.shape).astype(np.int32)
-    actions = b.actions.copy()
-    if cfg.action_mode == "ee6d":
-        actions[..., [9, 19]] = rng.integers(0, 2, actions[..., [9, 19]].shape)
-    return b.replace(observation=b.observation.replace(text_ids=text), actions=actions)
 
 
 class Ours:

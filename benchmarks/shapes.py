@@ -1,0 +1,44 @@
+"""The model shapes and inputs the speed benchmarks share (a library for `peer_speed.py`, `device_bench.py`).
+
+Shape a: DaViT 32/64/128/256 × depth 1 (window 7), BART d256 × 2 (vocab 1024), action transformer 256 × 4 with
+8 prompts, one 224-px view, 16 text tokens, chunk 32 (8.9M parameters). Shape b: the released 0.9B
+(Florence-2-large + 1024 × 24), 3 views, 50 text tokens, chunk 30.
+"""
+
+from __future__ import annotations
+
+SHAPE_A = {
+    "encoder": {"kind": "florence2", "embed_dim": [32, 64, 128, 256], "depths": [1, 1, 1, 1],
+                "num_heads": [1, 2, 4, 8], "num_groups": [1, 2, 4, 8], "window_size": 7, "projection_dim": 256,
+                "d_model": 256, "encoder_layers": 2, "encoder_attention_heads": 4, "encoder_ffn_dim": 1024,
+                "vocab_size": 1024, "max_position_embeddings": 128},
+    "image_size": 224, "text_len": 16, "num_views": 1,
+    "transformer": {"hidden_size": 256, "depth": 4, "num_heads": 8, "len_soft_prompts": 8, "num_actions": 32,
+                    "num_domains": 30},
+}
+
+
+def model_config(shape: str, dtype: str, **overrides):
+    from xvla_jax.models import config as mconfig
+
+    if shape == "a":
+        return mconfig.variant("small", dtype=dtype, **{**SHAPE_A, **overrides})
+    if shape == "b":
+        return mconfig.variant("0.9b", dtype=dtype, **overrides)
+    raise ValueError(f"unknown shape {shape!r}; expected 'a' or 'b'")
+
+
+def host_batch(cfg, batch: int, seed: int = 0):
+    """One numpy batch: random images/text/proprio, ee6d-shaped targets with gripper channels in {0, 1}."""
+    import numpy as np
+
+    from xvla_jax.training import fake_data
+
+    b = fake_data.make_batch(cfg, batch, seed, 0, num_domains=cfg.transformer.num_domains)
+    rng = np.random.default_rng(seed)
+    vocab = int(cfg.encoder.get("vocab_size", 51289))
+    text = rng.integers(0, vocab, b.observation.text_ids.shape).astype(np.int32)
+    actions = b.actions.copy()
+    if cfg.action_mode == "ee6d":
+        actions[..., [9, 19]] = rng.integers(0, 2, actions[..., [9, 19]].shape)
+    return b.replace(observation=b.observation.replace(text_ids=text), actions=actions)
