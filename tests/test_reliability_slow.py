@@ -158,6 +158,20 @@ def test_damaged_latest_step_resume_eval_serve(trained, tmp_path, kind, capsys, 
 
 
 # ----------------------------------------------------------------------------------------------- SIGKILL
+def _wait_for_tmp_dir(ckpt_dir: str, proc: subprocess.Popen, since: float, timeout: float) -> bool:
+    """Polls until Orbax's temporary directory of a save in progress appears (True), or the process ended.
+    Only directories made after `since` count: an earlier kill may have left one behind."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            if any("tmp" in d and os.path.getmtime(os.path.join(ckpt_dir, d)) >= since for d in os.listdir(ckpt_dir)):
+                return True
+        except OSError:  # not there yet, or renamed while we looked
+            pass
+        time.sleep(0.002)
+    return False
+
+
 def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
     """10 kills: during start-up, restore, steps and async saves (a save every step); params at the end are
     bit-identical to an uninterrupted run."""
@@ -171,16 +185,19 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
     table = []
     for k in range(10):
         before = checkpoint.latest_step(wd) if os.path.isdir(wd) else None
+        started = time.time()
         p = subprocess.Popen(_cmd(wd, steps=steps, every=1), cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
                              stderr=subprocess.STDOUT, text=True)
         if k % 3 == 0:  # start-up: imports, mesh, lock, restore
             time.sleep(rng.uniform(0.5, 6.0))
             moment = "start-up"
-        else:  # in the loop, between and during the per-step async saves
+        elif k % 3 == 1:  # while an async save is being written (its temporary directory exists)
+            moment = "during a save" if _wait_for_tmp_dir(os.path.join(wd, "checkpoints"), p, started, 60) else "after exit"
+        else:  # in the loop, at a random moment after the compile
             for line in p.stdout:
                 if "train step compiled" in line:
                     break
-            time.sleep(rng.uniform(0.0, 1.5))
+            time.sleep(rng.uniform(0.5, 4.0))
             moment = "loop"
         p.send_signal(signal.SIGKILL)
         p.wait()
@@ -197,6 +214,7 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
     assert _params(wd)[0] == _params(ref)[0] == steps
     assert _same(_params(wd)[1], _params(ref)[1])
     assert any(row[3] is not None and row[3] > 0 for row in table)  # some kills came after saves
+    assert sum(row[1] == "during a save" for row in table) >= 2
 
 
 # ----------------------------------------------------------------------------------------------- SIGTERM
