@@ -41,22 +41,6 @@ def get_config(arg: str | None = None):
     return train_config(num_steps=a.steps, **{"checkpoint.every": a.every})
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _compile_cache(tmp_path_factory):
-    # identical train steps across main() calls and CLI subprocesses are compiled once (this module only)
-    d = str(tmp_path_factory.mktemp("jax_cache"))
-    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-    jax.config.update("jax_compilation_cache_dir", d)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = d
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    yield
-    jax.config.update("jax_compilation_cache_dir", old[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
-    os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
-    os.environ.pop("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", None)
-
-
 def _cmd(workdir: str, *extra: str, steps: int = 8, every: int = 2) -> list[str]:
     return [sys.executable, "-m", "xvla_jax.train", "--config", f"{__file__}:steps={steps},every={every}",
             "--workdir", workdir, *extra]
