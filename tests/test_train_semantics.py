@@ -82,3 +82,12 @@ def test_config_file_outside_the_repo_imports_configs_common(tmp_path):
         timeout=120,
     )
     assert "CONFIG-OK 8" in out.stdout, out.stderr[-2000:]
+
+
+def test_sim_fetch_config_builds_typed():
+    from configs import sim_fetch
+
+    c = sim_fetch.get_config("chunk=4,image=32")
+    mcfg = train.model_config(c)
+    assert (mcfg.transformer.num_actions, mcfg.action_mode, mcfg.real_action_dim, mcfg.image_size) == (4, "auto", 4, 32)
+    assert c.data.tokenizer_path == "" and train.optimizer_config(c).schedule.use_cosine_decay
