@@ -3,6 +3,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import nnx
 
 from xvla_jax.models import domain, layers
@@ -58,21 +59,23 @@ def test_dropout_is_identity_in_eval_and_needs_a_key_in_train():
         raise AssertionError("dropout without key in train mode must raise")
 
 
-def test_stacked_blocks_scan_one_block_and_match_a_python_loop():
+@pytest.mark.parametrize("depth", [3, layers.UNROLL_MAX_DEPTH + 1])
+def test_stacked_blocks_match_a_python_loop_and_scan_only_deep_stacks(depth):
     with nnx.use_eager_sharding(False):
-        stack = layers.StackedBlocks(lambda r: layers.PreLNBlock(16, 2, 32, rngs=r), 3, rngs=nnx.Rngs(0))
+        stack = layers.StackedBlocks(lambda r: layers.PreLNBlock(16, 2, 32, rngs=r), depth, rngs=nnx.Rngs(0))
     x = jax.random.normal(jax.random.key(0), (2, 5, 16))
     y = stack(x)
     # Same result as applying each layer's slice in a Python loop.
     graphdef, state = nnx.split(stack.blocks)
     h = x
-    for i in range(3):
-        h = nnx.merge(graphdef, jax.tree.map(lambda a: a[i], state))(h)
+    for i in range(depth):
+        h = nnx.merge(graphdef, jax.tree.map(lambda a, i=i: a[i], state))(h)
     np.testing.assert_allclose(np.asarray(y), np.asarray(h), rtol=1e-5, atol=1e-5)
-    # The jaxpr holds a single scan over the blocks, not three unrolled copies.
+    # Deep stacks are a single scan over the blocks (one compiled body); shallow ones are unrolled.
     jaxpr = jax.make_jaxpr(lambda a: stack(a))(x)
-    assert sum(e.primitive.name == "scan" for e in jaxpr.jaxpr.eqns) == 1
-    assert stack.blocks.attn.qkv_kernel.shape == (3, 16, 3, 2, 8)
+    scans = sum(e.primitive.name == "scan" for e in jaxpr.jaxpr.eqns)
+    assert scans == (1 if depth > layers.UNROLL_MAX_DEPTH else 0)
+    assert stack.blocks.attn.qkv_kernel.shape == (depth, 16, 3, 2, 8)
 
 
 def test_keep_mask_rate_independence_and_sharding_invariance():

@@ -227,8 +227,25 @@ class StackedBlocks(nnx.Module):
 
         if self.remat:
             body = jax.checkpoint(body, prevent_cse=False)
-        x, _ = jax.lax.scan(body, x, (state, keys))
+        return scan_layers(body, x, (state, keys), self.depth)
+
+
+UNROLL_MAX_DEPTH = 4
+
+
+def scan_layers(body, x: jax.Array, xs, depth: int) -> jax.Array:
+    """`body(x, xs[i]) -> (x, _)` over stacked layers: a Python loop up to `UNROLL_MAX_DEPTH` layers, else `lax.scan`.
+
+    A scan compiles one body whatever the depth (what 24 blocks need) but writes every residual of every
+    iteration into stacked buffers for the backward pass, one dynamic-update-slice kernel each; for a few layers
+    that bookkeeping costs more kernels, compile time and copies than the unrolled layers themselves.
+    """
+    if depth <= UNROLL_MAX_DEPTH:
+        for i in range(depth):
+            x, _ = body(x, jax.tree.map(lambda a, i=i: a[i], xs))
         return x
+    x, _ = jax.lax.scan(body, x, xs)
+    return x
 
 
 def constrain(x: jax.Array, logical_axes: Axes) -> jax.Array:

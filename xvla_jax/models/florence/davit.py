@@ -212,8 +212,7 @@ class Stage(nnx.Module):
 
         if self.remat:  # recompute each unit's activations in the backward pass (high-resolution stages dominate)
             body = jax.checkpoint(body, prevent_cse=False)
-        x, _ = jax.lax.scan(body, x, (state, rates, keys))
-        return x
+        return layers.scan_layers(body, x, (state, rates, keys), self.depth)
 
 
 class DaViT(nnx.Module):
