@@ -47,6 +47,15 @@ class SkipCounter:
         with self._lock:
             self._c.clear()
 
+    # Grain's multiprocess workers pickle the pipeline (and so this counter): carry the counts, not the lock.
+    def __getstate__(self) -> dict[str, Any]:
+        with self._lock:
+            return {"_c": collections.Counter(self._c)}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self._lock = threading.Lock()
+        self._c = state["_c"]
+
     def report(self) -> dict[str, dict[str, Any]]:
         """`{dataset: {"episodes", "skipped": {reason: n}, "frames", "static", "episode_share", "frame_share"}}`."""
         with self._lock:
