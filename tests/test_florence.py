@@ -298,6 +298,7 @@ def test_xvla_with_florence_encoder_traces():
     assert acts.shape == (2, cfg.transformer.num_actions, 20)
 
 
+@pytest.mark.slow  # ~20 s: two encoder-gradient compiles
 def test_remat_gives_the_same_values_and_gradients(inputs):
     img, ids = inputs
     cfg = fenc.config_from_dict(MICRO)

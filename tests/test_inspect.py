@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -14,6 +16,7 @@ def _run(*args):
                           capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow  # ~15 s: a subprocess compiles a sharded plan
 def test_inspect_json_plan():
     r = _run("--config", "configs/demo.py", "--mesh", "data=1,fsdp=4", "--batch", "8", "--json",
              "--config.model.transformer.hidden_size=64", "--config.sharding_min_bytes=0")

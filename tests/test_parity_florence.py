@@ -185,6 +185,7 @@ def test_whole_policy_matches_torch_after_conversion(models):
     np.testing.assert_allclose(np.asarray(got), a_hat.numpy(), atol=ATOL, rtol=0)
 
 
+@pytest.mark.slow  # ~11 s
 def test_reference_policy_matches_ours_in_train_loss_and_sampling():
     """`peers.torch_xvla.build` (what benchmarks/peer_speed.py times) holds the same policy: loss and chunks agree."""
     from xvla_jax import batch as _batch

@@ -45,6 +45,7 @@ def _data_config(synth, steps):
     return c
 
 
+@pytest.mark.slow  # ~25 s: three runs on a real data stream
 def test_exact_resume_with_data_stream(synth, tmp_path):
     N = 2
     full = train.main(_data_config(synth, 4 * N), str(tmp_path / "full"))

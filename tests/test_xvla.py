@@ -152,6 +152,7 @@ def _synthetic_problem(rng: np.random.Generator, b: int, cfg):
                         action_mask=np.ones(actions.shape, bool))
 
 
+@pytest.mark.slow  # ~30 s: 300 training steps
 def test_tiny_model_fits_a_multi_domain_problem():
     cfg = config.variant("tiny", num_views=1, transformer=dict(dropout=0.0))
     model = xvla.create(cfg, seed=0)
@@ -188,6 +189,7 @@ def test_tiny_model_fits_a_multi_domain_problem():
     assert grip_ok > 0.95
 
 
+@pytest.mark.slow  # ~20 s: two train-step compiles
 def test_bfloat16_compute_keeps_float32_params_and_close_losses():
     cfg32 = config.variant("tiny")
     cfg16 = cfg32.replace(dtype="bfloat16")
