@@ -53,7 +53,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.batch_size = 8  # global batch; each process feeds batch_size / process_count
     c.num_steps = 100  # total optimizer steps (resume continues to this)
 
-    # Optimizer recipe (REFERENCE §4.1; training/optimizer.py, training/schedule.py).
+    # Optimizer recipe (X-VLA train.py; training/optimizer.py, training/schedule.py).
     c.optimizer = dict(
         lr=1e-4,  # base LR of core + action heads
         learning_coef=0.1,  # vlm and soft prompts train at lr * learning_coef

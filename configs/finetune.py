@@ -1,4 +1,4 @@
-"""Two-step adaptation from a pretrained checkpoint (REFERENCE §4.1; paper App. I).
+"""Two-step adaptation from a pretrained checkpoint (X-VLA train.py; paper App. I).
 
     python -m xvla_jax.train --config configs/finetune.py:init=/ckpt/xvla-pt,data=/data/my_robot/data_config.json \\
         --workdir /runs/ft --config.batch_size=128

@@ -1,4 +1,4 @@
-"""LoRA fine-tuning (REFERENCE §4.2): rank 8, alpha 16 on every linear kernel of the VLM and the transformer;
+"""LoRA fine-tuning (X-VLA's PEFT recipe, paper §4): rank 8, alpha 16 on every linear kernel of the VLM and the transformer;
 soft prompts and action encoder/decoder trained in full; the same optimizer groups and freeze schedule as
 `finetune.py` (LoRA factors inside the VLM are in the `vlm` group, those in the transformer in `core`).
 

@@ -1,13 +1,13 @@
-"""The paper's pretraining recipe (REFERENCE §4.1, §5) on a user's RLDS mixture.
+"""The paper's pretraining recipe (paper §4 and App. I; X-VLA train.py) on a user's RLDS mixture.
 
     python -m xvla_jax.train --config configs/pretrain.py:data_dir=/data/rlds --workdir gs://bucket/xvla_pt \\
         --config.mesh='[("data", 8), ("fsdp", -1), ("tensor", 1)]'
 
 0.9B policy (Florence-2-large encoder + 24-layer transformer), global batch 1024, 200K steps, AdamW
-β=(0.9, 0.95), lr 1e-4, VLM and prompts at ×0.1, no freeze phase (presumably; REFERENCE §4.1 [unconf]),
+β=(0.9, 0.95), lr 1e-4, VLM and prompts at ×0.1, no freeze phase (presumably; not stated in the public code),
 bf16 compute with fp32 params. The mixture is the paper's pretraining mixture (App. I; `MIXTURES
 ["xvla_pretrain"]`) over the domains below, which expect those datasets converted to RLDS/ArrayRecord under
-`data_dir/<name>`; replace `domains` with your own mixture (ids: REFERENCE §5 table). Variant `fsdp=N`
+`data_dir/<name>`; replace `domains` with your own mixture (ids: the released domain table, xvla_jax/convert.py XVLA_DOMAINS). Variant `fsdp=N`
 shards parameters over N devices per data-parallel replica.
 """
 
@@ -17,7 +17,7 @@ import ml_collections
 
 from configs import common
 
-# name: (REFERENCE §5 domain id, control Hz, qdur s, aux cameras)
+# name: (released domain id, control Hz, qdur s, aux cameras)
 PRETRAIN_DOMAINS = {
     "agibot": (15, 30.0, 4.0, ("wrist_left", "wrist_right")),
     "droid_left": (13, 15.0, 4.0, ("wrist",)),
