@@ -19,10 +19,17 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from shapes import host_batch, model_config  # noqa: E402
+from shapes import host_batch, model_config
 
-DENSE_BF16_TFLOPS = {"H100": 989.0, "H200": 989.0, "A100": 312.0, "L4": 121.0, "TPU v5 lite": 197.0,
-                     "TPU v4": 275.0, "TPU v5p": 459.0}
+DENSE_BF16_TFLOPS = {
+    "H100": 989.0,
+    "H200": 989.0,
+    "A100": 312.0,
+    "L4": 121.0,
+    "TPU v5 lite": 197.0,
+    "TPU v4": 275.0,
+    "TPU v5p": 459.0,
+}
 
 
 def _args():
@@ -81,11 +88,21 @@ def run(shape: str, dtype: str, batch: int, steps: int, remat: bool) -> dict:
     med = float(np.median(times))
     stats = dev.memory_stats() or {}
     peak = peak_flops(dev.device_kind, _ARGS.peak_tflops)
-    return {"shape": shape, "dtype": dtype, "batch": batch, "remat": bool(over), "device": dev.device_kind,
-            "compile_s": round(compile_s, 1), "step_s": round(med, 4), "samples_per_s": round(batch / med, 1),
-            "step_tflop": round(flops / 1e12, 3), "mfu": round(flops / med / peak, 3) if peak else None,
-            "peak_memory_gib": round(stats.get("peak_bytes_in_use", 0) / 2**30, 2),
-            "loss": float(m["loss"]), "jax": jax.__version__}
+    return {
+        "shape": shape,
+        "dtype": dtype,
+        "batch": batch,
+        "remat": bool(over),
+        "device": dev.device_kind,
+        "compile_s": round(compile_s, 1),
+        "step_s": round(med, 4),
+        "samples_per_s": round(batch / med, 1),
+        "step_tflop": round(flops / 1e12, 3),
+        "mfu": round(flops / med / peak, 3) if peak else None,
+        "peak_memory_gib": round(stats.get("peak_bytes_in_use", 0) / 2**30, 2),
+        "loss": float(m["loss"]),
+        "jax": jax.__version__,
+    }
 
 
 _ARGS = None
@@ -101,7 +118,7 @@ def main():
         for batch in batches:
             try:
                 res = run(shape, a.dtype, batch, a.steps, bool(a.remat))
-            except Exception as e:  # noqa: BLE001 - out of memory shows up as several error types
+            except Exception as e:
                 if "RESOURCE_EXHAUSTED" not in str(e) and "out of memory" not in str(e).lower():
                     raise
                 print(json.dumps({"shape": shape, "batch": batch, "fits": False, "error": str(e)[:200]}), flush=True)

@@ -23,12 +23,14 @@ from xvla_jax.models.florence import encoder as fenc
 def build(size: str, image_size: int, dtype) -> fenc.Encoder:
     cfg = fenc.config_from_dict({"size": size})
     with nnx.use_eager_sharding(False):
-        abstract = nnx.eval_shape(lambda: fenc.Encoder(cfg, image_size=image_size, text_len=50, dtype=dtype,
-                                                       rngs=nnx.Rngs(0)))
+        abstract = nnx.eval_shape(
+            lambda: fenc.Encoder(cfg, image_size=image_size, text_len=50, dtype=dtype, rngs=nnx.Rngs(0))
+        )
     graphdef, state = nnx.split(abstract)
     rng = np.random.default_rng(0)
-    pure = jax.tree.map(lambda s: jnp.asarray(0.02 * rng.standard_normal(s.shape, dtype=np.float32)),
-                        nnx.to_pure_dict(state))
+    pure = jax.tree.map(
+        lambda s: jnp.asarray(0.02 * rng.standard_normal(s.shape, dtype=np.float32)), nnx.to_pure_dict(state)
+    )
     nnx.replace_by_pure_dict(state, pure)
     return nnx.merge(graphdef, state)
 
@@ -49,8 +51,9 @@ def main() -> None:
     build_s = time.perf_counter() - t0
     graphdef, state = nnx.split(enc)
     fwd = jax.jit(lambda st, x: nnx.merge(graphdef, st).image_features(x))
-    x = jnp.asarray(np.random.default_rng(1).standard_normal((args.batch, args.image_size, args.image_size, 3),
-                                                             dtype=np.float32))
+    x = jnp.asarray(
+        np.random.default_rng(1).standard_normal((args.batch, args.image_size, args.image_size, 3), dtype=np.float32)
+    )
     t0 = time.perf_counter()
     compiled = fwd.lower(state, x).compile()
     compile_s = time.perf_counter() - t0
@@ -62,16 +65,31 @@ def main() -> None:
         times.append(time.perf_counter() - t0)
     per_image = float(np.median(times)) / args.batch
     n = fenc.tokens_per_image(enc.cfg, args.image_size)
-    print(f"florence2-{args.size} vision tower ({args.dtype}, {args.image_size}px, batch {args.batch}, "
-          f"{jax.devices()[0].platform}, {jax.device_count()} device(s)) → {n} tokens/image")
+    print(
+        f"florence2-{args.size} vision tower ({args.dtype}, {args.image_size}px, batch {args.batch}, "
+        f"{jax.devices()[0].platform}, {jax.device_count()} device(s)) → {n} tokens/image"
+    )
     print(f"  weights fill:  {build_s:8.2f} s")
     print(f"  compile:       {compile_s:8.2f} s")
-    print(f"  forward:       {per_image * 1e3:8.1f} ms / image (median of {args.iters}; min "
-          f"{min(times) / args.batch * 1e3:.1f} ms)")
+    print(
+        f"  forward:       {per_image * 1e3:8.1f} ms / image (median of {args.iters}; min "
+        f"{min(times) / args.batch * 1e3:.1f} ms)"
+    )
     if args.json:
-        print(json.dumps({"size": args.size, "dtype": args.dtype, "image_size": args.image_size, "batch": args.batch,
-                          "platform": jax.devices()[0].platform, "compile_s": compile_s,
-                          "forward_ms_per_image": per_image * 1e3, "iters": args.iters}))
+        print(
+            json.dumps(
+                {
+                    "size": args.size,
+                    "dtype": args.dtype,
+                    "image_size": args.image_size,
+                    "batch": args.batch,
+                    "platform": jax.devices()[0].platform,
+                    "compile_s": compile_s,
+                    "forward_ms_per_image": per_image * 1e3,
+                    "iters": args.iters,
+                }
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -25,7 +25,8 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from shapes import host_batch, model_config  # noqa: E402
+from shapes import host_batch, model_config
+
 
 def _args():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -168,8 +169,9 @@ class Torch:
         return 0.0, run
 
 
-def compare(shape: str, dtype: str, batch: int, rounds: int, steps: int, sample_batches, peak: float,
-            alternate: bool) -> list[dict]:
+def compare(
+    shape: str, dtype: str, batch: int, rounds: int, steps: int, sample_batches, peak: float, alternate: bool
+) -> list[dict]:
     import jax
     import numpy as np
     import torch
@@ -214,16 +216,41 @@ def compare(shape: str, dtype: str, batch: int, rounds: int, steps: int, sample_
     del model
     gc.collect()
     o, t = _median(times["ours"]), _median(times["torch"])
-    res = [{"shape": shape, "what": "train_step", "dtype": dtype, "batch": batch, "params": n_params,
-            "ours_s": round(o, 4), "torch_s": round(t, 4), "ratio": round(o / t, 3),
-            "ours_all_s": [round(x, 3) for x in times["ours"]], "torch_all_s": [round(x, 3) for x in times["torch"]],
-            "compile_s": round(ours_compile, 1), "step_gflop": round(ours_flops / 1e9, 2),
-            "mfu": round(ours_flops / o / peak, 3), "peak_gflops": round(peak / 1e9, 1),
-            "alternating": alternate, "device": jax.devices()[0].device_kind, "torch_threads": torch.get_num_threads()}]
+    res = [
+        {
+            "shape": shape,
+            "what": "train_step",
+            "dtype": dtype,
+            "batch": batch,
+            "params": n_params,
+            "ours_s": round(o, 4),
+            "torch_s": round(t, 4),
+            "ratio": round(o / t, 3),
+            "ours_all_s": [round(x, 3) for x in times["ours"]],
+            "torch_all_s": [round(x, 3) for x in times["torch"]],
+            "compile_s": round(ours_compile, 1),
+            "step_gflop": round(ours_flops / 1e9, 2),
+            "mfu": round(ours_flops / o / peak, 3),
+            "peak_gflops": round(peak / 1e9, 1),
+            "alternating": alternate,
+            "device": jax.devices()[0].device_kind,
+            "torch_threads": torch.get_num_threads(),
+        }
+    ]
     for b in sample_batches:
         (c, so), (_, st) = samp[("ours", b)], samp[("torch", b)]
-        res.append({"shape": shape, "what": "sample_10_steps", "dtype": dtype, "batch": b, "ours_s": round(so, 4),
-                    "torch_s": round(st, 4), "ratio": round(so / st, 3), "compile_s": round(c, 1)})
+        res.append(
+            {
+                "shape": shape,
+                "what": "sample_10_steps",
+                "dtype": dtype,
+                "batch": b,
+                "ours_s": round(so, 4),
+                "torch_s": round(st, 4),
+                "ratio": round(so / st, 3),
+                "compile_s": round(c, 1),
+            }
+        )
     return res
 
 
@@ -231,11 +258,13 @@ def main():
     a = _args()
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     try:
-        import torch  # noqa: F401
+        import torch
         import transformers  # noqa: F401
     except ImportError as e:
-        print(f"peer_speed: skipped, the PyTorch side needs the 'parity' extra (pip install -e '.[parity]'): {e}",
-              file=sys.stderr)
+        print(
+            f"peer_speed: skipped, the PyTorch side needs the 'parity' extra (pip install -e '.[parity]'): {e}",
+            file=sys.stderr,
+        )
         sys.exit(0)
     import torch
 

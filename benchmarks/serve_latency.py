@@ -50,9 +50,13 @@ def main(argv=None) -> dict:
     p.add_argument("--max-batch", type=int, default=16, help="largest batch (sweep)")
     p.add_argument("--hold-ms", type=float, default=25.0, help="batching hold for arrived requests (sweep)")
     p.add_argument("--modes", default="lock,batch", help="sweep modes: lock (unbatched), batch")
-    p.add_argument("--transport", choices=("http", "inprocess"), default="http",
-                   help="sweep clients: processes over HTTP, or threads calling the server's policy path directly "
-                        "(no HTTP/JSON: what batching does for the sampler alone)")
+    p.add_argument(
+        "--transport",
+        choices=("http", "inprocess"),
+        default="http",
+        help="sweep clients: processes over HTTP, or threads calling the server's policy path directly "
+        "(no HTTP/JSON: what batching does for the sampler alone)",
+    )
     args = p.parse_args(argv)
 
     import jax
@@ -68,12 +72,28 @@ def main(argv=None) -> dict:
     workdir = tmp.name
     t = time.perf_counter()
     model = xvla.create(cfg, seed=0)
-    tokenizer.train_word_level(["put the bowl on the plate", "open the top drawer"],
-                               os.path.join(workdir, "assets", "tokenizer"))
-    meta = {"model": cfg.to_dict(), "data": None, "tokenizer": "assets/tokenizer", "versions": checkpoint.versions(),
-            "source": "convert", "domains": {"libero": {"domain_id": 3, "action_mode": "ee6d", "real_action_dim": 20,
-                                                        "normalize": False, "stats": None, "control_hz": 30.0,
-                                                        "qdur": 1.0, "standardize": "ee6d"}}}
+    tokenizer.train_word_level(
+        ["put the bowl on the plate", "open the top drawer"], os.path.join(workdir, "assets", "tokenizer")
+    )
+    meta = {
+        "model": cfg.to_dict(),
+        "data": None,
+        "tokenizer": "assets/tokenizer",
+        "versions": checkpoint.versions(),
+        "source": "convert",
+        "domains": {
+            "libero": {
+                "domain_id": 3,
+                "action_mode": "ee6d",
+                "real_action_dim": 20,
+                "normalize": False,
+                "stats": None,
+                "control_hz": 30.0,
+                "qdur": 1.0,
+                "standardize": "ee6d",
+            }
+        },
+    }
     checkpoint.save_inference(workdir, 0, nnx.to_pure_dict(nnx.state(model, nnx.Param)), meta)
     del model
     t_build = time.perf_counter() - t
@@ -81,9 +101,16 @@ def main(argv=None) -> dict:
     pol = policy.Policy.from_checkpoint(workdir)
     rng = np.random.default_rng(0)
     s = args.image_size
-    payloads = [client.act_payload([rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for _ in range(2)],
-                                   "put the bowl on the plate", rng.normal(size=20), 3, args.steps)
-                for _ in range(4)]
+    payloads = [
+        client.act_payload(
+            [rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for _ in range(2)],
+            "put the bowl on the plate",
+            rng.normal(size=20),
+            3,
+            args.steps,
+        )
+        for _ in range(4)
+    ]
     if args.sweep:
         res = _sweep(args, pol, server)
         tmp.cleanup()
@@ -118,16 +145,28 @@ def main(argv=None) -> dict:
         "http_other_ms": round(client_mean - mean["decode"] - mean["preprocess"] - mean["sample"], 2),
         "image_preprocess_share": round((mean["decode"] + mean["preprocess"]) / client_mean, 3),
         "sample_share": round(mean["sample"] / client_mean, 3),
-        "variant": args.variant, "steps": args.steps, "requests": args.requests, "views": 2, "client_image": s,
-        "model_image": cfg.image_size, "num_params": pol.metadata()["num_params"],
-        "backend": jax.default_backend(), "devices": jax.device_count(), "cpu_count": os.cpu_count(),
-        "build_s": round(t_build, 1), "load_compile_s": round(t_load, 1),
+        "variant": args.variant,
+        "steps": args.steps,
+        "requests": args.requests,
+        "views": 2,
+        "client_image": s,
+        "model_image": cfg.image_size,
+        "num_params": pol.metadata()["num_params"],
+        "backend": jax.default_backend(),
+        "devices": jax.device_count(),
+        "cpu_count": os.cpu_count(),
+        "build_s": round(t_build, 1),
+        "load_compile_s": round(t_load, 1),
     }
-    print(f"{args.variant} ({res['num_params'] / 1e6:.1f}M params, {cfg.image_size}px, {args.steps} steps) on "
-          f"{res['backend']}: p50 {res['p50_ms']} ms, p95 {res['p95_ms']} ms over {args.requests} requests")
-    print(f"  mean {client_mean:.1f} ms = decode {res['decode_ms']} + preprocess {res['preprocess_ms']} + sample "
-          f"{res['sample_ms']} + http/other {res['http_other_ms']} ms; image preprocessing "
-          f"{100 * res['image_preprocess_share']:.1f}%, sampling {100 * res['sample_share']:.1f}%")
+    print(
+        f"{args.variant} ({res['num_params'] / 1e6:.1f}M params, {cfg.image_size}px, {args.steps} steps) on "
+        f"{res['backend']}: p50 {res['p50_ms']} ms, p95 {res['p95_ms']} ms over {args.requests} requests"
+    )
+    print(
+        f"  mean {client_mean:.1f} ms = decode {res['decode_ms']} + preprocess {res['preprocess_ms']} + sample "
+        f"{res['sample_ms']} + http/other {res['http_other_ms']} ms; image preprocessing "
+        f"{100 * res['image_preprocess_share']:.1f}%, sampling {100 * res['sample_share']:.1f}%"
+    )
     print(f"  model build+save {t_build:.1f}s, restore+compile {t_load:.1f}s")
     if args.json:
         print(json.dumps(res))
@@ -140,8 +179,13 @@ def _client_process(host, port, image_size, steps, seed, n_req, barrier, results
 
     rng = np.random.default_rng(seed)
     s = image_size
-    payload = client.act_payload([rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for _ in range(2)],
-                                 "put the bowl on the plate", rng.normal(size=20), 3, steps)
+    payload = client.act_payload(
+        [rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for _ in range(2)],
+        "put the bowl on the plate",
+        rng.normal(size=20),
+        3,
+        steps,
+    )
     body = json.dumps(payload).encode()
     c = client.Client(host, port)
     c.post_act_body(body)  # connection and server code paths warm
@@ -160,9 +204,13 @@ def _closed_loop(srv, args, n: int) -> tuple[list[float], float]:
 
     ctx = multiprocessing.get_context("spawn")  # no fork of a process running JAX threads
     barrier, results = ctx.Barrier(n + 1), ctx.Queue()
-    procs = [ctx.Process(target=_client_process, args=(srv.host, srv.port, args.image_size, args.steps, i,
-                                                       args.requests_per_client, barrier, results))
-             for i in range(n)]
+    procs = [
+        ctx.Process(
+            target=_client_process,
+            args=(srv.host, srv.port, args.image_size, args.steps, i, args.requests_per_client, barrier, results),
+        )
+        for i in range(n)
+    ]
     for pr in procs:
         pr.start()
     barrier.wait(timeout=300)
@@ -181,8 +229,12 @@ def _in_process_loop(pol, batcher, args, n: int) -> tuple[list[float], float]:
 
     rng = np.random.default_rng(0)
     s = args.image_size
-    obs = {"images": [rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for _ in range(2)],
-           "instruction": "put the bowl on the plate", "proprio": rng.normal(size=20), "domain": 3}
+    obs = {
+        "images": [rng.integers(0, 256, (s, s, 3), dtype=np.uint8) for _ in range(2)],
+        "instruction": "put the bowl on the plate",
+        "proprio": rng.normal(size=20),
+        "domain": 3,
+    }
     lock, lat, start = threading.Lock(), [], threading.Barrier(n + 1)
 
     def one():
@@ -218,8 +270,11 @@ def _sweep(args, pol, server) -> dict:
     counts = [int(c) for c in args.sweep.split(",")]
     rows = []
     for mode in args.modes.split(","):
-        cfg = (batching.BatchConfig(window_ms=args.window_ms, max_batch=args.max_batch, hold_ms=args.hold_ms)
-               if mode == "batch" else None)
+        cfg = (
+            batching.BatchConfig(window_ms=args.window_ms, max_batch=args.max_batch, hold_ms=args.hold_ms)
+            if mode == "batch"
+            else None
+        )
         t = time.perf_counter()
         app = server.create_app(pol, warmup_steps=(args.steps,), batching=cfg)
         t_warm = time.perf_counter() - t
@@ -233,30 +288,54 @@ def _sweep(args, pol, server) -> dict:
                     lat, wall = _in_process_loop(pol, app.state.batcher, args, n)
                 cpu_ms = 1e3 * (time.process_time() - cpu0) / len(lat)
                 sizes = app.state.batcher.batch_sizes[batches_before:] if app.state.batcher else [1]
-                row = {"mode": mode, "clients": n, "requests": len(lat), "throughput_rps": round(len(lat) / wall, 2),
-                       "p50_ms": round(float(np.percentile(lat, 50)), 1),
-                       "p95_ms": round(float(np.percentile(lat, 95)), 1),
-                       "mean_batch": round(float(np.mean(sizes)), 2), "server_cpu_ms_per_request": round(cpu_ms, 2),
-                       "warmup_s": round(t_warm, 1), "load_avg_1m": round(os.getloadavg()[0], 1)}
+                row = {
+                    "mode": mode,
+                    "clients": n,
+                    "requests": len(lat),
+                    "throughput_rps": round(len(lat) / wall, 2),
+                    "p50_ms": round(float(np.percentile(lat, 50)), 1),
+                    "p95_ms": round(float(np.percentile(lat, 95)), 1),
+                    "mean_batch": round(float(np.mean(sizes)), 2),
+                    "server_cpu_ms_per_request": round(cpu_ms, 2),
+                    "warmup_s": round(t_warm, 1),
+                    "load_avg_1m": round(os.getloadavg()[0], 1),
+                }
                 rows.append(row)
-                print(f"{mode:5s} clients {n:3d}: {row['throughput_rps']:7.1f} req/s  p50 {row['p50_ms']:7.1f} ms  "
-                      f"p95 {row['p95_ms']:7.1f} ms  mean batch {row['mean_batch']:5.2f}  server CPU "
-                      f"{cpu_ms:5.1f} ms/request  (load {row['load_avg_1m']})", flush=True)
+                print(
+                    f"{mode:5s} clients {n:3d}: {row['throughput_rps']:7.1f} req/s  p50 {row['p50_ms']:7.1f} ms  "
+                    f"p95 {row['p95_ms']:7.1f} ms  mean batch {row['mean_batch']:5.2f}  server CPU "
+                    f"{cpu_ms:5.1f} ms/request  (load {row['load_avg_1m']})",
+                    flush=True,
+                )
         if app.state.batcher:
             app.state.batcher.close()
     ratios = {}
     for mode in {r["mode"] for r in rows}:
         by_n = {r["clients"]: r for r in rows if r["mode"] == mode}
         if 1 in by_n and 8 in by_n:
-            ratios[mode] = {"throughput_8_over_1": round(by_n[8]["throughput_rps"] / by_n[1]["throughput_rps"], 2),
-                            "p95_8_over_1": round(by_n[8]["p95_ms"] / by_n[1]["p95_ms"], 2)}
-            print(f"{mode}: at 8 clients throughput x{ratios[mode]['throughput_8_over_1']} and p95 "
-                  f"x{ratios[mode]['p95_8_over_1']} of one client's")
+            ratios[mode] = {
+                "throughput_8_over_1": round(by_n[8]["throughput_rps"] / by_n[1]["throughput_rps"], 2),
+                "p95_8_over_1": round(by_n[8]["p95_ms"] / by_n[1]["p95_ms"], 2),
+            }
+            print(
+                f"{mode}: at 8 clients throughput x{ratios[mode]['throughput_8_over_1']} and p95 "
+                f"x{ratios[mode]['p95_8_over_1']} of one client's"
+            )
     import jax
 
-    return {"rows": rows, "ratios": ratios, "transport": args.transport, "variant": args.variant, "steps": args.steps,
-            "window_ms": args.window_ms, "max_batch": args.max_batch, "hold_ms": args.hold_ms, "backend": jax.default_backend(),
-            "cpu_count": os.cpu_count(), "load_avg": os.getloadavg()}
+    return {
+        "rows": rows,
+        "ratios": ratios,
+        "transport": args.transport,
+        "variant": args.variant,
+        "steps": args.steps,
+        "window_ms": args.window_ms,
+        "max_batch": args.max_batch,
+        "hold_ms": args.hold_ms,
+        "backend": jax.default_backend(),
+        "cpu_count": os.cpu_count(),
+        "load_avg": os.getloadavg(),
+    }
 
 
 if __name__ == "__main__":

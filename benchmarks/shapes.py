@@ -8,13 +8,32 @@ Shape a: DaViT 32/64/128/256 × depth 1 (window 7), BART d256 × 2 (vocab 1024),
 from __future__ import annotations
 
 SHAPE_A = {
-    "encoder": {"kind": "florence2", "embed_dim": [32, 64, 128, 256], "depths": [1, 1, 1, 1],
-                "num_heads": [1, 2, 4, 8], "num_groups": [1, 2, 4, 8], "window_size": 7, "projection_dim": 256,
-                "d_model": 256, "encoder_layers": 2, "encoder_attention_heads": 4, "encoder_ffn_dim": 1024,
-                "vocab_size": 1024, "max_position_embeddings": 128},
-    "image_size": 224, "text_len": 16, "num_views": 1,
-    "transformer": {"hidden_size": 256, "depth": 4, "num_heads": 8, "len_soft_prompts": 8, "num_actions": 32,
-                    "num_domains": 30},
+    "encoder": {
+        "kind": "florence2",
+        "embed_dim": [32, 64, 128, 256],
+        "depths": [1, 1, 1, 1],
+        "num_heads": [1, 2, 4, 8],
+        "num_groups": [1, 2, 4, 8],
+        "window_size": 7,
+        "projection_dim": 256,
+        "d_model": 256,
+        "encoder_layers": 2,
+        "encoder_attention_heads": 4,
+        "encoder_ffn_dim": 1024,
+        "vocab_size": 1024,
+        "max_position_embeddings": 128,
+    },
+    "image_size": 224,
+    "text_len": 16,
+    "num_views": 1,
+    "transformer": {
+        "hidden_size": 256,
+        "depth": 4,
+        "num_heads": 8,
+        "len_soft_prompts": 8,
+        "num_actions": 32,
+        "num_domains": 30,
+    },
 }
 
 

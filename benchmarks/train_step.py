@@ -80,13 +80,24 @@ def measure(variant: str, batch: int, steps: int) -> dict:
         jax.block_until_ready(m["loss"])
         times.append(time.time() - t)
     med = float(np.median(times))
-    return {"kind": "measured", "config": variant, "device": jax.devices()[0].device_kind, "batch": batch,
-            "params": int(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(s.model_param_shapes))),
-            "num_views": cfg.num_views, "dtype": cfg.dtype, "compile_s": round(compile_s, 1), "step_s": round(med, 4),
-            "samples_per_s": round(batch / med, 2),
-            "per_device_bytes": {"arguments": int(ma.argument_size_in_bytes), "outputs": int(ma.output_size_in_bytes),
-                                 "temporaries": int(ma.temp_size_in_bytes)},
-            "loss": float(m["loss"])}
+    return {
+        "kind": "measured",
+        "config": variant,
+        "device": jax.devices()[0].device_kind,
+        "batch": batch,
+        "params": int(sum(int(np.prod(x.shape)) for x in jax.tree.leaves(s.model_param_shapes))),
+        "num_views": cfg.num_views,
+        "dtype": cfg.dtype,
+        "compile_s": round(compile_s, 1),
+        "step_s": round(med, 4),
+        "samples_per_s": round(batch / med, 2),
+        "per_device_bytes": {
+            "arguments": int(ma.argument_size_in_bytes),
+            "outputs": int(ma.output_size_in_bytes),
+            "temporaries": int(ma.temp_size_in_bytes),
+        },
+        "loss": float(m["loss"]),
+    }
 
 
 def plan(variant: str, fsdp: int, batch: int, dtype: str) -> dict:
@@ -106,12 +117,23 @@ def plan(variant: str, fsdp: int, batch: int, dtype: str) -> dict:
     t0 = time.time()
     compiled = step.lower_train_step(s, batch).compile()
     ma = compiled.memory_analysis()
-    return {"kind": "plan", "config": variant, "encoder": dict(cfg.encoder).get("kind"), "dtype": dtype,
-            "fsdp": fsdp, "batch": batch, "compile_s": round(time.time() - t0, 1),
-            "state_bytes_per_device": int(per_dev), "state_bytes_replicated": int(repl),
-            "state_vs_ideal": round(per_dev / (repl / fsdp), 4),
-            "per_device_bytes": {"arguments": int(ma.argument_size_in_bytes), "outputs": int(ma.output_size_in_bytes),
-                                 "temporaries": int(ma.temp_size_in_bytes)}}
+    return {
+        "kind": "plan",
+        "config": variant,
+        "encoder": dict(cfg.encoder).get("kind"),
+        "dtype": dtype,
+        "fsdp": fsdp,
+        "batch": batch,
+        "compile_s": round(time.time() - t0, 1),
+        "state_bytes_per_device": int(per_dev),
+        "state_bytes_replicated": int(repl),
+        "state_vs_ideal": round(per_dev / (repl / fsdp), 4),
+        "per_device_bytes": {
+            "arguments": int(ma.argument_size_in_bytes),
+            "outputs": int(ma.output_size_in_bytes),
+            "temporaries": int(ma.temp_size_in_bytes),
+        },
+    }
 
 
 def main():
@@ -120,7 +142,7 @@ def main():
     n = max(fsdps + [1])
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     if n > 1 and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}")
+        os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}"
     for v in filter(None, a.config.split(",")):
         _emit(measure(v, a.batch, a.steps), a.json)
     for f in fsdps:

@@ -58,7 +58,9 @@ def base_config() -> ml_collections.ConfigDict:
         lr=1e-4,  # base LR of core + action heads
         learning_coef=0.1,  # vlm and soft prompts train at lr * learning_coef
         weight_decay=0.0,  # reference code default 0.0; the paper reports 0.01
-        b1=0.9, b2=0.95, eps=1e-8,
+        b1=0.9,
+        b2=0.95,
+        eps=1e-8,
         clip_norm=1.0,  # global-norm clip over all params (0 disables)
         freeze_steps=0,  # two-step adaptation phase 1: vlm + core at LR 0
         warmup_steps=0,  # linear warm-up after the freeze
@@ -113,7 +115,8 @@ def base_config() -> ml_collections.ConfigDict:
     )
     c.lora = dict(
         enabled=False,  # LoRA on all linear kernels of encoder + transformer (training/lora.py)
-        rank=8, alpha=16.0,
+        rank=8,
+        alpha=16.0,
         adapters_only=False,  # `params` checkpoints hold adapters + fully-trained modules, not merged weights
     )
 

@@ -18,8 +18,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     arg = common.parse_arg(arg, steps=600, fake=False, variant="tiny")
     c = common.base_config()
     c.model = common.model_dict(
-        arg.variant, num_views=3, image_size=32, text_len=16, action_mode="ee6d",
-        transformer=dict(dropout=0.0, num_domains=4, len_soft_prompts=4))
+        arg.variant,
+        num_views=3,
+        image_size=32,
+        text_len=16,
+        action_mode="ee6d",
+        transformer=dict(dropout=0.0, num_domains=4, len_soft_prompts=4),
+    )
     c.batch_size = 16
     c.num_steps = arg.steps
     c.optimizer.lr = 1e-3

@@ -30,8 +30,7 @@ PRETRAIN_DOMAINS = {
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    arg = common.parse_arg(arg, data_dir="/data/rlds", tokenizer="/data/tokenizer/bart-large", fsdp=8,
-                           variant="0.9b")
+    arg = common.parse_arg(arg, data_dir="/data/rlds", tokenizer="/data/tokenizer/bart-large", fsdp=8, variant="0.9b")
     c = common.base_config()
     # remat (transformer, BART and DaViT): AOT plan at 8 samples/device, fsdp 4: 98 GB → 14 GB of temporaries.
     c.model = common.model_dict(arg.variant, dtype="bfloat16", transformer=dict(remat=True))
@@ -43,9 +42,19 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.optimizer.freeze_steps = 0
     c.mesh = [("data", -1), ("fsdp", arg.fsdp), ("tensor", 1)]
     c.data.domains = [
-        dict(name=name, tfds_name=name, data_dir=arg.data_dir, domain_id=i, control_hz=hz, qdur=qdur,
-             main_camera="image", aux_cameras=list(aux), standardize="ee6d")
-        for name, (i, hz, qdur, aux) in PRETRAIN_DOMAINS.items()]
+        dict(
+            name=name,
+            tfds_name=name,
+            data_dir=arg.data_dir,
+            domain_id=i,
+            control_hz=hz,
+            qdur=qdur,
+            main_camera="image",
+            aux_cameras=list(aux),
+            standardize="ee6d",
+        )
+        for name, (i, hz, qdur, aux) in PRETRAIN_DOMAINS.items()
+    ]
     c.data.mixture = "xvla_pretrain"
     c.data.tokenizer_path = arg.tokenizer
     c.data.num_workers = 8

@@ -24,15 +24,52 @@ from configs import common
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Sized by measured throughput on 2 shared CPU cores: 64 px with 16-px patches (16 image tokens) and a
     # 64-wide, 2-block transformer trains at ~300 samples/s; 8-px patches or 128-wide x 4 blocks are 5-20x slower.
-    arg = common.parse_arg(arg, data="", steps=1200, chunk=8, image=64, hidden=64, depth=2, heads=2, patch=16,
-                           width=64, lr=1e-3, batch=32, jitter=False, warmup=100)
+    arg = common.parse_arg(
+        arg,
+        data="",
+        steps=1200,
+        chunk=8,
+        image=64,
+        hidden=64,
+        depth=2,
+        heads=2,
+        patch=16,
+        width=64,
+        lr=1e-3,
+        batch=32,
+        jitter=False,
+        warmup=100,
+    )
     c = common.base_config()
     c.model = common.model_dict(
-        "tiny", num_views=1, image_size=arg.image, text_len=16, action_mode="auto", real_action_dim=4,
-        encoder={"kind": "patch_text", "width": arg.width, "patch_size": arg.patch, "vision_depth": 2,
-                 "vision_heads": 4, "output_dim": arg.hidden, "text_depth": 1, "text_heads": 2, "vocab_size": 256},
-        transformer={"hidden_size": arg.hidden, "depth": arg.depth, "num_heads": arg.heads, "num_domains": 2,
-                     "len_soft_prompts": 8, "num_actions": arg.chunk, "max_len_seq": 256, "dropout": 0.0})
+        "tiny",
+        num_views=1,
+        image_size=arg.image,
+        text_len=16,
+        action_mode="auto",
+        real_action_dim=4,
+        encoder={
+            "kind": "patch_text",
+            "width": arg.width,
+            "patch_size": arg.patch,
+            "vision_depth": 2,
+            "vision_heads": 4,
+            "output_dim": arg.hidden,
+            "text_depth": 1,
+            "text_heads": 2,
+            "vocab_size": 256,
+        },
+        transformer={
+            "hidden_size": arg.hidden,
+            "depth": arg.depth,
+            "num_heads": arg.heads,
+            "num_domains": 2,
+            "len_soft_prompts": 8,
+            "num_actions": arg.chunk,
+            "max_len_seq": 256,
+            "dropout": 0.0,
+        },
+    )
     c.batch_size = arg.batch
     c.num_steps = arg.steps
     c.optimizer.lr = arg.lr

@@ -24,8 +24,13 @@ def saved(tmp_path_factory):
     for _ in range(3):
         next(it)
     with checkpoint.Manager(wd) as m:
-        m.save(7, params=st.params, train_state=train_state_item(st, False), data_iter=it,
-               meta={"model": cfg.to_dict(), "source": "train"})
+        m.save(
+            7,
+            params=st.params,
+            train_state=train_state_item(st, False),
+            data_iter=it,
+            meta={"model": cfg.to_dict(), "source": "train"},
+        )
     return wd, cfg, jax.device_get(st.params), jax.device_get(st.opt_state), s8
 
 
@@ -47,8 +52,9 @@ def test_restore_onto_other_device_counts(saved, shape):
     s = make_setup(cfg, shape)
     it = fake_data.FakeIterator(cfg, 2)
     with checkpoint.Manager(wd) as m:
-        p, ts, meta = m.restore(7, abstract_params=s.abstract.params,
-                                abstract_train_state=train_state_item(s.abstract, False), data_iter=it)
+        p, ts, meta = m.restore(
+            7, abstract_params=s.abstract.params, abstract_train_state=train_state_item(s.abstract, False), data_iter=it
+        )
     assert it.next_index == 3 and meta["source"] == "train"
     k = p["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"]
     assert k.sharding == s.model_param_shardings["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"]

@@ -8,8 +8,17 @@ from xvla_jax import train
 from xvla_jax.training import finetune as ft
 
 
-@pytest.mark.parametrize("mod,arg", [(demo, None), (demo, "fake,steps=5"), (pretrain, None),
-                                     (finetune, None), (finetune, "demo,new_domain=3,copy_from=0"), (peft, None)])
+@pytest.mark.parametrize(
+    "mod,arg",
+    [
+        (demo, None),
+        (demo, "fake,steps=5"),
+        (pretrain, None),
+        (finetune, None),
+        (finetune, "demo,new_domain=3,copy_from=0"),
+        (peft, None),
+    ],
+)
 def test_configs_build_typed(mod, arg):
     c = mod.get_config(arg)
     assert c.is_locked
@@ -46,17 +55,29 @@ def test_parse_arg():
 
 
 def test_finetune_adapt_domain_rows():
-    fresh = {"transformer": {"soft_prompts": {"table": np.zeros((5, 2, 3), np.float32)},
-                             "pos_emb": np.zeros((4, 3), np.float32)}}
-    pre = {"transformer": {"soft_prompts": {"table": np.arange(4 * 6, dtype=np.float32).reshape(4, 2, 3)},
-                           "pos_emb": np.ones((4, 3), np.float32)}}
+    fresh = {
+        "transformer": {
+            "soft_prompts": {"table": np.zeros((5, 2, 3), np.float32)},
+            "pos_emb": np.zeros((4, 3), np.float32),
+        }
+    }
+    pre = {
+        "transformer": {
+            "soft_prompts": {"table": np.arange(4 * 6, dtype=np.float32).reshape(4, 2, 3)},
+            "pos_emb": np.ones((4, 3), np.float32),
+        }
+    }
     out = ft.adapt(fresh, pre, fresh_domains=[1], copy_domains={4: 2})
     t = out["transformer"]["soft_prompts"]["table"]
     np.testing.assert_array_equal(t[0], pre["transformer"]["soft_prompts"]["table"][0])
     np.testing.assert_array_equal(t[1], 0.0)  # fresh init
     np.testing.assert_array_equal(t[4], pre["transformer"]["soft_prompts"]["table"][2])  # new row from domain 2
     np.testing.assert_array_equal(out["transformer"]["pos_emb"], 1.0)
-    bad = {"transformer": {"soft_prompts": {"table": np.zeros((4, 2, 3), np.float32)},
-                           "pos_emb": np.zeros((5, 3), np.float32)}}
+    bad = {
+        "transformer": {
+            "soft_prompts": {"table": np.zeros((4, 2, 3), np.float32)},
+            "pos_emb": np.zeros((5, 3), np.float32),
+        }
+    }
     with pytest.raises(Exception, match="pos_emb: checkpoint"):
         ft.adapt(fresh, bad)

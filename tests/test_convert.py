@@ -80,29 +80,50 @@ def test_transforms_follow_reference_conventions(cfg):
     """Linear `.T`, conv OIHW→HWIO, depthwise [C,1,3,3]→[3,3,1,C], qkv split (3, n, h), domain tables row-major."""
     shapes = _shapes(cfg)
     rng = np.random.default_rng(1)
-    tensors = {r.src: rng.standard_normal(r.torch_shape).astype(np.float32)
-               for r in weights.xvla_rules(cfg, "official")}
-    p = weights.flatten(weights.to_params(_official_extras(cfg, dict(tensors)), weights.xvla_rules(cfg, "official"),
-                                          shapes, ignore=weights.ignorable(cfg, "official")))
+    tensors = {
+        r.src: rng.standard_normal(r.torch_shape).astype(np.float32) for r in weights.xvla_rules(cfg, "official")
+    }
+    p = weights.flatten(
+        weights.to_params(
+            _official_extras(cfg, dict(tensors)),
+            weights.xvla_rules(cfg, "official"),
+            shapes,
+            ignore=weights.ignorable(cfg, "official"),
+        )
+    )
     w = tensors["transformer.blocks.1.attn.qkv.weight"]  # [3d, d], d = 32, 2 heads
-    np.testing.assert_array_equal(p[("transformer", "blocks", "blocks", "attn", "qkv_kernel")][1],
-                                  w.T.reshape(32, 3, 2, 16))
-    np.testing.assert_array_equal(p[("transformer", "blocks", "blocks", "mlp", "fc1", "kernel")][0],
-                                  tensors["transformer.blocks.0.mlp.fc1.weight"].T)
+    np.testing.assert_array_equal(
+        p[("transformer", "blocks", "blocks", "attn", "qkv_kernel")][1], w.T.reshape(32, 3, 2, 16)
+    )
+    np.testing.assert_array_equal(
+        p[("transformer", "blocks", "blocks", "mlp", "fc1", "kernel")][0],
+        tensors["transformer.blocks.0.mlp.fc1.weight"].T,
+    )
     conv = tensors["vlm.vision_tower.convs.0.proj.weight"]  # [16, 3, 7, 7]
     np.testing.assert_array_equal(p[("encoder", "vision", "embed0", "proj", "kernel")], conv.transpose(2, 3, 1, 0))
     dw = tensors["vlm.vision_tower.blocks.2.1.channel_block.conv2.fn.dw.weight"]  # [48, 1, 3, 3]
-    np.testing.assert_array_equal(p[("encoder", "vision", "stage2", "units", "channel", "conv2", "kernel")][1],
-                                  dw.transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(
+        p[("encoder", "vision", "stage2", "units", "channel", "conv2", "kernel")][1], dw.transpose(2, 3, 1, 0)
+    )
     k = cfg.transformer.num_domains
     fc = tensors["transformer.action_encoder.fc.weight"]
     np.testing.assert_array_equal(p[("transformer", "action_encoder", "kernel")], fc.reshape(k, 72, 32))
-    np.testing.assert_array_equal(p[("transformer", "soft_prompts", "table")],
-                                  tensors["transformer.soft_prompt_hub.weight"].reshape(k, 4, 32))
+    np.testing.assert_array_equal(
+        p[("transformer", "soft_prompts", "table")], tensors["transformer.soft_prompt_hub.weight"].reshape(k, 4, 32)
+    )
     q = tensors["vlm.language_model.model.encoder.layers.1.self_attn.k_proj.weight"]
-    np.testing.assert_array_equal(p[("encoder", "text", "layers", "blocks", "self_attn", "qkv_kernel")][1][:, 1],
-                                  q.T.reshape(32, 2, 16))
-    np.testing.assert_array_equal(p[("encoder", "image_projection",)], tensors["vlm.image_projection"])  # x @ P
+    np.testing.assert_array_equal(
+        p[("encoder", "text", "layers", "blocks", "self_attn", "qkv_kernel")][1][:, 1], q.T.reshape(32, 2, 16)
+    )
+    np.testing.assert_array_equal(
+        p[
+            (
+                "encoder",
+                "image_projection",
+            )
+        ],
+        tensors["vlm.image_projection"],
+    )  # x @ P
 
 
 @pytest.mark.parametrize("layout", weights.LAYOUTS)
@@ -131,8 +152,9 @@ def test_roundtrip_through_cli(tmp_path, cfg, params, layout):
     got = _config.XVLAConfig.from_dict(meta["model"])
     assert got.transformer == cfg.transformer
     assert got.replace(encoder=cfg.encoder) == cfg
-    assert fconfig.config_from_dict({k: v for k, v in got.encoder.items() if k != "kind"}) == \
-        fconfig.config_from_dict({"size": "tiny"})
+    assert fconfig.config_from_dict({k: v for k, v in got.encoder.items() if k != "kind"}) == fconfig.config_from_dict(
+        {"size": "tiny"}
+    )
     assert meta["source"] == "convert" and meta["converted_from"]["layout"] == layout
     assert meta["tokenizer"] == "assets/tokenizer" and (out / "assets" / "tokenizer" / "tokenizer.json").is_file()
     assert ("preprocessor_config.json" in meta["converted_from"]["assets"]) == (layout == "official")
@@ -158,8 +180,9 @@ def test_tied_embeddings_stored_once_or_twice(cfg, params, tied):
 def test_tied_embeddings_that_differ_are_refused(cfg, params):
     rules = weights.xvla_rules(cfg, "official")
     tensors = weights.from_params(params, rules, tied="both")
-    tensors["vlm.language_model.model.encoder.embed_tokens.weight"] = \
+    tensors["vlm.language_model.model.encoder.embed_tokens.weight"] = (
         tensors["vlm.language_model.model.encoder.embed_tokens.weight"] + 1.0
+    )
     with pytest.raises(weights.ConversionError, match="tied tensors differ"):
         weights.to_params(tensors, rules, _shapes(cfg))
 
@@ -192,8 +215,18 @@ def test_cli_refuses_with_the_list(tmp_path, cfg, params, capsys):
     safetensors.numpy.save_file(tensors, str(tmp_path / "model.safetensors"))
     (tmp_path / "config.json").write_text(json.dumps(hf_config.config_to_hf(cfg, "official")))
     with pytest.raises(weights.ConversionError) as e:
-        convert.main(["--checkpoint", str(tmp_path / "model.safetensors"), "--out", str(tmp_path / "w"),
-                      "--image-size", "32", "--text-len", "16"])
+        convert.main(
+            [
+                "--checkpoint",
+                str(tmp_path / "model.safetensors"),
+                "--out",
+                str(tmp_path / "w"),
+                "--image-size",
+                "32",
+                "--text-len",
+                "16",
+            ]
+        )
     assert len(e.value.problems) == 2 and "unmapped key vlm.extra_thing (3,)" in str(e.value)
     assert "missing key transformer.norm.bias" in str(e.value)
     assert not (tmp_path / "w" / "checkpoints").exists()
@@ -214,28 +247,61 @@ def test_detect_layout_and_bad_temporal_buffer(cfg, params):
     off = _official_extras(cfg, off)
     off["vlm.visual_temporal_embed.pos_idx_to_embed"] = off["vlm.visual_temporal_embed.pos_idx_to_embed"] * 0
     with pytest.raises(weights.ConversionError, match="row 0 differs from the cosine table"):
-        weights.to_params(off, weights.xvla_rules(cfg, "official"), _shapes(cfg),
-                          ignore=weights.ignorable(cfg, "official"))
+        weights.to_params(
+            off, weights.xvla_rules(cfg, "official"), _shapes(cfg), ignore=weights.ignorable(cfg, "official")
+        )
 
 
 def test_config_from_hf_released_values():
     """The X-VLA-0.9B config.json (vendored Florence format, REFERENCE §1.2-1.3) → our 0.9b variant."""
-    hf = {"model_type": "xvla", "hidden_size": 1024, "depth": 24, "num_heads": 16, "mlp_ratio": 4.0,
-          "num_domains": 30, "len_soft_prompts": 32, "dim_time": 32, "max_len_seq": 512, "use_hetero_proj": False,
-          "num_actions": 30, "action_mode": "ee6d", "florence_config": {
-              "vision_config": {"model_type": "davit", "drop_path_rate": 0.1, "patch_size": [7, 3, 3, 3],
-                                "patch_stride": [4, 2, 2, 2], "patch_padding": [3, 1, 1, 1],
-                                "patch_prenorm": [False, True, True, True], "enable_checkpoint": False,
-                                "dim_embed": [256, 512, 1024, 2048], "num_heads": [8, 16, 32, 64],
-                                "num_groups": [8, 16, 32, 64], "depths": [1, 1, 9, 1], "window_size": 12,
-                                "projection_dim": 1024,
-                                "visual_temporal_embedding": {"type": "COSINE", "max_temporal_embeddings": 100},
-                                "image_pos_embed": {"type": "learned_abs_2d", "max_pos_embeddings": 50},
-                                "image_feature_source": ["spatial_avg_pool", "temporal_avg_pool"]},
-              "text_config": {"vocab_size": 51289, "d_model": 1024, "encoder_layers": 12, "decoder_layers": 12,
-                              "encoder_attention_heads": 16, "encoder_ffn_dim": 4096, "activation_function": "gelu",
-                              "dropout": 0.1, "attention_dropout": 0.1, "activation_dropout": 0.1,
-                              "max_position_embeddings": 4096, "scale_embedding": False}}}
+    hf = {
+        "model_type": "xvla",
+        "hidden_size": 1024,
+        "depth": 24,
+        "num_heads": 16,
+        "mlp_ratio": 4.0,
+        "num_domains": 30,
+        "len_soft_prompts": 32,
+        "dim_time": 32,
+        "max_len_seq": 512,
+        "use_hetero_proj": False,
+        "num_actions": 30,
+        "action_mode": "ee6d",
+        "florence_config": {
+            "vision_config": {
+                "model_type": "davit",
+                "drop_path_rate": 0.1,
+                "patch_size": [7, 3, 3, 3],
+                "patch_stride": [4, 2, 2, 2],
+                "patch_padding": [3, 1, 1, 1],
+                "patch_prenorm": [False, True, True, True],
+                "enable_checkpoint": False,
+                "dim_embed": [256, 512, 1024, 2048],
+                "num_heads": [8, 16, 32, 64],
+                "num_groups": [8, 16, 32, 64],
+                "depths": [1, 1, 9, 1],
+                "window_size": 12,
+                "projection_dim": 1024,
+                "visual_temporal_embedding": {"type": "COSINE", "max_temporal_embeddings": 100},
+                "image_pos_embed": {"type": "learned_abs_2d", "max_pos_embeddings": 50},
+                "image_feature_source": ["spatial_avg_pool", "temporal_avg_pool"],
+            },
+            "text_config": {
+                "vocab_size": 51289,
+                "d_model": 1024,
+                "encoder_layers": 12,
+                "decoder_layers": 12,
+                "encoder_attention_heads": 16,
+                "encoder_ffn_dim": 4096,
+                "activation_function": "gelu",
+                "dropout": 0.1,
+                "attention_dropout": 0.1,
+                "activation_dropout": 0.1,
+                "max_position_embeddings": 4096,
+                "scale_embedding": False,
+            },
+        },
+    }
     got = hf_config.config_from_hf(hf)
     ref = _config.variant("0.9b")
     assert got.transformer == ref.transformer and got.replace(encoder=ref.encoder) == ref
@@ -279,13 +345,18 @@ def test_official_names_are_the_vendored_spelling_of_the_native_ones():
     rule for the same parameter slot; the LeRobot names are checked against transformers in the parity test."""
     import re
 
-    renames = [(r"vision_tower\.convs\.(\d+)\.proj\.", r"vision_tower.convs.\1.conv."),
-               (r"\.conv([12])\.fn\.dw\.", r".conv\1."), (r"\.(window_attn|channel_attn)\.norm\.", ".norm1."),
-               (r"\.(window_attn|channel_attn)\.fn\.", r".\1."), (r"\.ffn\.norm\.", ".norm2."),
-               (r"\.ffn\.fn\.net\.", ".ffn."), (r"^vlm\.image_proj_norm\.", "vlm.multi_modal_projector.image_proj_norm."),
-               (r"^vlm\.image_pos_embed\.", "vlm.multi_modal_projector.image_position_embed."),
-               (r"^vlm\.language_model\.model\.", "vlm.language_model."),
-               (r"^vlm\.image_projection$", "vlm.multi_modal_projector.image_projection.weight")]
+    renames = [
+        (r"vision_tower\.convs\.(\d+)\.proj\.", r"vision_tower.convs.\1.conv."),
+        (r"\.conv([12])\.fn\.dw\.", r".conv\1."),
+        (r"\.(window_attn|channel_attn)\.norm\.", ".norm1."),
+        (r"\.(window_attn|channel_attn)\.fn\.", r".\1."),
+        (r"\.ffn\.norm\.", ".norm2."),
+        (r"\.ffn\.fn\.net\.", ".ffn."),
+        (r"^vlm\.image_proj_norm\.", "vlm.multi_modal_projector.image_proj_norm."),
+        (r"^vlm\.image_pos_embed\.", "vlm.multi_modal_projector.image_position_embed."),
+        (r"^vlm\.language_model\.model\.", "vlm.language_model."),
+        (r"^vlm\.image_projection$", "vlm.multi_modal_projector.image_projection.weight"),
+    ]
     c = _config.variant("tiny", encoder=TINY_FLORENCE)
     native = {(r.dst, str(r.index)): r for r in weights.xvla_rules(c, "lerobot")}
     for r in weights.xvla_rules(c, "official"):

@@ -10,8 +10,14 @@ from xvla_jax import distributed
 
 
 def test_detects_explicit_slurm_tpu_and_single():
-    mode, kw = distributed._detect({"JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234", "JAX_NUM_PROCESSES": "4",
-                                    "JAX_PROCESS_ID": "2", "JAX_LOCAL_DEVICE_IDS": "0,1"})
+    mode, kw = distributed._detect(
+        {
+            "JAX_COORDINATOR_ADDRESS": "10.0.0.1:1234",
+            "JAX_NUM_PROCESSES": "4",
+            "JAX_PROCESS_ID": "2",
+            "JAX_LOCAL_DEVICE_IDS": "0,1",
+        }
+    )
     assert mode == "explicit"
     assert kw == dict(coordinator_address="10.0.0.1:1234", num_processes=4, process_id=2, local_device_ids=[0, 1])
     assert distributed._detect({"SLURM_JOB_ID": "7", "SLURM_NTASKS": "16"})[0] == "slurm"
@@ -53,10 +59,19 @@ def test_two_processes_join_one_gloo_mesh_on_loopback():
     port = free_port()
     procs = []
     for pid in range(2):
-        env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=4",
-                   JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(pid))
-        procs.append(subprocess.Popen([sys.executable, "-c", _WORKER], env=env, stdout=subprocess.PIPE,
-                                      stderr=subprocess.STDOUT, text=True))
+        env = dict(
+            os.environ,
+            JAX_PLATFORMS="cpu",
+            XLA_FLAGS="--xla_force_host_platform_device_count=4",
+            JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+            JAX_NUM_PROCESSES="2",
+            JAX_PROCESS_ID=str(pid),
+        )
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, "-c", _WORKER], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+            )
+        )
     outs = []
     try:
         for p in procs:

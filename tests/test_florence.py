@@ -38,9 +38,21 @@ def _filled(make, seed=0):
 
 
 # Forward tests use a 2-stage micro config: compile time, not FLOPs, dominates on the CI CPU.
-MICRO = {"size": "tiny", "embed_dim": [16, 32], "depths": [1, 2], "num_heads": [2, 2], "num_groups": [2, 4],
-         "patch_size": [7, 3], "patch_stride": [4, 2], "patch_padding": [3, 1], "patch_prenorm": [False, True],
-         "window_size": 3, "drop_path_rate": 0.5, "dropout": 0.1, "attention_dropout": 0.1}
+MICRO = {
+    "size": "tiny",
+    "embed_dim": [16, 32],
+    "depths": [1, 2],
+    "num_heads": [2, 2],
+    "num_groups": [2, 4],
+    "patch_size": [7, 3],
+    "patch_stride": [4, 2],
+    "patch_padding": [3, 1],
+    "patch_prenorm": [False, True],
+    "window_size": 3,
+    "drop_path_rate": 0.5,
+    "dropout": 0.1,
+    "attention_dropout": 0.1,
+}
 IMG, TXT = 32, 8
 
 
@@ -66,6 +78,7 @@ def _eval(m, img, ids, mask):
 
 # -- config --------------------------------------------------------------------------------------------------------
 
+
 def test_config_sizes_and_errors():
     large = fenc.config_from_dict({"size": "large"})
     assert large.embed_dim == (256, 512, 1024, 2048) and large.depths == (1, 1, 9, 1)
@@ -75,10 +88,21 @@ def test_config_sizes_and_errors():
     assert fenc.tokens_per_image(large, 224) == 50
     assert fenc.tokens_per_image(large, (224, 320)) == 1 + 7 * 10
     assert fenc.config_from_dict({"size": "tiny", "window_size": 5}).window_size == 5
-    assert fenc.config_from_dict({"embed_dim": [8, 16], "depths": [1, 1], "num_heads": [1, 2], "num_groups": [1, 2],
-                                  "patch_size": [7, 3], "patch_stride": [4, 2], "patch_padding": [3, 1],
-                                  "patch_prenorm": [0, 1], "projection_dim": 8, "d_model": 8,
-                                  "encoder_attention_heads": 2}).patch_prenorm == (False, True)
+    assert fenc.config_from_dict(
+        {
+            "embed_dim": [8, 16],
+            "depths": [1, 1],
+            "num_heads": [1, 2],
+            "num_groups": [1, 2],
+            "patch_size": [7, 3],
+            "patch_stride": [4, 2],
+            "patch_padding": [3, 1],
+            "patch_prenorm": [0, 1],
+            "projection_dim": 8,
+            "d_model": 8,
+            "encoder_attention_heads": 2,
+        }
+    ).patch_prenorm == (False, True)
     with pytest.raises(ValueError, match="unknown keys \\['windw'\\]"):
         fenc.config_from_dict({"size": "tiny", "windw": 3})
     with pytest.raises(ValueError, match="unknown florence2 size 'huge'"):
@@ -101,14 +125,17 @@ def test_drop_path_rates_are_linspace_over_sub_blocks():
 
 
 def test_too_small_position_tables_are_refused():
-    for key, value, match in (("image_pos_max", 3, "4x4 final grid, larger than the image position table"),
-                              ("max_position_embeddings", 20, "17 image \\+ 8 text tokens exceed")):
+    for key, value, match in (
+        ("image_pos_max", 3, "4x4 final grid, larger than the image position table"),
+        ("max_position_embeddings", 20, "17 image \\+ 8 text tokens exceed"),
+    ):
         cfg = fenc.config_from_dict({**MICRO, key: value})
         with pytest.raises(ValueError, match=match), nnx.use_eager_sharding(False):
             nnx.eval_shape(lambda c=cfg: fenc.Encoder(c, image_size=IMG, text_len=TXT, rngs=nnx.Rngs(0)))
 
 
 # -- parameters ----------------------------------------------------------------------------------------------------
+
 
 def test_param_counts_large_match_reference():
     """REFERENCE §1.4 per block, from abstract shapes (no memory)."""
@@ -151,6 +178,7 @@ def test_every_param_has_logical_axes_and_scans_are_stacked():
 
 # -- forward semantics ---------------------------------------------------------------------------------------------
 
+
 def test_encode_shapes_masks_and_zeroed_views(tiny, inputs):
     img, ids = inputs
     n = tiny.tokens_per_image
@@ -183,7 +211,8 @@ def test_projection_head_matches_numpy(tiny):
     x = np.concatenate([x.mean(0, keepdims=True), x]) @ np.asarray(tiny.image_projection[...])
     mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
     ref = (x - mu) / np.sqrt(var + 1e-5) * np.asarray(tiny.image_proj_norm.scale[...]) + np.asarray(
-        tiny.image_proj_norm.bias[...])
+        tiny.image_proj_norm.bias[...]
+    )
     np.testing.assert_allclose(np.asarray(tiny.project(jnp.asarray(feats))[0]), ref, rtol=1e-4, atol=1e-4)
 
 
@@ -218,7 +247,7 @@ def test_channel_attention_matches_numpy():
     qkv = np.einsum("sd,dcgk->scgk", t, np.asarray(layer.qkv_kernel[...])) + np.asarray(layer.qkv_bias[...])
     out = np.zeros((n, 2, 4), np.float32)
     for g in range(2):
-        q, k, v = qkv[:, 0, g] * n ** -0.5, qkv[:, 1, g], qkv[:, 2, g]  # [n, 4]
+        q, k, v = qkv[:, 0, g] * n**-0.5, qkv[:, 1, g], qkv[:, 2, g]  # [n, 4]
         a = q.T @ k
         a = np.exp(a - a.max(-1, keepdims=True))
         a /= a.sum(-1, keepdims=True)
@@ -276,8 +305,9 @@ def test_bfloat16_compute(inputs):
     img, ids = inputs
     cfg = fenc.config_from_dict(MICRO)
     with nnx.use_eager_sharding(False):
-        enc = nnx.eval_shape(lambda: fenc.Encoder(cfg, image_size=IMG, text_len=TXT, dtype=jnp.bfloat16,
-                                                  rngs=nnx.Rngs(0)))
+        enc = nnx.eval_shape(
+            lambda: fenc.Encoder(cfg, image_size=IMG, text_len=TXT, dtype=jnp.bfloat16, rngs=nnx.Rngs(0))
+        )
     out = jax.eval_shape(lambda m: m.encode(img[:, 0], ids, jnp.array([True, True])), enc)
     aux = jax.eval_shape(lambda m: m.encode_aux(img[:, 1:], jnp.ones((2, 2), bool)), enc)
     assert out.dtype == aux.dtype == jnp.bfloat16 and out.shape == (2, 17 + TXT, 32)
@@ -327,6 +357,7 @@ def test_depthwise_conv_paths_agree_in_value_and_gradient(padding):
     k = jax.random.normal(jax.random.key(1), (3, 3, 1, 6))
     outs = {}
     for impl in davit.DEPTHWISE_IMPLS:
+
         def f(x, k, impl=impl):
             return davit.depthwise_conv(x, k, padding, impl=impl)
 

@@ -88,7 +88,7 @@ def test_ee6d_gripper_part_is_mean_bce_with_logits():
     pred[..., 9] = 2.0
     pred[..., 19] = -1.0
     _, parts = action_space.ee6d_loss(jnp.asarray(pred), jnp.asarray(y))
-    bce = lambda z, t: max(z, 0) - z * t + math.log1p(math.exp(-abs(z)))  # noqa: E731
+    bce = lambda z, t: max(z, 0) - z * t + math.log1p(math.exp(-abs(z)))
     np.testing.assert_allclose(np.asarray(parts["gripper_loss"]), (bce(2.0, 1.0) + bce(-1.0, 0.0)) / 2, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(parts["position_loss"]), 0.0, atol=1e-10)
 
@@ -98,7 +98,7 @@ def test_batch_mean_of_per_sample_loss_equals_the_reference_batch_loss():
     y, p = r.normal(size=(4, 5, 20)), r.normal(size=(4, 5, 20))
     y[..., action_space.GRIPPER_IDX] = r.uniform(size=(4, 5, 2))
     loss, _ = action_space.ee6d_loss(jnp.asarray(p), jnp.asarray(y))
-    mse = lambda s: np.mean((p[..., s] - y[..., s]) ** 2)  # noqa: E731
+    mse = lambda s: np.mean((p[..., s] - y[..., s]) ** 2)
     z, t = p[..., [9, 19]], y[..., [9, 19]]
     bce = np.mean(np.maximum(z, 0) - z * t + np.log1p(np.exp(-np.abs(z))))
     ref = 500 * (mse(slice(0, 3)) + mse(slice(10, 13))) + 10 * (mse(slice(3, 9)) + mse(slice(13, 19))) + bce

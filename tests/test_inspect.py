@@ -12,14 +12,29 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _run(*args):
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    return subprocess.run([sys.executable, "-m", "xvla_jax.inspect", *args], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "xvla_jax.inspect", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 @pytest.mark.slow  # ~15 s: a subprocess compiles a sharded plan
 def test_inspect_json_plan():
-    r = _run("--config", "configs/demo.py", "--mesh", "data=1,fsdp=4", "--batch", "8", "--json",
-             "--config.model.transformer.hidden_size=64", "--config.sharding_min_bytes=0")
+    r = _run(
+        "--config",
+        "configs/demo.py",
+        "--mesh",
+        "data=1,fsdp=4",
+        "--batch",
+        "8",
+        "--json",
+        "--config.model.transformer.hidden_size=64",
+        "--config.sharding_min_bytes=0",
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["mesh"] == {"data": 1, "fsdp": 4}  # 4 fake devices, set before JAX initialised

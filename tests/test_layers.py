@@ -93,7 +93,8 @@ def test_keep_mask_rate_independence_and_sharding_invariance():
     folded = np.asarray(layers.keep_mask(jax.random.fold_in(jax.random.key(0), 1), shape, 0.9))
     assert (folded != m0).mean() > 0.15
     mesh = jax.make_mesh((len(jax.devices()),), ("x",))
-    sharded = jax.jit(lambda k: layers.keep_mask(k, shape, 0.9),
-                      out_shardings=jax.NamedSharding(mesh, jax.P("x")))(jax.random.key(0))
+    sharded = jax.jit(lambda k: layers.keep_mask(k, shape, 0.9), out_shardings=jax.NamedSharding(mesh, jax.P("x")))(
+        jax.random.key(0)
+    )
     np.testing.assert_array_equal(np.asarray(sharded), m0)
     assert layers.keep_mask(jax.random.key(0), (0, 3), 0.5).shape == (0, 3)

@@ -61,25 +61,40 @@ def test_lora_trains_adapters_and_full_modules_only(lora_run):
     s, st, base, loss = lora_run
     assert np.isfinite(loss)
     fr = jax.device_get(st.frozen)
-    np.testing.assert_array_equal(fr["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"],
-                                  base["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"])
+    np.testing.assert_array_equal(
+        fr["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"],
+        base["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"],
+    )
     tr = jax.device_get(st.params)
     assert np.abs(tr["lora"]["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"]["b"]).max() > 0
-    assert np.abs(tr["model"]["transformer"]["soft_prompts"]["table"]
-                  - base["transformer"]["soft_prompts"]["table"]).max() > 0
+    assert (
+        np.abs(tr["model"]["transformer"]["soft_prompts"]["table"] - base["transformer"]["soft_prompts"]["table"]).max()
+        > 0
+    )
     n = lora.count(tr)
     total = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(base))
     assert 0 < n["lora"] + n["full_modules"] < total
     merged = jax.device_get(state.model_params(s, st))
-    assert np.abs(merged["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"]
-                  - base["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"]).max() > 0
+    assert (
+        np.abs(
+            merged["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"]
+            - base["transformer"]["blocks"]["blocks"]["mlp"]["fc1"]["kernel"]
+        ).max()
+        > 0
+    )
 
 
 def test_adapters_only_checkpoint_merges_with_base(lora_run, tmp_path):
     s, st, base, _ = lora_run
     checkpoint.save_inference(str(tmp_path / "base"), 0, base, {"source": "convert"})
-    meta = {"lora": {"rank": 8, "alpha": 16.0, "adapters_only": True,
-                     "base": {"workdir": str(tmp_path / "base"), "step": 0}}}
+    meta = {
+        "lora": {
+            "rank": 8,
+            "alpha": 16.0,
+            "adapters_only": True,
+            "base": {"workdir": str(tmp_path / "base"), "step": 0},
+        }
+    }
     checkpoint.save_inference(str(tmp_path / "ad"), 2, lora.adapter_params(st.params), meta)
     merged, m = checkpoint.restore_params(str(tmp_path / "ad"))
     want = jax.device_get(state.model_params(s, st))

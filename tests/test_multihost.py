@@ -24,13 +24,29 @@ pytestmark = pytest.mark.slow
 
 
 def _args(workdir, synth, steps):
-    return [sys.executable, "-m", "xvla_jax.train", "--config", "configs/demo.py", "--workdir", str(workdir),
-            f"--config.num_steps={steps}", "--config.batch_size=8", f"--config.synthetic.dir={synth}",
-            "--config.data.num_shards=2", "--config.checkpoint.every=2", "--config.checkpoint.keep=0",
-            "--config.eval.num_batches=0", "--config.log_every=1", "--config.progress_bar=False",
-            "--config.tensorboard=False", "--config.optimizer.use_cosine_decay=False",
-            # Adam's eps 1e-8 turns ~1e-9 reduction-order noise of near-zero gradients into lr-sized steps.
-            "--config.optimizer.eps=1e-6", "--config.data.prefetch=0"]
+    return [
+        sys.executable,
+        "-m",
+        "xvla_jax.train",
+        "--config",
+        "configs/demo.py",
+        "--workdir",
+        str(workdir),
+        f"--config.num_steps={steps}",
+        "--config.batch_size=8",
+        f"--config.synthetic.dir={synth}",
+        "--config.data.num_shards=2",
+        "--config.checkpoint.every=2",
+        "--config.checkpoint.keep=0",
+        "--config.eval.num_batches=0",
+        "--config.log_every=1",
+        "--config.progress_bar=False",
+        "--config.tensorboard=False",
+        "--config.optimizer.use_cosine_decay=False",
+        # Adam's eps 1e-8 turns ~1e-9 reduction-order noise of near-zero gradients into lr-sized steps.
+        "--config.optimizer.eps=1e-6",
+        "--config.data.prefetch=0",
+    ]
 
 
 def _start(workdir, synth, nproc, steps=STEPS):
@@ -38,8 +54,9 @@ def _start(workdir, synth, nproc, steps=STEPS):
     cmd = _args(workdir, synth, steps)
     if nproc > 1:
         cmd = ["bash", os.path.join(ROOT, "launch", "local.sh"), str(nproc), str(8 // nproc), "--", *cmd]
-    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    return subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
 
 
 def _run(workdir, synth, nproc, steps=STEPS):

@@ -15,8 +15,13 @@ def test_group_of():
     assert g("transformer.soft_prompts.table") == "soft_prompts"
     assert g("transformer.action_encoder.kernel") == "action_heads"
     assert g("transformer.action_decoder.bias") == "action_heads"
-    for p in ("transformer.blocks.blocks.mlp.fc1.kernel", "transformer.vlm_proj.kernel",
-              "transformer.aux_visual_proj.bias", "transformer.pos_emb", "transformer.norm.scale"):
+    for p in (
+        "transformer.blocks.blocks.mlp.fc1.kernel",
+        "transformer.vlm_proj.kernel",
+        "transformer.aux_visual_proj.bias",
+        "transformer.pos_emb",
+        "transformer.norm.scale",
+    ):
         assert g(p) == "core"
     assert g("lora.encoder.vision.blocks.attn.qkv_kernel.a") == "vlm"
     with pytest.raises(ValueError, match="cannot assign"):
@@ -24,8 +29,15 @@ def test_group_of():
 
 
 def test_schedule_two_step_adaptation():
-    c = schedule.ScheduleConfig(lr=1e-4, learning_coef=0.1, freeze_steps=10, warmup_steps=10,
-                                use_cosine_decay=True, min_lr_ratio=0.1, total_steps=120)
+    c = schedule.ScheduleConfig(
+        lr=1e-4,
+        learning_coef=0.1,
+        freeze_steps=10,
+        warmup_steps=10,
+        use_cosine_decay=True,
+        min_lr_ratio=0.1,
+        total_steps=120,
+    )
     lr = lambda s: {k: float(v) for k, v in schedule.group_lrs(s, c).items()}
     s0 = lr(0)
     assert s0["vlm"] == 0.0 and s0["core"] == 0.0
@@ -49,8 +61,9 @@ def test_adamw_matches_optax_adamw():
     """Group LR = 1 everywhere → identical to optax.adamw with the same hyper-parameters."""
     params = {"transformer": {"blocks": {"w": np.ones((3, 2), np.float32)}}}
     grads = {"transformer": {"blocks": {"w": np.full((3, 2), 0.3, np.float32)}}}
-    c = optimizer.OptimizerConfig(weight_decay=0.01, clip_norm=0.0,
-                                  schedule=schedule.ScheduleConfig(lr=1e-2, learning_coef=1.0))
+    c = optimizer.OptimizerConfig(
+        weight_decay=0.01, clip_norm=0.0, schedule=schedule.ScheduleConfig(lr=1e-2, learning_coef=1.0)
+    )
     tx = optimizer.make(c, params)
     ref = optax.adamw(1e-2, b1=0.9, b2=0.95, eps=1e-8, weight_decay=0.01)
     u1, _ = tx.update(grads, tx.init(params), params)
@@ -75,8 +88,9 @@ def frozen_run():
 
 
 def _changed(a, b):
-    return float(max(np.max(np.abs(np.asarray(x) - np.asarray(y))) for x, y in zip(jax.tree.leaves(a),
-                                                                                   jax.tree.leaves(b))))
+    return float(
+        max(np.max(np.abs(np.asarray(x) - np.asarray(y))) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    )
 
 
 def test_freeze_phase_moves_only_prompts_and_heads(frozen_run):

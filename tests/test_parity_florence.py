@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch", reason="parity tests need the 'parity' extra: pip install -e '.[parity]'")
-transformers = pytest.importorskip("transformers", minversion="5.4",
-                                   reason="parity tests need transformers>=5.4 (native Florence-2)")
+transformers = pytest.importorskip(
+    "transformers", minversion="5.4", reason="parity tests need transformers>=5.4 (native Florence-2)"
+)
 
 import jax
 import jax.numpy as jnp
@@ -24,13 +25,34 @@ pytestmark = pytest.mark.parity
 ATOL = 1e-4
 TEXT_LEN = 12
 
-VISION = dict(embed_dim=[16, 32, 48, 64], depths=[1, 1, 2, 1], num_heads=[2, 2, 4, 4], num_groups=[2, 4, 4, 8],
-              window_size=12, projection_dim=32, drop_path_rate=0.1, max_position_embeddings=50,
-              max_temporal_embeddings=100)
-TEXT = dict(model_type="bart", vocab_size=300, d_model=32, encoder_layers=2, decoder_layers=1,
-            encoder_attention_heads=4, decoder_attention_heads=4, encoder_ffn_dim=64, decoder_ffn_dim=64,
-            max_position_embeddings=128, dropout=0.1, attention_dropout=0.1, activation_dropout=0.1,
-            activation_function="gelu", scale_embedding=False)
+VISION = dict(
+    embed_dim=[16, 32, 48, 64],
+    depths=[1, 1, 2, 1],
+    num_heads=[2, 2, 4, 4],
+    num_groups=[2, 4, 4, 8],
+    window_size=12,
+    projection_dim=32,
+    drop_path_rate=0.1,
+    max_position_embeddings=50,
+    max_temporal_embeddings=100,
+)
+TEXT = dict(
+    model_type="bart",
+    vocab_size=300,
+    d_model=32,
+    encoder_layers=2,
+    decoder_layers=1,
+    encoder_attention_heads=4,
+    decoder_attention_heads=4,
+    encoder_ffn_dim=64,
+    decoder_ffn_dim=64,
+    max_position_embeddings=128,
+    dropout=0.1,
+    attention_dropout=0.1,
+    activation_dropout=0.1,
+    activation_function="gelu",
+    scale_embedding=False,
+)
 
 
 @pytest.fixture(scope="module")
@@ -46,10 +68,14 @@ def models():
             elif name.endswith("bias"):
                 p.copy_(0.05 * torch.randn_like(p))
     # The converter's LeRobot layout: XVLAModel.vlm = Florence2Model without the text decoder, prefix "model.vlm.".
-    sd = {f"model.vlm.{k}": v.detach().numpy() for k, v in tm.state_dict().items()
-          if not k.startswith("language_model.decoder.")}
-    fields = fconfig.from_hf_florence_config({"vision_config": cfg.vision_config.to_dict(),
-                                              "text_config": cfg.text_config.to_dict()})
+    sd = {
+        f"model.vlm.{k}": v.detach().numpy()
+        for k, v in tm.state_dict().items()
+        if not k.startswith("language_model.decoder.")
+    }
+    fields = fconfig.from_hf_florence_config(
+        {"vision_config": cfg.vision_config.to_dict(), "text_config": cfg.text_config.to_dict()}
+    )
     fcfg = fconfig.config_from_dict(fields)
     assert fcfg.embed_dim == (16, 32, 48, 64) and fcfg.max_position_embeddings == 128 and fcfg.window_size == 12
     with nnx.use_eager_sharding(False):
@@ -90,13 +116,20 @@ def test_florence2_matches_transformers(models, run_jax, hw):
             ref_stages.append(x.permute(0, 2, 3, 1).numpy())
         ref_img = tm.get_image_features(torch.from_numpy(pix)).pooler_output
         embeds = torch.cat([ref_img, tm.get_input_embeddings()(torch.from_numpy(ids))], dim=1)
-        ref_enc = tm.language_model.encoder(inputs_embeds=embeds,
-                                            attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long))[0]
+        ref_enc = tm.language_model.encoder(
+            inputs_embeds=embeds, attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long)
+        )[0]
     stages, img, out = run_jax(enc, jnp.asarray(pix.transpose(0, 2, 3, 1)), jnp.asarray(ids, jnp.int32))
     grids = fconfig.stage_grids(enc.cfg, hw)
-    print(hw, "max abs diff: stages", [float(np.abs(np.asarray(g) - r).max()) for g, r in zip(stages, ref_stages)],
-          "image", float(np.abs(np.asarray(img) - ref_img.numpy()).max()),
-          "bart", float(np.abs(np.asarray(out) - ref_enc.numpy()).max()))
+    print(
+        hw,
+        "max abs diff: stages",
+        [float(np.abs(np.asarray(g) - r).max()) for g, r in zip(stages, ref_stages)],
+        "image",
+        float(np.abs(np.asarray(img) - ref_img.numpy()).max()),
+        "bart",
+        float(np.abs(np.asarray(out) - ref_enc.numpy()).max()),
+    )
     for i, (got, ref) in enumerate(zip(stages, ref_stages)):
         assert got.shape == ref.shape == (2, *grids[i], VISION["embed_dim"][i])
         np.testing.assert_allclose(np.asarray(got), ref, atol=ATOL, rtol=0, err_msg=f"DaViT stage {i} at {hw}")
@@ -136,14 +169,17 @@ def test_whole_policy_matches_torch_after_conversion(models):
 
     tm, enc = models
     fields = {k: (list(v) if isinstance(v, tuple) else v) for k, v in enc.cfg.to_dict().items()}
-    cfg = _config.variant("tiny", encoder={"kind": "florence2", **fields}, image_size=64, text_len=TEXT_LEN,
-                          num_views=2)
+    cfg = _config.variant(
+        "tiny", encoder={"kind": "florence2", **fields}, image_size=64, text_len=TEXT_LEN, num_views=2
+    )
     from xvla_jax.peers import torch_xvla
 
     torch.manual_seed(1)
     tt = torch_xvla.SoftPromptedTransformer(cfg.transformer).eval()
     torch_xvla.perturb(tt)
-    sd = {f"model.vlm.{k}": v.numpy() for k, v in tm.state_dict().items() if not k.startswith("language_model.decoder.")}
+    sd = {
+        f"model.vlm.{k}": v.numpy() for k, v in tm.state_dict().items() if not k.startswith("language_model.decoder.")
+    }
     sd.update({f"model.transformer.{k}": v.detach().numpy() for k, v in tt.state_dict().items()})
     params, how = convert.convert_tensors(sd, cfg)
     assert how == {"layout": "lerobot", "prefix": "model."}
@@ -159,8 +195,13 @@ def test_whole_policy_matches_torch_after_conversion(models):
     proprio = r.standard_normal((b, 20)).astype(np.float32)
     domain = np.array([3, 1], np.int32)
     noise = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
-    obs = _batch.Observation(images=jnp.asarray(images), image_mask=jnp.asarray(mask), text_ids=jnp.asarray(ids),
-                             proprio=jnp.asarray(proprio), domain_id=jnp.asarray(domain))
+    obs = _batch.Observation(
+        images=jnp.asarray(images),
+        image_mask=jnp.asarray(mask),
+        text_ids=jnp.asarray(ids),
+        proprio=jnp.asarray(proprio),
+        domain_id=jnp.asarray(domain),
+    )
     got = jax.jit(lambda m, o, x: m.sample_actions(jax.random.key(0), o, num_steps=2, noise=x))(model, obs, noise)
 
     with torch.no_grad():  # LeRobot XVLAModel.forward_vlm + generate_actions, ee6d pre/post-processing
@@ -193,8 +234,15 @@ def test_reference_policy_matches_ours_in_train_loss_and_sampling():
     from xvla_jax.models import xvla
     from xvla_jax.peers import torch_xvla
 
-    enc = dict(kind="florence2", size="tiny", window_size=4, dropout=0.1, attention_dropout=0.1,
-               activation_dropout=0.1, drop_path_rate=0.1)
+    enc = dict(
+        kind="florence2",
+        size="tiny",
+        window_size=4,
+        dropout=0.1,
+        attention_dropout=0.1,
+        activation_dropout=0.1,
+        drop_path_rate=0.1,
+    )
     cfg = _config.variant("tiny", encoder=enc, image_size=64, text_len=TEXT_LEN, num_views=2)
     tm, params = torch_xvla.build(cfg, seed=3)
     tm.eval()
@@ -212,8 +260,13 @@ def test_reference_policy_matches_ours_in_train_loss_and_sampling():
     actions = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
     actions[..., [9, 19]] = r.integers(0, 2, (b, tc.num_actions, 2))
     t = np.array([0.1, 0.5, 0.9], np.float32)
-    obs = _batch.Observation(images=jnp.asarray(images), image_mask=jnp.asarray(mask), text_ids=jnp.asarray(ids),
-                             proprio=jnp.asarray(proprio), domain_id=jnp.asarray(domain))
+    obs = _batch.Observation(
+        images=jnp.asarray(images),
+        image_mask=jnp.asarray(mask),
+        text_ids=jnp.asarray(ids),
+        proprio=jnp.asarray(proprio),
+        domain_id=jnp.asarray(domain),
+    )
     T = torch.from_numpy
     with torch.no_grad():
         ref_loss = float(tm.compute_loss(T(images), T(mask), T(ids), T(proprio), T(domain), T(actions), T(t), T(noise)))

@@ -118,20 +118,23 @@ def test_normalized_domain_standardizes_normalizes_and_unnormalizes(tiny_ckpt, t
     np.testing.assert_allclose(obs20.proprio[0], _normalize.normalize(np.ones(20), stats["proprio"], mask), atol=1e-6)
 
 
-@pytest.mark.parametrize("change, match", [
-    ({"images": []}, "view 0"),
-    ({"images": [None, np.zeros((8, 8, 3), np.uint8)]}, "view 0"),
-    ({"images": [np.zeros((8, 8, 3), np.uint8)] * 4}, "at most 3"),
-    ({"images": [np.zeros((8, 8, 3), np.float32)]}, r"images\[0\]: expected uint8"),
-    ({"images": [np.zeros((8, 8), np.uint8)]}, r"images\[0\]: expected uint8 \[h, w, 3\]"),
-    ({"images": [b"not an image"]}, "cannot decode"),
-    ({"images": "x.png"}, "expected a list"),
-    ({"proprio": np.zeros(5)}, r"proprio: expected shape \[20\]"),
-    ({"proprio": np.zeros((1, 20))}, r"proprio: expected shape \[20\]"),
-    ({"proprio": np.full(20, np.nan)}, "NaN"),
-    ({"proprio": "abc"}, "proprio"),
-    ({"instruction": 3}, "instruction: expected a string"),
-])
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"images": []}, "view 0"),
+        ({"images": [None, np.zeros((8, 8, 3), np.uint8)]}, "view 0"),
+        ({"images": [np.zeros((8, 8, 3), np.uint8)] * 4}, "at most 3"),
+        ({"images": [np.zeros((8, 8, 3), np.float32)]}, r"images\[0\]: expected uint8"),
+        ({"images": [np.zeros((8, 8), np.uint8)]}, r"images\[0\]: expected uint8 \[h, w, 3\]"),
+        ({"images": [b"not an image"]}, "cannot decode"),
+        ({"images": "x.png"}, "expected a list"),
+        ({"proprio": np.zeros(5)}, r"proprio: expected shape \[20\]"),
+        ({"proprio": np.zeros((1, 20))}, r"proprio: expected shape \[20\]"),
+        ({"proprio": np.full(20, np.nan)}, "NaN"),
+        ({"proprio": "abc"}, "proprio"),
+        ({"instruction": 3}, "instruction: expected a string"),
+    ],
+)
 def test_bad_observations_raise_input_errors(tiny_policy, change, match):
     with pytest.raises(_policy.PolicyInputError, match=match):
         tiny_policy.predict({**observation(0), **change})
@@ -178,9 +181,15 @@ def test_checkpoint_without_tokenizer(tiny_ckpt, tmp_path):
     assert pol.tokenizer.vocab_size > 4
     meta = pol.metadata()
     assert meta["chunk_len"] == 30 and meta["domains"]["joints"] == {
-        "domain_id": 2, "action_mode": "auto", "action_dim": 7, "normalized": False}
-    assert meta["num_params"] == sum(int(np.prod(x.shape)) for x in jax.tree.leaves(
-        __import__("flax").nnx.state(model, __import__("flax").nnx.Param)))
+        "domain_id": 2,
+        "action_mode": "auto",
+        "action_dim": 7,
+        "normalized": False,
+    }
+    assert meta["num_params"] == sum(
+        int(np.prod(x.shape))
+        for x in jax.tree.leaves(__import__("flax").nnx.state(model, __import__("flax").nnx.Param))
+    )
 
 
 @pytest.mark.slow

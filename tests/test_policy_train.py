@@ -59,17 +59,28 @@ def test_policy_on_trained_checkpoint(trained):
     assert set(pol.domains) == {d.name for d in dcfg.domains}
     for spec in dcfg.domains:
         views = [rng.integers(0, 256, (40, 40, 3), dtype=np.uint8) for _ in spec.cameras]
-        ob = {"images": views, "instruction": "pick up the cube", "proprio": RAW_STATES[spec.standardize],
-              "domain": spec.name}
+        ob = {
+            "images": views,
+            "instruction": "pick up the cube",
+            "proprio": RAW_STATES[spec.standardize],
+            "domain": spec.name,
+        }
         a = pol.predict(ob, seed=0)
         assert a.shape == (30, 20) and np.all(np.isfinite(a)), spec.name
         np.testing.assert_array_equal(a, pol.predict(ob, seed=0))
         # preprocessing = the data pipeline's serving-side builder (standardization with the domain's options)
         obs, _ = pol.preprocess([ob])
-        want = samples.make_observation(views, ob["instruction"], ob["proprio"], spec,
-                                        tokenizer_path=os.path.join(trained, meta["tokenizer"]),
-                                        image_size=model.cfg.image_size, num_views=model.cfg.num_views,
-                                        text_len=model.cfg.text_len, stats=pol.domains[spec.name].stats)
+        want = samples.make_observation(
+            views,
+            ob["instruction"],
+            ob["proprio"],
+            spec,
+            tokenizer_path=os.path.join(trained, meta["tokenizer"]),
+            image_size=model.cfg.image_size,
+            num_views=model.cfg.num_views,
+            text_len=model.cfg.text_len,
+            stats=pol.domains[spec.name].stats,
+        )
         for k, v in want.items():
             np.testing.assert_allclose(getattr(obs, k), v, atol=1e-6, err_msg=f"{spec.name}: {k}")
         ref = np.asarray(sample_fn(jax.random.key(0), jax.tree.map(jnp.asarray, obs)))[0]

@@ -125,7 +125,7 @@ def test_retrieve_end_to_end_on_lerobot_shots(tmp_path, monkeypatch):
 
     rng = np.random.default_rng(0)
     eps = []
-    for e in range(3):
+    for _ in range(3):
         T = 12
         act = np.concatenate([np.cumsum(rng.normal(0, 0.02, (T, 3)), 0), np.tile([np.pi, 0, 0, 1], (T, 1))], 1)
         eps.append(

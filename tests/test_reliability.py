@@ -80,8 +80,11 @@ def test_every_step_damaged_is_one_clear_error(two_steps, tmp_path):
     shutil.copytree(two_steps[0], wd)
     damage(os.path.join(wd, "checkpoints", "2"), "no_meta")
     damage(os.path.join(wd, "checkpoints", "1"), "truncate")
-    with pytest.raises(checkpoint.CheckpointDamagedError, match=r"no step restores: step 2: item 'meta' is missing; "
-                       r"step 1: reading params"):
+    with pytest.raises(
+        checkpoint.CheckpointDamagedError,
+        match=r"no step restores: step 2: item 'meta' is missing; "
+        r"step 1: reading params",
+    ):
         checkpoint.restore_params(wd)
 
 
@@ -102,8 +105,12 @@ def test_resume_skips_a_train_state_that_fails_its_checksum(tmp_path):
     import jax
 
     def put(tree):
-        return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(
-            jax.devices()[0])), tree)
+        return jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(
+                x.shape, x.dtype, sharding=jax.sharding.SingleDeviceSharding(jax.devices()[0])
+            ),
+            tree,
+        )
 
     params = {"w": np.ones((8, 8), np.float32)}
     ts = {"step": np.int32(0), "mu": np.zeros((8, 8), np.float32)}
@@ -114,8 +121,9 @@ def test_resume_skips_a_train_state_that_fails_its_checksum(tmp_path):
     with checkpoint.Manager(other, keep=None, async_save=False) as m:
         m.save(2, params=params, train_state=dict(ts, step=np.int32(2), mu=ts["mu"] + 1), meta={"model": {}})
     shutil.rmtree(os.path.join(wd, "checkpoints", "2", "train_state"))
-    shutil.copytree(os.path.join(other, "checkpoints", "2", "train_state"),
-                    os.path.join(wd, "checkpoints", "2", "train_state"))
+    shutil.copytree(
+        os.path.join(other, "checkpoints", "2", "train_state"), os.path.join(wd, "checkpoints", "2", "train_state")
+    )
     with checkpoint.Manager(wd, read_only=True) as m:
         step, _, got, meta, damaged = m.restore_newest(abstract_params=put(params), abstract_train_state=put(ts))
     assert step == 1 and int(got["step"]) == 1 and [e.step for e in damaged] == [2]
@@ -189,7 +197,8 @@ def test_sigterm_during_data_setup_exits_cleanly(tmp_path, monkeypatch, capsys):
     out = train.main(train_config(), str(tmp_path))
     assert out["interrupted"] and out["step"] == 0
     assert "SIGTERM during start-up, before training began: exiting; nothing was lost (no checkpoint yet)" in (
-        capsys.readouterr().out)
+        capsys.readouterr().out
+    )
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handler restored
     workdir_lock.WorkdirLock(str(tmp_path)).acquire().release()  # lock released
 
@@ -214,7 +223,7 @@ def test_user_error_is_one_line_exit_2(capsys, monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def tiny_two_steps(tiny_ckpt, tmp_path_factory):  # noqa: F811
+def tiny_two_steps(tiny_ckpt, tmp_path_factory):
     """The tiny model's checkpoint (step 1) plus a second step 2."""
     wd = str(tmp_path_factory.mktemp("tiny_two") / "wd")
     shutil.copytree(tiny_ckpt[0], wd)
@@ -232,9 +241,11 @@ def test_eval_cli_damaged_step_is_one_line(tiny_two_steps, tmp_path, capsys):
         _eval.main(["--workdir", wd, "--step", "2"])
     assert e.value.code == 2
     # (pytest may print unraisable-exception warnings of earlier tests on stderr too)
-    first, = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("xvla_jax.eval: error")]
-    assert f"error (--debug or XVLA_DEBUG=1 for the traceback): checkpoint step 2 in {wd}/checkpoints cannot be " \
-           "restored" in first
+    (first,) = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("xvla_jax.eval: error")]
+    assert (
+        f"error (--debug or XVLA_DEBUG=1 for the traceback): checkpoint step 2 in {wd}/checkpoints cannot be "
+        "restored" in first
+    )
     assert first.endswith("(intact steps: [1]; pass --step 1)")
 
 
@@ -300,8 +311,15 @@ def skip_dataset():
 
     nan = _quat(12)
     nan[4] = np.r_[np.nan, 0, 0.3, 0, 0, 0, 1, 0]
-    eps = [_quat(12), [step(a) for a in nan], [], _quat(1), _quat(40, moving={5, 20, 30}), _quat(12, x0=3.0),
-           _quat(40, moving={2, 12, 33})]
+    eps = [
+        _quat(12),
+        [step(a) for a in nan],
+        [],
+        _quat(1),
+        _quat(40, moving={5, 20, 30}),
+        _quat(12, x0=3.0),
+        _quat(40, moving={2, 12, 33}),
+    ]
     eps = [e if not e or isinstance(e[0], dict) else [step(a) for a in e] for e in eps]
     return write_custom("skips", eps)
 
@@ -309,8 +327,16 @@ def skip_dataset():
 def _skip_spec(data_dir, **kw):
     from xvla_jax.data import config as _data_config
 
-    d = {"name": "skips", "tfds_name": "skips", "data_dir": data_dir, "domain_id": 0, "standardize": "ee_quat",
-             "eval_fraction": 0.0, "qdur": 0.3, "control_hz": 10.0}
+    d = {
+        "name": "skips",
+        "tfds_name": "skips",
+        "data_dir": data_dir,
+        "domain_id": 0,
+        "standardize": "ee_quat",
+        "eval_fraction": 0.0,
+        "qdur": 0.3,
+        "control_hz": 10.0,
+    }
     return _data_config.DomainSpec.from_dict(dict(d, **kw))
 
 
@@ -320,9 +346,14 @@ def test_skip_counts_per_dataset_and_reason(skip_dataset):
     from xvla_jax.data import config as _data_config
     from xvla_jax.data import pipeline, skips
 
-    cfg = _data_config.DataConfig(domains=(_skip_spec(skip_dataset),), image_size=16, shuffle_window=8,
-                                  frames_per_episode=4, tokenizer_path=synthetic_dict()["tokenizer_path"],
-                                  read_threads=0)  # reads inline: no reader thread still counting later
+    cfg = _data_config.DataConfig(
+        domains=(_skip_spec(skip_dataset),),
+        image_size=16,
+        shuffle_window=8,
+        frames_per_episode=4,
+        tokenizer_path=synthetic_dict()["tokenizer_path"],
+        read_threads=0,
+    )  # reads inline: no reader thread still counting later
     rep = skips.scan(cfg, -1)["skips"]
     assert rep["episodes"] == 7 and rep["skipped"] == {"bad_values": 1, "empty": 1, "one_step": 1}
     assert rep["frames"] == 11 + 39 + 11 + 39  # candidates of the 4 read episodes (T - min_future_steps)
@@ -345,8 +376,11 @@ def test_skip_counts_per_dataset_and_reason(skip_dataset):
     run = skips.COUNTS.report()["skips"]
     assert set(run["skipped"]) == {"bad_values", "empty", "one_step"} and run["static"] > 0
     n = skips.COUNTS.report()["skips"]["episodes"]
-    list(pipeline.make_eval_iterator(cfg.replace(domains=[_skip_spec(skip_dataset, eval_fraction=0.5)]),
-                                     batch_size=2, drop_remainder=False))
+    list(
+        pipeline.make_eval_iterator(
+            cfg.replace(domains=[_skip_spec(skip_dataset, eval_fraction=0.5)]), batch_size=2, drop_remainder=False
+        )
+    )
     assert skips.COUNTS.report()["skips"]["episodes"] == n
     sc = skips.scalars({"skips": rep})
     assert sc["skips/skipped_empty"] == 1 and sc["skips/episode_share"] == pytest.approx(3 / 7)
@@ -361,19 +395,24 @@ def test_own_dataset_from_the_command_line(skip_dataset, tmp_path):
     path = tmp_path / "mine.json"
     path.write_text(json.dumps({"domains": [spec], "tokenizer_path": tok}))
     for value in (json.dumps([spec]), str(path)):
-        c = train_config(fake_data=False, **{"data.domains_json": value, "data.tokenizer_path": tok,
-                                             "synthetic.dir": "synthetic"})
+        c = train_config(
+            fake_data=False, **{"data.domains_json": value, "data.tokenizer_path": tok, "synthetic.dir": "synthetic"}
+        )
         dcfg = train.data_config(c, train.model_config(c), str(tmp_path))
         assert [(d.name, d.domain_id, d.standardize) for d in dcfg.domains] == [("mine", 1, "ee_quat")]
         assert dcfg.tokenizer_path == tok and not os.path.exists(tmp_path / "synthetic")  # no synthetic set
-    for bad, msg in (("[1]", "must be a JSON object"), ("{", "not valid JSON"), ("nofile.json", "neither inline"),
-                     ("[]", "non-empty list")):
+    for bad, msg in (
+        ("[1]", "must be a JSON object"),
+        ("{", "not valid JSON"),
+        ("nofile.json", "neither inline"),
+        ("[]", "non-empty list"),
+    ):
         with pytest.raises((ValueError, FileNotFoundError), match=msg):
             train.domains_from_json(bad)
 
 
 # ----------------------------------------------------------------------------------------------- server
-def test_client_disconnecting_mid_body_is_one_info_line(tiny_policy, caplog):  # noqa: F811
+def test_client_disconnecting_mid_body_is_one_info_line(tiny_policy, caplog):
     import logging
     import socket
 
@@ -382,8 +421,10 @@ def test_client_disconnecting_mid_body_is_one_info_line(tiny_policy, caplog):  #
     app = _server.create_app(tiny_policy, warmup_steps=())
     with _server.BackgroundServer(app) as s, caplog.at_level(logging.INFO, logger=_server.log.name):
         with socket.create_connection((s.host, s.port)) as c:
-            c.sendall(b"POST /act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n"
-                      b"\r\n{\"proprio\": ")
+            c.sendall(
+                b"POST /act HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 100000\r\n"
+                b'\r\n{"proprio": '
+            )
         deadline = time.time() + 10
         while "disconnected" not in caplog.text and time.time() < deadline:
             time.sleep(0.05)
@@ -400,11 +441,25 @@ def test_nothing_to_evaluate_fails_at_startup(tmp_path, monkeypatch):
     monkeypatch.setattr(_step, "compile_train_step", lambda *a, **k: pytest.fail("got to the compile"))
 
     d = write_custom("bad_heldout", [[step(a) for a in _quat(12)]] * 3 + [[]])  # held out: the empty episode
-    spec = {"name": "h", "tfds_name": "bad_heldout", "data_dir": d, "domain_id": 0, "standardize": "ee_quat",
-            "eval_fraction": 0.25, "qdur": 0.3, "control_hz": 10.0}
-    c = train_config(fake_data=False, **{"data.domains_json": json.dumps([spec]), "eval.num_batches": 1,
-                                         "data.tokenizer_path": synthetic_dict()["tokenizer_path"],
-                                         "skips.scan_episodes": 0})
+    spec = {
+        "name": "h",
+        "tfds_name": "bad_heldout",
+        "data_dir": d,
+        "domain_id": 0,
+        "standardize": "ee_quat",
+        "eval_fraction": 0.25,
+        "qdur": 0.3,
+        "control_hz": 10.0,
+    }
+    c = train_config(
+        fake_data=False,
+        **{
+            "data.domains_json": json.dumps([spec]),
+            "eval.num_batches": 1,
+            "data.tokenizer_path": synthetic_dict()["tokenizer_path"],
+            "skips.scan_episodes": 0,
+        },
+    )
     with pytest.raises(ValueError, match="eval: no held-out samples"):
         train.main(c, str(tmp_path))
     assert checkpoint.latest_step(str(tmp_path)) is None

@@ -42,8 +42,16 @@ def get_config(arg: str | None = None):
 
 
 def _cmd(workdir: str, *extra: str, steps: int = 8, every: int = 2) -> list[str]:
-    return [sys.executable, "-m", "xvla_jax.train", "--config", f"{__file__}:steps={steps},every={every}",
-            "--workdir", workdir, *extra]
+    return [
+        sys.executable,
+        "-m",
+        "xvla_jax.train",
+        "--config",
+        f"{__file__}:steps={steps},every={every}",
+        "--workdir",
+        workdir,
+        *extra,
+    ]
 
 
 def _env(**kw) -> dict:
@@ -73,15 +81,15 @@ def _same(a, b) -> bool:
 # ----------------------------------------------------------------------------------------------- two runs
 def test_two_cli_runs_on_one_workdir(tmp_path):
     wd = str(tmp_path / "wd")
-    first = subprocess.Popen(_cmd(wd, steps=300, every=50), cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, text=True)
+    first = subprocess.Popen(
+        _cmd(wd, steps=300, every=50), cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     try:
         for line in first.stdout:
             if "train step compiled" in line:
                 break
         t0 = time.time()
-        second = _run(_cmd(wd, steps=300, every=50), cwd=ROOT, env=_env(), capture_output=True, text=True,
-                                timeout=120)
+        second = _run(_cmd(wd, steps=300, every=50), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
         assert second.returncode == 2, second.stderr[-2000:]
         err = [ln for ln in second.stderr.splitlines() if ln.strip()]
         assert "Traceback" not in second.stderr, second.stderr
@@ -161,8 +169,7 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
     bit-identical to an uninterrupted run."""
     steps = 60
     ref = str(tmp_path / "ref")
-    r = _run(_cmd(ref, steps=steps, every=1), cwd=ROOT, env=_env(), capture_output=True, text=True,
-                       timeout=600)
+    r = _run(_cmd(ref, steps=steps, every=1), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     wd = str(tmp_path / "wd")
     rng = random.Random(12)
@@ -170,13 +177,21 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
     for k in range(10):
         before = checkpoint.latest_step(wd) if os.path.isdir(wd) else None
         started = time.time()
-        p = subprocess.Popen(_cmd(wd, steps=steps, every=1), cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, text=True)
+        p = subprocess.Popen(
+            _cmd(wd, steps=steps, every=1),
+            cwd=ROOT,
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         if k % 3 == 0:  # start-up: imports, mesh, lock, restore
             time.sleep(rng.uniform(0.5, 6.0))
             moment = "start-up"
         elif k % 3 == 1:  # while an async save is being written (its temporary directory exists)
-            moment = "during a save" if _wait_for_tmp_dir(os.path.join(wd, "checkpoints"), p, started, 60) else "after exit"
+            moment = (
+                "during a save" if _wait_for_tmp_dir(os.path.join(wd, "checkpoints"), p, started, 60) else "after exit"
+            )
         else:  # in the loop, at a random moment after the compile
             for line in p.stdout:
                 if "train step compiled" in line:
@@ -192,8 +207,7 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
     print("\nkill | moment | latest before | latest after | tmp dirs left")
     for row in table:
         print(" | ".join(map(str, row)))
-    r = _run(_cmd(wd, steps=steps, every=1), cwd=ROOT, env=_env(), capture_output=True, text=True,
-                       timeout=600)
+    r = _run(_cmd(wd, steps=steps, every=1), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert _params(wd)[0] == _params(ref)[0] == steps
     assert _same(_params(wd)[1], _params(ref)[1])
@@ -224,8 +238,9 @@ def test_sigterm_during_restore_or_compile(trained, tmp_path, monkeypatch, capsy
 
 
 def test_sigterm_cli_during_startup(tmp_path):
-    p = subprocess.Popen(_cmd(str(tmp_path / "wd")), cwd=ROOT, env=_env(), stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        _cmd(str(tmp_path / "wd")), cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     for line in p.stdout:
         if line.startswith("workdir:"):  # set-up done, compile next
             break
@@ -238,17 +253,25 @@ def test_sigterm_cli_during_startup(tmp_path):
 # ----------------------------------------------------------------------------------------------- user errors
 def test_cli_user_errors_one_line_exit_2(tmp_path):
     wd = str(tmp_path / "wd")
-    r = _run(_cmd(wd, "--config.num_steps=-1", "--config.checkpoint.every=-5"), cwd=ROOT, env=_env(),
-                       capture_output=True, text=True, timeout=120)
+    r = _run(
+        _cmd(wd, "--config.num_steps=-1", "--config.checkpoint.every=-5"),
+        cwd=ROOT,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "config.num_steps=-1: expected >= 1" in lines[0], r.stderr
     assert "config.checkpoint.every=-5" in lines[0]
-    r = _run(_cmd(wd, "--config.num_steps=-1", "--debug"), cwd=ROOT, env=_env(), capture_output=True,
-                       text=True, timeout=120)
+    r = _run(
+        _cmd(wd, "--config.num_steps=-1", "--debug"), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120
+    )
     assert r.returncode != 0 and "Traceback" in r.stderr
-    r = _run(_cmd(wd, "--config.optimizer.lr_typo=1"), cwd=ROOT, env=_env(), capture_output=True,
-                       text=True, timeout=120)
+    r = _run(
+        _cmd(wd, "--config.optimizer.lr_typo=1"), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 2 and "lr_typo" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -258,12 +281,31 @@ def test_cli_nan_error_mode_message_is_last_line(tmp_path):
     nan = _quat(12)
     nan[4] = np.r_[np.nan, 0, 0.3, 0, 0, 0, 1, 0]
     d = write_custom("nan_error", [[step(a) for a in nan]] * 3)
-    spec = {"name": "n", "tfds_name": "nan_error", "data_dir": d, "domain_id": 0, "standardize": "ee_quat",
-            "eval_fraction": 0.0, "qdur": 0.3, "control_hz": 10.0, "on_bad_values": "error"}
-    r = _run(_cmd(str(tmp_path / "wd"), "--config.fake_data=False", "--config.skips.scan_episodes=0",
-                            f"--config.data.domains_json={json.dumps([spec])}",
-                            f"--config.data.tokenizer_path={synthetic_dict()['tokenizer_path']}"),
-                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+    spec = {
+        "name": "n",
+        "tfds_name": "nan_error",
+        "data_dir": d,
+        "domain_id": 0,
+        "standardize": "ee_quat",
+        "eval_fraction": 0.0,
+        "qdur": 0.3,
+        "control_hz": 10.0,
+        "on_bad_values": "error",
+    }
+    r = _run(
+        _cmd(
+            str(tmp_path / "wd"),
+            "--config.fake_data=False",
+            "--config.skips.scan_episodes=0",
+            f"--config.data.domains_json={json.dumps([spec])}",
+            f"--config.data.tokenizer_path={synthetic_dict()['tokenizer_path']}",
+        ),
+        cwd=ROOT,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 2, r.stderr[-3000:]
     last = [ln for ln in r.stderr.splitlines() if ln.strip()][-1]
     assert "key 'action' has NaN/Inf (first at step 4, dim 0)" in last and "Traceback" not in r.stderr
@@ -279,18 +321,48 @@ def test_train_on_own_dataset_from_cli_with_skip_totals(tmp_path):
 
     nan = _quat(12)
     nan[4] = np.r_[np.nan, 0, 0.3, 0, 0, 0, 1, 0]
-    eps = [_quat(12), nan, [], _quat(1), _quat(40, moving={5, 20, 30}), _quat(12, x0=3.0), _quat(40, moving={2}),
-           _quat(12, x0=1.0), _quat(12, x0=2.0)]
+    eps = [
+        _quat(12),
+        nan,
+        [],
+        _quat(1),
+        _quat(40, moving={5, 20, 30}),
+        _quat(12, x0=3.0),
+        _quat(40, moving={2}),
+        _quat(12, x0=1.0),
+        _quat(12, x0=2.0),
+    ]
     d = write_custom("own", [[step(a) for a in e] for e in eps])
-    spec = {"name": "mine", "tfds_name": "own", "data_dir": d, "domain_id": 1, "standardize": "ee_quat",
-            "eval_fraction": 0.2, "qdur": 0.3, "control_hz": 10.0}
+    spec = {
+        "name": "mine",
+        "tfds_name": "own",
+        "data_dir": d,
+        "domain_id": 1,
+        "standardize": "ee_quat",
+        "eval_fraction": 0.2,
+        "qdur": 0.3,
+        "control_hz": 10.0,
+    }
     wd = str(tmp_path / "wd")
-    r = _run(_cmd(wd, "--config.fake_data=False", f"--config.data.domains_json={json.dumps([spec])}",
-                            f"--config.data.tokenizer_path={synthetic_dict()['tokenizer_path']}",
-                            "--config.data.frames_per_episode=2", "--config.data.shuffle_window=8",
-                            "--config.skips.max_share=0.3", "--config.eval.num_batches=1",
-                            "--config.eval.frames_per_episode=3", steps=4),
-                       cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
+    r = _run(
+        _cmd(
+            wd,
+            "--config.fake_data=False",
+            f"--config.data.domains_json={json.dumps([spec])}",
+            f"--config.data.tokenizer_path={synthetic_dict()['tokenizer_path']}",
+            "--config.data.frames_per_episode=2",
+            "--config.data.shuffle_window=8",
+            "--config.skips.max_share=0.3",
+            "--config.eval.num_batches=1",
+            "--config.eval.frames_per_episode=3",
+            steps=4,
+        ),
+        cwd=ROOT,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "data skips (start-up scan of the first 64 episodes): mine: 3 of 7 episodes skipped" in r.stdout
     assert "WARNING: dataset 'mine' loses 43% of its episodes" in r.stdout

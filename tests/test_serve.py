@@ -20,8 +20,9 @@ from xvla_jax.serving import server as _server
 def json_numpy_dumps(o: np.ndarray) -> str:
     """`json_numpy.dumps` (package v2.1, `default`): the bytes the original clients send."""
     data = o.data if o.flags["C_CONTIGUOUS"] else o.tobytes()
-    return json.dumps({"__numpy__": base64.b64encode(data).decode(), "dtype": np.lib.format.dtype_to_descr(o.dtype),
-                       "shape": o.shape})
+    return json.dumps(
+        {"__numpy__": base64.b64encode(data).decode(), "dtype": np.lib.format.dtype_to_descr(o.dtype), "shape": o.shape}
+    )
 
 
 def libero_query(obs: dict, goal: str) -> dict:
@@ -30,15 +31,24 @@ def libero_query(obs: dict, goal: str) -> dict:
     wrist_view = obs["robot0_eye_in_hand_image"]
     proprio = np.concatenate([obs["robo_pos"], obs["robo_ori"], np.array([0.0])], axis=-1)
     proprio = np.concatenate([proprio, np.zeros_like(proprio)], axis=-1)
-    return {"proprio": json_numpy_dumps(proprio), "language_instruction": goal,
-            "image0": json_numpy_dumps(main_view), "image1": json_numpy_dumps(wrist_view), "domain_id": 3, "steps": 10}
+    return {
+        "proprio": json_numpy_dumps(proprio),
+        "language_instruction": goal,
+        "image0": json_numpy_dumps(main_view),
+        "image1": json_numpy_dumps(wrist_view),
+        "domain_id": 3,
+        "steps": 10,
+    }
 
 
 def libero_obs(seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
-    return {"agentview_image": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
-            "robot0_eye_in_hand_image": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
-            "robo_pos": rng.normal(size=3), "robo_ori": np.array([1.0, 0, 0, 0, 1, 0])}
+    return {
+        "agentview_image": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
+        "robot0_eye_in_hand_image": rng.integers(0, 256, (256, 256, 3), dtype=np.uint8),
+        "robo_pos": rng.normal(size=3),
+        "robo_ori": np.array([1.0, 0, 0, 0, 1, 0]),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +68,12 @@ def _post(url: str, body: bytes) -> tuple[int, dict]:
 
 
 def test_json_numpy_wire_format_matches_package():
-    for a in (np.arange(12, dtype=np.uint8).reshape(2, 2, 3), np.linspace(0, 1, 20), np.array(2.5, np.float32),
-              np.arange(6, dtype=">i4").reshape(3, 2).T):
+    for a in (
+        np.arange(12, dtype=np.uint8).reshape(2, 2, 3),
+        np.linspace(0, 1, 20),
+        np.array(2.5, np.float32),
+        np.arange(6, dtype=">i4").reshape(3, 2).T,
+    ):
         s = json_numpy_dumps(a)
         assert json.loads(_client.dumps_array(a)) == json.loads(s)
         assert json.loads(_jn.dumps(a)) == json.loads(s)
@@ -95,10 +109,14 @@ def test_libero_client_request(server, tiny_policy):
     assert action.ndim == 2 and action.shape[1] >= 10 and action[-1, :9].shape == (9,)
     # = the policy on the same inputs and noise stream
     tiny_policy.reseed(11)
-    want = tiny_policy.predict({"images": [np.flip(np.flip(obs["agentview_image"], 0), 1),
-                                           obs["robot0_eye_in_hand_image"]],
-                                "instruction": goal, "domain": 3,
-                                "proprio": np.r_[obs["robo_pos"], obs["robo_ori"], 0.0, np.zeros(10)]})
+    want = tiny_policy.predict(
+        {
+            "images": [np.flip(np.flip(obs["agentview_image"], 0), 1), obs["robot0_eye_in_hand_image"]],
+            "instruction": goal,
+            "domain": 3,
+            "proprio": np.r_[obs["robo_pos"], obs["robo_ori"], 0.0, np.zeros(10)],
+        }
+    )
     np.testing.assert_allclose(action, want, atol=1e-6)
 
 
@@ -111,8 +129,12 @@ def _png(img: np.ndarray) -> np.ndarray:
 def test_encoded_image_bytes(server, tiny_policy):
     rng = np.random.default_rng(1)
     img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
-    base = {"proprio": json_numpy_dumps(np.zeros(20)), "language_instruction": "open the top drawer",
-            "domain_id": "libero", "steps": 2}
+    base = {
+        "proprio": json_numpy_dumps(np.zeros(20)),
+        "language_instruction": "open the top drawer",
+        "domain_id": "libero",
+        "steps": 2,
+    }
     c = _client.Client(server.host, server.port)
     tiny_policy.reseed(3)
     a_png, _ = c.post_act({**base, "image0": json_numpy_dumps(_png(img))})
@@ -149,16 +171,36 @@ MALFORMED = [  # (name, body builder, status, message fragment)
     ("proprio not json", lambda: {**_valid(), "proprio": "{oops"}, 400, "proprio: not a json-numpy string"),
     ("proprio shape", lambda: {**_valid(), "proprio": json_numpy_dumps(np.zeros(5))}, 400, "proprio: expected shape"),
     ("proprio nan", lambda: {**_valid(), "proprio": json_numpy_dumps(np.full(20, np.nan))}, 400, "NaN"),
-    ("object dtype", lambda: {**_valid(), "proprio": json.dumps({"__numpy__": "AAAA", "dtype": "|O", "shape": [1]})},
-     400, "not supported"),
-    ("bytes vs shape", lambda: {**_valid(), "image0": json.dumps({"__numpy__": "AAAA", "dtype": "|u1",
-                                                                  "shape": [8, 8, 3]})}, 400, "do not fit shape"),
-    ("float image", lambda: {**_valid(), "image0": json_numpy_dumps(np.zeros((8, 8, 3), np.float32))}, 400,
-     "image0: expected uint8"),
-    ("image channels", lambda: {**_valid(), "image1": json_numpy_dumps(np.zeros((8, 8, 5), np.uint8))}, 400,
-     "image1: expected an image of shape"),
-    ("garbage bytes", lambda: {**_valid(), "image1": json_numpy_dumps(np.frombuffer(b"garbage!", np.uint8))}, 400,
-     "not a PNG/JPEG"),
+    (
+        "object dtype",
+        lambda: {**_valid(), "proprio": json.dumps({"__numpy__": "AAAA", "dtype": "|O", "shape": [1]})},
+        400,
+        "not supported",
+    ),
+    (
+        "bytes vs shape",
+        lambda: {**_valid(), "image0": json.dumps({"__numpy__": "AAAA", "dtype": "|u1", "shape": [8, 8, 3]})},
+        400,
+        "do not fit shape",
+    ),
+    (
+        "float image",
+        lambda: {**_valid(), "image0": json_numpy_dumps(np.zeros((8, 8, 3), np.float32))},
+        400,
+        "image0: expected uint8",
+    ),
+    (
+        "image channels",
+        lambda: {**_valid(), "image1": json_numpy_dumps(np.zeros((8, 8, 5), np.uint8))},
+        400,
+        "image1: expected an image of shape",
+    ),
+    (
+        "garbage bytes",
+        lambda: {**_valid(), "image1": json_numpy_dumps(np.frombuffer(b"garbage!", np.uint8))},
+        400,
+        "not a PNG/JPEG",
+    ),
     ("image path", lambda: {**_valid(), "image0": "/etc/passwd"}, 400, "not a json-numpy string"),
     ("image null", lambda: {**_valid(), "image0": None}, 400, "view 0"),
     ("pixel range", lambda: {**_valid(), "image0": [[[0, 0, 300]]]}, 400, "0..255"),
@@ -169,10 +211,18 @@ MALFORMED = [  # (name, body builder, status, message fragment)
     ("steps text", lambda: {**_valid(), "steps": "ten"}, 400, "steps: expected an integer"),
     ("steps bool", lambda: {**_valid(), "steps": True}, 400, "steps: expected an integer"),
     ("instruction type", lambda: {**_valid(), "language_instruction": ["a"]}, 400, "expected a string"),
-    ("huge declared array", lambda: {**_valid(), "image0": json.dumps({"__numpy__": "AAAA", "dtype": "|u1",
-                                                                       "shape": [5000, 5000, 3]})}, 413, "over the limit"),
-    ("too many pixels", lambda: {**_valid(), "image0": json_numpy_dumps(np.zeros((4097, 2, 3), np.uint8))}, 413,
-     "larger than 4096 px"),
+    (
+        "huge declared array",
+        lambda: {**_valid(), "image0": json.dumps({"__numpy__": "AAAA", "dtype": "|u1", "shape": [5000, 5000, 3]})},
+        413,
+        "over the limit",
+    ),
+    (
+        "too many pixels",
+        lambda: {**_valid(), "image0": json_numpy_dumps(np.zeros((4097, 2, 3), np.uint8))},
+        413,
+        "larger than 4096 px",
+    ),
     ("huge encoded", lambda: {**_valid(), "image0": json_numpy_dumps(_big_png(5000, 4))}, 413, "larger than 4096 px"),
 ]
 
@@ -220,9 +270,23 @@ def test_cli_entry_point(tiny_ckpt, tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(_server, "serve", lambda app, host, port, log_level: calls.append((app, host, port)))
     info = tmp_path / "info" / "info.json"
-    assert serve.main(["--checkpoint", tiny_ckpt[0], "--port", "8123", "--warmup-steps", "--info-file", str(info),
-                       "--log-level", "warning"]) == 0
-    (app, host, port), = calls
+    assert (
+        serve.main(
+            [
+                "--checkpoint",
+                tiny_ckpt[0],
+                "--port",
+                "8123",
+                "--warmup-steps",
+                "--info-file",
+                str(info),
+                "--log-level",
+                "warning",
+            ]
+        )
+        == 0
+    )
+    ((app, host, port),) = calls
     assert (host, port) == ("127.0.0.1", 8123)
     assert json.loads(info.read_text()) == {"host": "127.0.0.1", "port": 8123}
     assert {r.path for r in app.routes} >= {"/act", "/health", "/metadata"}

@@ -25,7 +25,7 @@ def payload(i: int, **extra) -> dict:
 
 
 @pytest.fixture(scope="module")
-def batched_server(tiny_policy):  # noqa: F811 (pytest fixture)
+def batched_server(tiny_policy):
     app = _server.create_app(tiny_policy, warmup_steps=(STEPS,), batching=CONFIG)
     with _server.BackgroundServer(app) as s:
         yield s, app.state.batcher
@@ -40,7 +40,7 @@ def test_buckets():
         _batching.BatchConfig(max_batch=0)
 
 
-def test_batched_requests_keep_per_request_noise(batched_server, tiny_policy):  # noqa: F811 (pytest fixture)
+def test_batched_requests_keep_per_request_noise(batched_server, tiny_policy):
     srv, batcher = batched_server
     c = _client.Client(srv.host, srv.port)
     alone = [c.post_act(payload(i, seed=100 + i))[0] for i in range(3)]  # one at a time: bucket 1
@@ -71,7 +71,7 @@ def test_batched_requests_keep_per_request_noise(batched_server, tiny_policy):  
     assert "batch;desc=" in headers["server-timing"]
 
 
-def test_unseeded_requests_follow_the_policy_stream(batched_server, tiny_policy):  # noqa: F811 (pytest fixture)
+def test_unseeded_requests_follow_the_policy_stream(batched_server, tiny_policy):
     srv, _ = batched_server
     c = _client.Client(srv.host, srv.port)
     tiny_policy.reseed(7)

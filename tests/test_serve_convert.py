@@ -23,12 +23,14 @@ def test_converted_checkpoint_serves_libero_requests(tmp_path):
     cfg = config.variant("tiny", encoder={"kind": "florence2", "size": "tiny"})
     shapes = nnx.to_pure_dict(nnx.state(xvla.abstract(cfg), nnx.Param))
     rng = np.random.default_rng(0)
-    params = weights.unflatten({k: (0.02 * rng.standard_normal(v.shape)).astype(np.float32)
-                                for k, v in weights.flatten(shapes).items()})
+    params = weights.unflatten(
+        {k: (0.02 * rng.standard_normal(v.shape)).astype(np.float32) for k, v in weights.flatten(shapes).items()}
+    )
     src = tmp_path / "hf"
     src.mkdir()
-    safetensors.numpy.save_file(weights.from_params(params, weights.xvla_rules(cfg, "lerobot")),
-                                str(src / "model.safetensors"))
+    safetensors.numpy.save_file(
+        weights.from_params(params, weights.xvla_rules(cfg, "lerobot")), str(src / "model.safetensors")
+    )
     (src / "config.json").write_text(json.dumps(hf_config.config_to_hf(cfg, "lerobot")))
     tokenizer.train_word_level(["put the bowl on the plate"], str(src))
     out = str(tmp_path / "work")
@@ -44,7 +46,13 @@ def test_converted_checkpoint_serves_libero_requests(tmp_path):
         a = c.act([np.flip(img, (0, 1)), img], "put the bowl on the plate", proprio, 3)
         assert a.shape == (30, 20) and np.all(np.isfinite(a))
         pol.reseed(0)
-        want = pol.predict({"images": [np.flip(img, (0, 1)), img], "instruction": "put the bowl on the plate",
-                            "proprio": proprio, "domain": 3})
+        want = pol.predict(
+            {
+                "images": [np.flip(img, (0, 1)), img],
+                "instruction": "put the bowl on the plate",
+                "proprio": proprio,
+                "domain": 3,
+            }
+        )
         np.testing.assert_allclose(a, want, atol=1e-6)
         assert os.path.isfile(os.path.join(out, "assets", "tokenizer", "tokenizer.json"))

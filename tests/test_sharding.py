@@ -18,9 +18,14 @@ def test_make_mesh_fills_and_is_auto():
     assert sharding.parse_mesh_arg("data=2,fsdp=4") == [("data", 2), ("fsdp", 4)]
 
 
-@pytest.mark.parametrize("axes,msg", [([("data", 3), ("fsdp", -1)], "not divisible"),
-                                      ([("data", 2), ("fsdp", 2)], "multiply to 4"),
-                                      ([("data", -1), ("fsdp", -1)], "at most one -1")])
+@pytest.mark.parametrize(
+    "axes,msg",
+    [
+        ([("data", 3), ("fsdp", -1)], "not divisible"),
+        ([("data", 2), ("fsdp", 2)], "multiply to 4"),
+        ([("data", -1), ("fsdp", -1)], "at most one -1"),
+    ],
+)
 def test_make_mesh_errors(axes, msg):
     with pytest.raises(ValueError, match=msg):
         sharding.make_mesh(axes)

@@ -41,9 +41,15 @@ def _compare(ref, got):
         np.testing.assert_allclose(y, x, rtol=1e-4, atol=2e-6, err_msg=jax.tree_util.keystr(path))
 
 
-@pytest.mark.parametrize("shape", [(2, 2, 2), pytest.param((8, 1, 1), marks=pytest.mark.slow),
-                                   pytest.param((2, 4, 1), marks=pytest.mark.slow),
-                                   pytest.param((1, 1, 8), marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "shape",
+    [
+        (2, 2, 2),
+        pytest.param((8, 1, 1), marks=pytest.mark.slow),
+        pytest.param((2, 4, 1), marks=pytest.mark.slow),
+        pytest.param((1, 1, 8), marks=pytest.mark.slow),
+    ],
+)
 def test_sharded_step_matches_one_device(reference, shape):
     got = _run(shape)
     _compare(reference, got)

@@ -32,16 +32,28 @@ def synth(tmp_path_factory):
     from xvla_jax.data import synthetic
 
     d = str(tmp_path_factory.mktemp("synth"))
-    synthetic.write_synthetic(d, episodes_per_domain=4, eval_episodes=2, image_size=16,
-                              domains=["synth_quat", "synth_bimanual"])
+    synthetic.write_synthetic(
+        d, episodes_per_domain=4, eval_episodes=2, image_size=16, domains=["synth_quat", "synth_bimanual"]
+    )
     return d
 
 
 def _data_config(synth, steps):
-    c = train_config(**{"num_steps": steps, "fake_data": False, "synthetic.dir": synth,
-                        "data.frames_per_episode": 4, "data.shuffle_window": 16, "data.prefetch": 0,
-                        "model": micro_config(num_views=2).to_dict(), "eval.num_batches": 1,
-                        "eval.batch_size": 8, "eval.every": 0, "eval.frames_per_episode": 2})
+    c = train_config(
+        **{
+            "num_steps": steps,
+            "fake_data": False,
+            "synthetic.dir": synth,
+            "data.frames_per_episode": 4,
+            "data.shuffle_window": 16,
+            "data.prefetch": 0,
+            "model": micro_config(num_views=2).to_dict(),
+            "eval.num_batches": 1,
+            "eval.batch_size": 8,
+            "eval.every": 0,
+            "eval.frames_per_episode": 2,
+        }
+    )
     return c
 
 
@@ -104,8 +116,9 @@ def test_sigterm_saves_and_exits(tmp_path, monkeypatch):
 
 def _cli(*args):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    return subprocess.run([sys.executable, "-m", "xvla_jax.train", *args], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "xvla_jax.train", *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120
+    )
 
 
 def test_cli_rejects_unknown_config_key(tmp_path):

@@ -8,8 +8,9 @@ from flax import nnx
 
 from xvla_jax.models import config, layers, transformer, xvla
 
-TINY = config.TransformerConfig(hidden_size=16, depth=2, num_heads=2, num_domains=3, len_soft_prompts=4,
-                                max_len_seq=64, vl_dim=8, num_actions=5)
+TINY = config.TransformerConfig(
+    hidden_size=16, depth=2, num_heads=2, num_domains=3, len_soft_prompts=4, max_len_seq=64, vl_dim=8, num_actions=5
+)
 
 
 def _make(cfg=TINY):
@@ -19,10 +20,15 @@ def _make(cfg=TINY):
 
 def _inputs(cfg, b=2, s_vl=6, s_aux=4, seed=0):
     r = np.random.default_rng(seed)
-    f = lambda *s: jnp.asarray(r.normal(size=s).astype(np.float32))  # noqa: E731
-    return dict(domain_id=jnp.asarray([2, 0][:b], jnp.int32), vlm_features=f(b, s_vl, cfg.vl_dim),
-                aux_visual_inputs=f(b, s_aux, cfg.vl_dim), noisy_action=f(b, cfg.num_actions, cfg.dim_action),
-                proprio=f(b, cfg.dim_proprio), t=jnp.asarray([0.25, 0.75][:b]))
+    f = lambda *s: jnp.asarray(r.normal(size=s).astype(np.float32))
+    return dict(
+        domain_id=jnp.asarray([2, 0][:b], jnp.int32),
+        vlm_features=f(b, s_vl, cfg.vl_dim),
+        aux_visual_inputs=f(b, s_aux, cfg.vl_dim),
+        noisy_action=f(b, cfg.num_actions, cfg.dim_action),
+        proprio=f(b, cfg.dim_proprio),
+        t=jnp.asarray([0.25, 0.75][:b]),
+    )
 
 
 def test_token_order_positional_embedding_and_prompts(monkeypatch):
@@ -47,15 +53,21 @@ def test_token_order_positional_embedding_and_prompts(monkeypatch):
     time_emb = np.asarray(layers.timestep_embedding(inp["t"], cfg.dim_time))
     k, bias = np.asarray(model.action_encoder.kernel[...]), np.asarray(model.action_encoder.bias[...])
     for i, d in enumerate(ids):
-        tok = np.concatenate([np.asarray(inp["noisy_action"][i]),
-                              np.repeat(np.asarray(inp["proprio"][i])[None], t, 0),
-                              np.repeat(time_emb[i][None], t, 0)], -1)
+        tok = np.concatenate(
+            [
+                np.asarray(inp["noisy_action"][i]),
+                np.repeat(np.asarray(inp["proprio"][i])[None], t, 0),
+                np.repeat(time_emb[i][None], t, 0),
+            ],
+            -1,
+        )
         np.testing.assert_allclose(x[i, :t], tok @ k[d] + bias[d] + pos[:t], rtol=1e-5, atol=1e-5)
     vl = np.asarray(model.vlm_proj(inp["vlm_features"]))
-    np.testing.assert_allclose(x[:, t:t + s_vl], vl + pos[t:t + s_vl], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(x[:, t : t + s_vl], vl + pos[t : t + s_vl], rtol=1e-5, atol=1e-5)
     aux = np.asarray(model.aux_visual_proj(inp["aux_visual_inputs"]))
-    np.testing.assert_allclose(x[:, t + s_vl:t + s_vl + s_aux], aux + pos[t + s_vl:t + s_vl + s_aux], rtol=1e-5,
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        x[:, t + s_vl : t + s_vl + s_aux], aux + pos[t + s_vl : t + s_vl + s_aux], rtol=1e-5, atol=1e-5
+    )
     prompts = np.asarray(model.soft_prompts.table[...])
     np.testing.assert_array_equal(x[:, -p:], prompts[ids])
 
@@ -93,8 +105,9 @@ def test_dropout_only_in_train_mode():
 
 def test_param_count_at_0_9b_is_the_reference_308_78m():
     with nnx.use_eager_sharding(False):
-        abstract = nnx.eval_shape(lambda: transformer.SoftPromptedTransformer(config.TransformerConfig(),
-                                                                              rngs=nnx.Rngs(0)))
+        abstract = nnx.eval_shape(
+            lambda: transformer.SoftPromptedTransformer(config.TransformerConfig(), rngs=nnx.Rngs(0))
+        )
     counts = xvla.param_counts(abstract, depth=1)
     assert counts["total"] == 308_775_512  # REFERENCE §1.4: 308.78M
     assert counts["blocks"] == 24 * 12_596_224
@@ -106,8 +119,9 @@ def test_param_count_at_0_9b_is_the_reference_308_78m():
 
 def test_every_parameter_has_logical_axis_names():
     model = xvla.abstract(config.variant("tiny"))
-    for path, var in jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.Param),
-                                                          is_leaf=lambda v: isinstance(v, nnx.Variable)):
+    for path, var in jax.tree_util.tree_leaves_with_path(
+        nnx.state(model, nnx.Param), is_leaf=lambda v: isinstance(v, nnx.Variable)
+    ):
         names = var.get_metadata().get("out_sharding")
         assert names is not None and len(names) == len(var.shape), (path, names, var.shape)
     blocks = model.transformer.blocks.blocks

@@ -4,10 +4,10 @@ import numpy as np
 import optax
 import pytest
 from flax import nnx
+from model_fixtures import fake_batch
 
 from xvla_jax import batch as _batch
 from xvla_jax.models import action_space, config, flow, xvla
-from model_fixtures import fake_batch
 
 
 @pytest.fixture(scope="module")
@@ -146,10 +146,14 @@ def _synthetic_problem(rng: np.random.Generator, b: int, cfg):
     ramp = np.linspace(1 / 30, 1.0, 30)[None, :, None]
     actions = proprio[:, None] + ramp * (goal - proprio)[:, None]
     actions[..., 9] = goal[:, None, 9]
-    obs = _batch.Observation(images=images, image_mask=np.ones((b, cfg.num_views), bool),
-                             text_ids=np.zeros((b, cfg.text_len), np.int32), proprio=proprio, domain_id=dom)
-    return _batch.Batch(observation=obs, actions=actions.astype(np.float32),
-                        action_mask=np.ones(actions.shape, bool))
+    obs = _batch.Observation(
+        images=images,
+        image_mask=np.ones((b, cfg.num_views), bool),
+        text_ids=np.zeros((b, cfg.text_len), np.int32),
+        proprio=proprio,
+        domain_id=dom,
+    )
+    return _batch.Batch(observation=obs, actions=actions.astype(np.float32), action_mask=np.ones(actions.shape, bool))
 
 
 @pytest.mark.slow  # ~30 s: 300 training steps
@@ -179,8 +183,9 @@ def test_tiny_model_fits_a_multi_domain_problem():
 
     test = _synthetic_problem(np.random.default_rng(123), 64, cfg)
     trained = nnx.merge(graphdef, params)
-    pred = np.asarray(jax.jit(lambda o, k: trained.sample_actions(k, o, num_steps=10))(test.observation,
-                                                                                         jax.random.key(7)))
+    pred = np.asarray(
+        jax.jit(lambda o, k: trained.sample_actions(k, o, num_steps=10))(test.observation, jax.random.key(7))
+    )
     # The goal-dependent dims (x from the image colour, y from the domain) against predicting their mean.
     err = np.abs(pred[..., :2] - test.actions[..., :2]).mean()
     baseline = np.abs(test.actions[..., :2] - test.actions[..., :2].mean(0)).mean()

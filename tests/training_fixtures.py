@@ -25,8 +25,9 @@ def mesh(shape: tuple[int, int, int]):
 def make_setup(cfg, shape=(1, 1, 1), *, min_bytes: int = 0, split=None, **opt):
     o = dict(lr=1e-3, total_steps=100)
     o.update(opt)
-    return state.setup(cfg, optimizer.from_dict(o), mesh(shape), sharding.DEFAULT_RULES, min_bytes=min_bytes,
-                       split=split)
+    return state.setup(
+        cfg, optimizer.from_dict(o), mesh(shape), sharding.DEFAULT_RULES, min_bytes=min_bytes, split=split
+    )
 
 
 def train_config(workdir_unused=None, **over):

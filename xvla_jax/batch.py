@@ -6,7 +6,8 @@ b batch, v views, h/w image size, l text length, t action steps (chunk), a actio
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import numpy as np
@@ -36,7 +37,7 @@ class Observation:
         return self.domain_id.shape[0]
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, ArrayLike]) -> "Observation":
+    def from_dict(cls, d: Mapping[str, ArrayLike]) -> Observation:
         missing = [k for k in ("images", "image_mask", "text_ids", "proprio", "domain_id") if k not in d]
         if missing:
             raise KeyError(f"observation is missing keys {missing}; got {sorted(d)}")
@@ -73,7 +74,7 @@ class Batch:
         return self.observation.batch_size
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, ArrayLike]) -> "Batch":
+    def from_dict(cls, d: Mapping[str, ArrayLike]) -> Batch:
         if "actions" not in d:
             raise KeyError(f"batch is missing key 'actions'; got {sorted(d)}")
         actions = d["actions"]
@@ -106,5 +107,8 @@ def batch_spec(
         proprio=s((b, proprio_dim), np.float32),
         domain_id=s((b,), np.int32),
     )
-    return Batch(observation=obs, actions=s((b, chunk_len, action_dim), np.float32),
-                 action_mask=s((b, chunk_len, action_dim), np.bool_))
+    return Batch(
+        observation=obs,
+        actions=s((b, chunk_len, action_dim), np.float32),
+        action_mask=s((b, chunk_len, action_dim), np.bool_),
+    )

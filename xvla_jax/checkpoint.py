@@ -80,8 +80,10 @@ def _shape_report(saved: Mapping[str, Any], target: Mapping[str, Any], what: str
             lines += [f"{len(missing)} parameter(s) missing from the checkpoint: {missing[:20]}"]
         if extra:
             lines += [f"{len(extra)} parameter(s) in the checkpoint but not in the model: {extra[:20]}"]
-        lines.append("Use the config the checkpoint was trained with (its meta.model), or a fine-tuning init that "
-                     "maps the changed parameters (config.init).")
+        lines.append(
+            "Use the config the checkpoint was trained with (its meta.model), or a fine-tuning init that "
+            "maps the changed parameters (config.init)."
+        )
         raise ShapeMismatchError("\n".join(lines))
 
 
@@ -139,8 +141,12 @@ def verify_checksums(directory: str, step: int, tree: Any, meta: Mapping[str, An
     got = checksums(tree)
     bad = sorted(k for k in want if got.get(k) != want[k])
     if bad:
-        raise CheckpointDamagedError(directory, step, f"{item} {bad[:5]}{' ...' if len(bad) > 5 else ''} do not "
-                                     f"match the checksums saved with them (data files corrupted)")
+        raise CheckpointDamagedError(
+            directory,
+            step,
+            f"{item} {bad[:5]}{' ...' if len(bad) > 5 else ''} do not "
+            f"match the checksums saved with them (data files corrupted)",
+        )
 
 
 def _public_meta(meta: dict) -> dict:
@@ -154,13 +160,25 @@ def _flat_shapes(tree) -> dict[str, Any]:
 class Manager:
     """Thin wrapper over `ocp.CheckpointManager` with the four items; keep last `keep` + every `keep_period`."""
 
-    def __init__(self, workdir: str, *, keep: int | None = 3, keep_period: int | None = None,
-                 async_save: bool = True, read_only: bool = False):
+    def __init__(
+        self,
+        workdir: str,
+        *,
+        keep: int | None = 3,
+        keep_period: int | None = None,
+        async_save: bool = True,
+        read_only: bool = False,
+    ):
         self.directory = checkpoint_dir(workdir)
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=keep, keep_period=keep_period, enable_async_checkpointing=async_save, create=not read_only)
-        handlers = {"params": ocp.StandardCheckpointHandler(), "train_state": ocp.StandardCheckpointHandler(),
-                    "data": ocp.JsonCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()}
+            max_to_keep=keep, keep_period=keep_period, enable_async_checkpointing=async_save, create=not read_only
+        )
+        handlers = {
+            "params": ocp.StandardCheckpointHandler(),
+            "train_state": ocp.StandardCheckpointHandler(),
+            "data": ocp.JsonCheckpointHandler(),
+            "meta": ocp.JsonCheckpointHandler(),
+        }
         self._m = ocp.CheckpointManager(self.directory, item_handlers=handlers, options=options)
 
     # -- queries --
@@ -180,20 +198,25 @@ class Manager:
         except (ShapeMismatchError, CheckpointDamagedError):
             raise
         except Exception as e:  # Orbax, TensorStore and json raise many types (TensorStore: plain Exception)
-            raise CheckpointDamagedError(self.directory, step, f"reading {'/'.join(items)}: {_short_reason(e)}"
-                                         ) from e
+            raise CheckpointDamagedError(self.directory, step, f"reading {'/'.join(items)}: {_short_reason(e)}") from e
 
     def data_state(self, step: int) -> dict | None:
         """The saved data item (see `data.sharded.checkpoint_state`), None if the step has none."""
         if not os.path.isdir(os.path.join(self.directory, str(step), "data")):
             return None
-        return self._reading(step, ("data",), lambda: dict(
-            self._m.restore(step, args=ocp.args.Composite(data=ocp.args.JsonRestore())).data))
+        return self._reading(
+            step,
+            ("data",),
+            lambda: dict(self._m.restore(step, args=ocp.args.Composite(data=ocp.args.JsonRestore())).data),
+        )
 
     def raw_meta(self, step: int) -> dict:
         """The saved meta dict, including the params checksums `meta` leaves out."""
-        return self._reading(step, ("meta",), lambda: dict(
-            self._m.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta))
+        return self._reading(
+            step,
+            ("meta",),
+            lambda: dict(self._m.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta),
+        )
 
     def meta(self, step: int) -> dict:
         return _public_meta(self.raw_meta(step))
@@ -211,8 +234,16 @@ class Manager:
         return self._reading(step, ("params",), read)
 
     # -- save --
-    def save(self, step: int, *, params: Any, train_state: Any | None = None, data_iter: Any | None = None,
-             meta: Mapping[str, Any], force: bool = True) -> bool:
+    def save(
+        self,
+        step: int,
+        *,
+        params: Any,
+        train_state: Any | None = None,
+        data_iter: Any | None = None,
+        meta: Mapping[str, Any],
+        force: bool = True,
+    ) -> bool:
         """Starts an async save of `step` (returns once the arrays are copied to host); a collective."""
         from xvla_jax.data import sharded as _sharded
 
@@ -232,8 +263,9 @@ class Manager:
         """Raises `ShapeMismatchError` listing every parameter whose saved shape differs from the target."""
         _shape_report(self.param_metadata(step), _flat_shapes(abstract_params), "params", step, self.directory)
 
-    def restore(self, step: int, *, abstract_params: Any, abstract_train_state: Any | None = None,
-                data_iter: Any | None = None) -> tuple[Any, Any, dict]:
+    def restore(
+        self, step: int, *, abstract_params: Any, abstract_train_state: Any | None = None, data_iter: Any | None = None
+    ) -> tuple[Any, Any, dict]:
         """(params, train_state or None, meta) restored into the targets' shardings; `data_iter` in place."""
         from xvla_jax.data import sharded as _sharded
 
@@ -253,8 +285,9 @@ class Manager:
         ts = out.train_state if abstract_train_state is not None else None
         return out.params, ts, _public_meta(meta)
 
-    def restore_newest(self, *, abstract_params: Any, abstract_train_state: Any | None = None,
-                       data_iter: Any | None = None) -> tuple[int, Any, Any, dict, list[CheckpointDamagedError]]:
+    def restore_newest(
+        self, *, abstract_params: Any, abstract_train_state: Any | None = None, data_iter: Any | None = None
+    ) -> tuple[int, Any, Any, dict, list[CheckpointDamagedError]]:
         """`restore` of the newest step that restores completely: (step, params, train_state, meta, damaged).
 
         `damaged` lists the newer steps that failed (each error names its step and why), newest first; they are
@@ -264,14 +297,21 @@ class Manager:
         damaged: list[CheckpointDamagedError] = []
         for step in sorted(self.all_steps(), reverse=True):
             try:
-                params, ts, meta = self.restore(step, abstract_params=abstract_params,
-                                                abstract_train_state=abstract_train_state, data_iter=data_iter)
+                params, ts, meta = self.restore(
+                    step,
+                    abstract_params=abstract_params,
+                    abstract_train_state=abstract_train_state,
+                    data_iter=data_iter,
+                )
             except CheckpointDamagedError as e:
                 damaged.append(e)
                 continue
             return step, params, ts, meta, damaged
-        raise CheckpointDamagedError(self.directory, damaged[0].step if damaged else -1,
-                                     "no step restores: " + "; ".join(f"step {e.step}: {e.reason}" for e in damaged))
+        raise CheckpointDamagedError(
+            self.directory,
+            damaged[0].step if damaged else -1,
+            "no step restores: " + "; ".join(f"step {e.step}: {e.reason}" for e in damaged),
+        )
 
     def set_aside(self, steps: list[int]) -> list[str]:
         """Moves damaged `steps` to `<workdir>/checkpoints_damaged/` (kept for inspection, out of the way of new
@@ -342,8 +382,12 @@ def restore_params(workdir: str, step: int | None = None, *, shardings: Any = No
             raise FileNotFoundError(f"no complete checkpoint in {m.directory}")
         if step is not None and step not in steps:
             raise FileNotFoundError(f"checkpoint step {step} not in {m.directory}; available: {sorted(steps)}")
-        return newest_restorable(m, [step] if step is not None else steps,
-                                 lambda s: restore_step_params(m, workdir, s, shardings), explicit=step is not None)
+        return newest_restorable(
+            m,
+            [step] if step is not None else steps,
+            lambda s: restore_step_params(m, workdir, s, shardings),
+            explicit=step is not None,
+        )
 
 
 def newest_restorable(m: Manager, candidates: list[int], load, *, explicit: bool):
@@ -360,10 +404,14 @@ def newest_restorable(m: Manager, candidates: list[int], load, *, explicit: bool
                 raise damaged_step_error(m, e) from e
             errors.append(e)
             others = [c for c in candidates if c < s]
-            log.warning("%s; %s (the damaged step is left in place)", e,
-                        f"falling back to step {others[0]}" if others else "no older step to fall back to")
-    raise CheckpointDamagedError(m.directory, errors[0].step,
-                                 "no step restores: " + "; ".join(f"step {e.step}: {e.reason}" for e in errors))
+            log.warning(
+                "%s; %s (the damaged step is left in place)",
+                e,
+                f"falling back to step {others[0]}" if others else "no older step to fall back to",
+            )
+    raise CheckpointDamagedError(
+        m.directory, errors[0].step, "no step restores: " + "; ".join(f"step {e.step}: {e.reason}" for e in errors)
+    )
 
 
 def intact_steps(m: Manager, exclude: int | None = None) -> list[int]:
@@ -398,10 +446,14 @@ def restore_step_params(m: Manager, workdir: str, step: int, shardings: Any, *, 
     if adapters_only or shardings is None or isinstance(shardings, jax.sharding.Sharding):
         sh = shardings if isinstance(shardings, jax.sharding.Sharding) else _default_sharding()
         shardings = jax.tree.map(lambda _: sh, md)
-    abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(tuple(x.shape), np.dtype(x.dtype), sharding=s),
-                            md, shardings)
-    params = m._reading(step, ("params",), lambda: m._m.restore(
-        step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract))).params)
+    abstract = jax.tree.map(
+        lambda x, s: jax.ShapeDtypeStruct(tuple(x.shape), np.dtype(x.dtype), sharding=s), md, shardings
+    )
+    params = m._reading(
+        step,
+        ("params",),
+        lambda: m._m.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract))).params,
+    )
     verify_checksums(m.directory, step, params, meta)
     meta = _public_meta(meta)
     if adapters_only and merge_lora:

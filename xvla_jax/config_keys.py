@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Iterable, Mapping
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 
 def check_keys(cls, d: Mapping[str, Any], where: str, *, extra: Iterable[str] = ()) -> None:

@@ -27,8 +27,16 @@ import numpy as np
 from xvla_jax.models import config as _config
 from xvla_jax.models import hf_config, weights
 
-TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "vocab.json", "merges.txt", "special_tokens_map.json",
-                   "added_tokens.json", "preprocessor_config.json", "config.json")
+TOKENIZER_FILES = (
+    "tokenizer.json",
+    "tokenizer_config.json",
+    "vocab.json",
+    "merges.txt",
+    "special_tokens_map.json",
+    "added_tokens.json",
+    "preprocessor_config.json",
+    "config.json",
+)
 
 # Domain ids of the released checkpoints (REFERENCE §5, `domain_config.py`), with control rate and horizon
 # (REFERENCE §3.5) where known. Ids 19-29 are unused rows.
@@ -67,7 +75,7 @@ class SafetensorsReader(Mapping[str, np.ndarray]):
         self.dtypes: dict[str, str] = {}
         for f in files:
             with safetensors.safe_open(f, framework="numpy") as h:
-                for k in h.keys():  # noqa: SIM118 (safe_open handle, not a dict)
+                for k in h.keys():
                     if k in self._where:
                         raise ValueError(f"tensor {k!r} appears in both {self._where[k]} and {f}")
                     sl = h.get_slice(k)
@@ -149,8 +157,14 @@ def preprocessor_image_size(directory: str) -> int | None:
     return None
 
 
-def convert_tensors(tensors: Mapping[str, np.ndarray], cfg: _config.XVLAConfig, *, where: str = "checkpoint",
-                    layout: str | None = None, prefix: str | None = None) -> tuple[dict[str, Any], dict[str, str]]:
+def convert_tensors(
+    tensors: Mapping[str, np.ndarray],
+    cfg: _config.XVLAConfig,
+    *,
+    where: str = "checkpoint",
+    layout: str | None = None,
+    prefix: str | None = None,
+) -> tuple[dict[str, Any], dict[str, str]]:
     """(params as our nested dict of float32 numpy arrays, {"layout", "prefix"}); raises ConversionError."""
     from flax import nnx
 
@@ -175,8 +189,14 @@ def domains_meta(cfg: _config.XVLAConfig) -> dict[str, dict[str, Any]]:
     out = {}
     for name, d in XVLA_DOMAINS.items():
         if d["domain_id"] < k:
-            out[name] = dict(d, action_mode=cfg.action_mode, real_action_dim=cfg.real_action_dim
-                             if cfg.action_mode == "auto" else 20, normalize=None, stats=None, standardize=None)
+            out[name] = dict(
+                d,
+                action_mode=cfg.action_mode,
+                real_action_dim=cfg.real_action_dim if cfg.action_mode == "auto" else 20,
+                normalize=None,
+                stats=None,
+                standardize=None,
+            )
     return out
 
 
@@ -203,9 +223,16 @@ def main(argv: list[str] | None = None) -> int:
 
     directory, files = resolve(args.checkpoint)
     hf = load_hf_config(directory)
-    overrides = {k: v for k, v in (("num_views", args.num_views), ("text_len", args.text_len),
-                                   ("image_size", args.image_size), ("action_mode", args.action_mode))
-                 if v is not None}
+    overrides = {
+        k: v
+        for k, v in (
+            ("num_views", args.num_views),
+            ("text_len", args.text_len),
+            ("image_size", args.image_size),
+            ("action_mode", args.action_mode),
+        )
+        if v is not None
+    }
     if "image_size" not in overrides:
         size = preprocessor_image_size(directory)
         if size is not None:
@@ -235,15 +262,28 @@ def main(argv: list[str] | None = None) -> int:
         domains = domains_meta(cfg)
     from xvla_jax import checkpoint
 
-    meta = {"model": cfg.to_dict(), "data": None, "domains": domains,
-            "tokenizer": "assets/tokenizer" if any(n in copied for n in ("tokenizer.json", "vocab.json")) else None,
-            "versions": checkpoint.versions(), "step": args.step, "source": "convert",
-            "converted_from": {"checkpoint": os.path.abspath(args.checkpoint), "files": files, **how,
-                               "num_tensors": len(reader), "assets": copied}}
+    meta = {
+        "model": cfg.to_dict(),
+        "data": None,
+        "domains": domains,
+        "tokenizer": "assets/tokenizer" if any(n in copied for n in ("tokenizer.json", "vocab.json")) else None,
+        "versions": checkpoint.versions(),
+        "step": args.step,
+        "source": "convert",
+        "converted_from": {
+            "checkpoint": os.path.abspath(args.checkpoint),
+            "files": files,
+            **how,
+            "num_tensors": len(reader),
+            "assets": copied,
+        },
+    }
     write(args.out, args.step, params, meta)
     n = sum(int(np.prod(v.shape)) for v in weights.flatten(params).values())
-    print(f"wrote {step_dir} ({n / 1e6:.1f}M parameters, layout {how['layout']!r}, prefix {how['prefix']!r}); "
-          f"assets: {copied or 'none'}")
+    print(
+        f"wrote {step_dir} ({n / 1e6:.1f}M parameters, layout {how['layout']!r}, prefix {how['prefix']!r}); "
+        f"assets: {copied or 'none'}"
+    )
     return 0
 
 

@@ -21,7 +21,7 @@ import os
 
 log = logging.getLogger(__name__)
 
-_INFO: "DistributedInfo | None" = None
+_INFO: DistributedInfo | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,19 +33,26 @@ class DistributedInfo:
     global_devices: int
 
     def describe(self) -> str:
-        return (f"process {self.process_index}/{self.process_count} ({self.mode}); devices: {self.local_devices} "
-                f"local, {self.global_devices} global")
+        return (
+            f"process {self.process_index}/{self.process_count} ({self.mode}); devices: {self.local_devices} "
+            f"local, {self.global_devices} global"
+        )
 
 
 def _detect(env) -> tuple[str, dict]:
     if env.get("JAX_COORDINATOR_ADDRESS"):
         missing = [k for k in ("JAX_NUM_PROCESSES", "JAX_PROCESS_ID") if not env.get(k)]
         if missing:
-            raise ValueError(f"JAX_COORDINATOR_ADDRESS={env['JAX_COORDINATOR_ADDRESS']} is set but {missing} "
-                             "are not: set all three (coordinator host:port, process count, this process's id)")
+            raise ValueError(
+                f"JAX_COORDINATOR_ADDRESS={env['JAX_COORDINATOR_ADDRESS']} is set but {missing} "
+                "are not: set all three (coordinator host:port, process count, this process's id)"
+            )
         try:
-            kw = dict(coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
-                      num_processes=int(env["JAX_NUM_PROCESSES"]), process_id=int(env["JAX_PROCESS_ID"]))
+            kw = dict(
+                coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
+                num_processes=int(env["JAX_NUM_PROCESSES"]),
+                process_id=int(env["JAX_PROCESS_ID"]),
+            )
         except ValueError as e:
             raise ValueError(f"JAX_NUM_PROCESSES / JAX_PROCESS_ID must be integers: {e}") from None
         if not 0 <= kw["process_id"] < kw["num_processes"]:
@@ -75,8 +82,13 @@ def initialize(env=None) -> DistributedInfo:
         if platforms == "cpu" or env.get("XVLA_CPU_COLLECTIVES"):
             jax.config.update("jax_cpu_collectives_implementation", env.get("XVLA_CPU_COLLECTIVES", "gloo"))
         jax.distributed.initialize(**kwargs)
-    _INFO = DistributedInfo(mode=mode, process_index=jax.process_index(), process_count=jax.process_count(),
-                            local_devices=jax.local_device_count(), global_devices=jax.device_count())
+    _INFO = DistributedInfo(
+        mode=mode,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
+        local_devices=jax.local_device_count(),
+        global_devices=jax.device_count(),
+    )
     log.info("distributed: %s", _INFO.describe())
     return _INFO
 

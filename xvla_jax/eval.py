@@ -21,8 +21,15 @@ import sys
 import jax
 
 
-def evaluate_workdir(workdir: str, step: int | None = None, *, batch_size: int | None = None,
-                     num_batches: int | None = None, num_steps: int = 10, mesh=None) -> dict:
+def evaluate_workdir(
+    workdir: str,
+    step: int | None = None,
+    *,
+    batch_size: int | None = None,
+    num_batches: int | None = None,
+    num_steps: int = 10,
+    mesh=None,
+) -> dict:
     """`{"step": N, "l1": {domain: x, "mean": x}}` for a checkpoint in `workdir`."""
     from xvla_jax import checkpoint as _checkpoint
     from xvla_jax import sharding as _sharding
@@ -50,14 +57,20 @@ def evaluate_workdir(workdir: str, step: int | None = None, *, batch_size: int |
                 n = int(cfg.get("mesh_devices") or 0)
                 msh = _sharding.make_mesh([("data", -1)], devices=jax.devices()[:n] if n else None)
             rules = [tuple(r) for r in cfg.get("sharding_rules", _sharding.DEFAULT_RULES)]
-            setup = _state.setup(mcfg, _optimizer.OptimizerConfig(), msh, rules,
-                                 min_bytes=int(cfg.get("sharding_min_bytes", _sharding.DEFAULT_MIN_BYTES)),
-                                 replicate=cfg.get("sharding_replicate", _sharding.DEFAULT_REPLICATE))
+            setup = _state.setup(
+                mcfg,
+                _optimizer.OptimizerConfig(),
+                msh,
+                rules,
+                min_bytes=int(cfg.get("sharding_min_bytes", _sharding.DEFAULT_MIN_BYTES)),
+                replicate=cfg.get("sharding_replicate", _sharding.DEFAULT_REPLICATE),
+            )
             params, meta = _checkpoint.restore_step_params(m, workdir, s, setup.model_param_shardings)
             return s, meta, cfg, mcfg, setup, params
 
         step, meta, cfg, mcfg, setup, params = _checkpoint.newest_restorable(
-            m, [step] if step is not None else steps, load, explicit=step is not None)
+            m, [step] if step is not None else steps, load, explicit=step is not None
+        )
     ev = cfg.get("eval", {})
     batch_size = int(batch_size or ev.get("batch_size", 8))
     num_batches = int(num_batches or ev.get("num_batches", 4) or 4)
@@ -70,21 +83,31 @@ def evaluate_workdir(workdir: str, step: int | None = None, *, batch_size: int |
 
         dcfg = _data_config.DataConfig.from_dict(meta["data"])
         names = {d.domain_id: d.name for d in dcfg.domains}
-        batches = pipeline.make_eval_iterator(dcfg, batch_size=batch_size // jax.process_count(),
-                                              max_batches=num_batches, process_index=jax.process_index(),
-                                              process_count=jax.process_count(),
-                                              frames_per_episode=ev.get("frames_per_episode"),
-                                              drop_remainder=False)
+        batches = pipeline.make_eval_iterator(
+            dcfg,
+            batch_size=batch_size // jax.process_count(),
+            max_batches=num_batches,
+            process_index=jax.process_index(),
+            process_count=jax.process_count(),
+            frames_per_episode=ev.get("frames_per_episode"),
+            drop_remainder=False,
+        )
     else:
         from xvla_jax.training import fake_data
 
-        it = fake_data.FakeIterator(mcfg, batch_size // jax.process_count(), seed=int(cfg.get("seed", 0)) + 10_000,
-                                    process_index=jax.process_index(), process_count=jax.process_count())
+        it = fake_data.FakeIterator(
+            mcfg,
+            batch_size // jax.process_count(),
+            seed=int(cfg.get("seed", 0)) + 10_000,
+            process_index=jax.process_index(),
+            process_count=jax.process_count(),
+        )
         batches = [next(it) for _ in range(num_batches)]
         names = {i: f"domain_{i}" for i in range(mcfg.transformer.num_domains)}
     batches = list(batches)  # read once: the model and the baselines score the same samples
-    l1 = _train.evaluate(setup, eval_fn, params, batches, names, int(cfg.get("seed", 0)),
-                         batch_size=batch_size // jax.process_count())
+    l1 = _train.evaluate(
+        setup, eval_fn, params, batches, names, int(cfg.get("seed", 0)), batch_size=batch_size // jax.process_count()
+    )
     res = {"step": int(step), "l1": l1}
     if meta.get("data") is not None:
         res["baselines"] = baseline_l1(batches, dcfg, pipeline.domain_stats(dcfg), mcfg)
@@ -112,6 +135,7 @@ def baseline_l1(batches, dcfg, stats: dict, mcfg) -> dict[str, dict[str, float]]
             spec = specs[int(dom_id)]
             st, mode = stats[spec.name], spec.normalize_mode
             nmask = _normalize.default_mask(spec.action_mode, spec.real_action_dim)
+
             def to_out(x, st=st, nmask=nmask, mode=mode):  # raw aligned values -> the model's output space
                 return _normalize.normalize(x, st["actions"], nmask, mode) if mode else x
 
@@ -159,8 +183,7 @@ def _run(a: argparse.Namespace) -> dict:
     from xvla_jax import distributed
 
     distributed.initialize()
-    res = evaluate_workdir(a.workdir, a.step, batch_size=a.batch_size, num_batches=a.num_batches,
-                           num_steps=a.num_steps)
+    res = evaluate_workdir(a.workdir, a.step, batch_size=a.batch_size, num_batches=a.num_batches, num_steps=a.num_steps)
     if jax.process_index() == 0:
         base = res.get("baselines") or {}
         for k, v in res["l1"].items():

@@ -24,8 +24,9 @@ import time
 def _set_fake_devices(n: int) -> None:
     """Must run before the first JAX operation."""
     os.environ["JAX_PLATFORMS"] = "cpu"
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
-                     if not f.startswith("--xla_force_host_platform_device_count"))
+    flags = " ".join(
+        f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")
+    )
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
     import jax
 
@@ -34,8 +35,10 @@ def _set_fake_devices(n: int) -> None:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError as e:  # the backend is already up (e.g. imported from a test): keep what it has
         if len(jax.devices()) < n:
-            raise RuntimeError(f"inspect needs {n} devices but JAX is already initialised with "
-                               f"{len(jax.devices())}; run it as `python -m xvla_jax.inspect`") from e
+            raise RuntimeError(
+                f"inspect needs {n} devices but JAX is already initialised with "
+                f"{len(jax.devices())}; run it as `python -m xvla_jax.inspect`"
+            ) from e
 
 
 def plan(config, mesh_axes, batch_size: int) -> dict:
@@ -52,9 +55,16 @@ def plan(config, mesh_axes, batch_size: int) -> dict:
     rules = [tuple(r) for r in config.sharding_rules]
     _sharding.check_batch_size(batch_size, mesh, rules)
     split, _ = _train._split_for(config, mcfg)
-    s = _state.setup(mcfg, ocfg, mesh, rules, activation_rules=[tuple(r) for r in config.activation_rules],
-                     min_bytes=int(config.sharding_min_bytes), replicate=list(config.sharding_replicate),
-                     split=split)
+    s = _state.setup(
+        mcfg,
+        ocfg,
+        mesh,
+        rules,
+        activation_rules=[tuple(r) for r in config.activation_rules],
+        min_bytes=int(config.sharding_min_bytes),
+        replicate=list(config.sharding_replicate),
+        split=split,
+    )
     counts = _xvla.param_counts(_xvla.abstract(mcfg), depth=2)
     t0 = time.time()
     compiled = _step.lower_train_step(s, batch_size).compile()
@@ -68,8 +78,12 @@ def plan(config, mesh_axes, batch_size: int) -> dict:
     replicated_state = sum(math.prod(x.shape) * x.dtype.itemsize for x in _leaves(s.abstract))
     return {
         "params": {k: int(v) for k, v in counts.items()},
-        "per_device_bytes": {"arguments": args, "outputs": outs, "temporaries": temps,
-                             "total": args + outs - alias + temps},
+        "per_device_bytes": {
+            "arguments": args,
+            "outputs": outs,
+            "temporaries": temps,
+            "total": args + outs - alias + temps,
+        },
         "state_bytes_per_device": int(state_bytes),
         "state_bytes_replicated": int(replicated_state),
         "mesh": {k: int(v) for k, v in mesh.shape.items()},
@@ -108,12 +122,19 @@ def main(argv) -> dict:
     for k, v in res["params"].items():
         print(f"  {k:40s} {v:>15,}")
     pd = res["per_device_bytes"]
-    print(f"per device: arguments {_mib(pd['arguments'])}, outputs {_mib(pd['outputs'])}, temporaries "
-          f"{_mib(pd['temporaries'])}, total {_mib(pd['total'])}; train state {_mib(res['state_bytes_per_device'])} "
-          f"(replicated would be {_mib(res['state_bytes_replicated'])}); compiled in {res['compile_s']}s")
+    print(
+        f"per device: arguments {_mib(pd['arguments'])}, outputs {_mib(pd['outputs'])}, temporaries "
+        f"{_mib(pd['temporaries'])}, total {_mib(pd['total'])}; train state {_mib(res['state_bytes_per_device'])} "
+        f"(replicated would be {_mib(res['state_bytes_replicated'])}); compiled in {res['compile_s']}s"
+    )
     if flags.FLAGS.json:
-        print(json.dumps({k: res[k] for k in ("params", "per_device_bytes", "mesh")} | {
-            "state_bytes_per_device": res["state_bytes_per_device"], "batch_size": batch}), flush=True)
+        print(
+            json.dumps(
+                {k: res[k] for k in ("params", "per_device_bytes", "mesh")}
+                | {"state_bytes_per_device": res["state_bytes_per_device"], "batch_size": batch}
+            ),
+            flush=True,
+        )
     return res
 
 
@@ -121,8 +142,9 @@ if __name__ == "__main__":
     from absl import app, flags
     from ml_collections import config_flags
 
-    config_flags.DEFINE_config_file("config", None, "experiment config file (configs/<name>.py[:<arg>])",
-                                    lock_config=True)
+    config_flags.DEFINE_config_file(
+        "config", None, "experiment config file (configs/<name>.py[:<arg>])", lock_config=True
+    )
     flags.DEFINE_string("mesh", "", "mesh axes, e.g. data=2,fsdp=4 (default: the config's mesh)")
     flags.DEFINE_integer("batch", 0, "global batch size (default: the config's batch_size)")
     flags.DEFINE_integer("devices", 8, "fake device count when the mesh has a -1 axis")

@@ -83,11 +83,20 @@ class Domain:
         if isinstance(st, Mapping):  # {"name": ..., "kwargs": {...}}
             st, st_kw = st.get("name"), st.get("kwargs") or {}
         if st is not None and st not in _standardize.REGISTRY:
-            raise ValueError(f"checkpoint meta: domain {name!r} uses standardize={st!r}, which this version does not "
-                             f"have; registered: {sorted(_standardize.REGISTRY)}")
-        return cls(name=name, domain_id=int(d["domain_id"]), action_mode=d.get("action_mode", "ee6d"),
-                   real_action_dim=int(d.get("real_action_dim", 20)), normalize=norm, stats=d.get("stats"),
-                   standardize=st, standardize_kwargs=dict(st_kw))
+            raise ValueError(
+                f"checkpoint meta: domain {name!r} uses standardize={st!r}, which this version does not "
+                f"have; registered: {sorted(_standardize.REGISTRY)}"
+            )
+        return cls(
+            name=name,
+            domain_id=int(d["domain_id"]),
+            action_mode=d.get("action_mode", "ee6d"),
+            real_action_dim=int(d.get("real_action_dim", 20)),
+            normalize=norm,
+            stats=d.get("stats"),
+            standardize=st,
+            standardize_kwargs=dict(st_kw),
+        )
 
     def action_dim(self, model_dim: int) -> int:
         return self.real_action_dim if self.action_mode == "auto" else model_dim
@@ -118,15 +127,26 @@ def resolve_workdir(path: str, step: int | None = None) -> tuple[str, int | None
         if step is not None and int(base) != step:
             raise ValueError(f"checkpoint path {path} is step {base} but step={step} was requested")
         return os.path.dirname(parent), int(base)
-    raise FileNotFoundError(f"no checkpoints under {path!r}: expected <workdir>/checkpoints/<step>/{{params,meta}} "
-                            f"(written by `python -m xvla_jax.train` or the converter)")
+    raise FileNotFoundError(
+        f"no checkpoints under {path!r}: expected <workdir>/checkpoints/<step>/{{params,meta}} "
+        f"(written by `python -m xvla_jax.train` or the converter)"
+    )
 
 
 class Policy:
     """A restored model plus the preprocessing of its training run; see the module docstring."""
 
-    def __init__(self, cfg: _config.XVLAConfig, graphdef, params, meta: Mapping[str, Any],
-                 tokenizer: _tokenizer.Tokenizer, *, mesh: jax.sharding.Mesh | None = None, seed: int = 0):
+    def __init__(
+        self,
+        cfg: _config.XVLAConfig,
+        graphdef,
+        params,
+        meta: Mapping[str, Any],
+        tokenizer: _tokenizer.Tokenizer,
+        *,
+        mesh: jax.sharding.Mesh | None = None,
+        seed: int = 0,
+    ):
         self.cfg = cfg
         self.meta = dict(meta)
         self.tokenizer = tokenizer
@@ -140,22 +160,36 @@ class Policy:
         self._jitted = jax.jit(functools.partial(_sample, graphdef), static_argnames=("num_steps",))
         self._jitted_keyed = jax.jit(functools.partial(_sample_keyed, graphdef), static_argnames=("num_steps",))
         # Inputs (one request's batch) replicated; params keep the layout they were restored with.
-        self._in_sharding = (_sharding.replicated(mesh) if mesh is not None
-                             else jax.sharding.SingleDeviceSharding(jax.devices()[0]))
+        self._in_sharding = (
+            _sharding.replicated(mesh) if mesh is not None else jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        )
         specs = {x.get("name"): x for x in ((meta.get("data") or {}).get("domains") or ()) if isinstance(x, Mapping)}
-        self.domains: dict[str, Domain] = {n: Domain.from_meta(n, d, specs.get(n))
-                                           for n, d in (meta.get("domains") or {}).items()}
+        self.domains: dict[str, Domain] = {
+            n: Domain.from_meta(n, d, specs.get(n)) for n, d in (meta.get("domains") or {}).items()
+        }
         self._by_id = {d.domain_id: d for d in self.domains.values()}
         self.vocab_size = _vocab_rows(params)
         if self.vocab_size is not None and tokenizer.vocab_size > self.vocab_size:
-            log.warning("tokenizer has %d tokens but the model's embedding has %d rows; instructions with ids "
-                        "beyond it are refused", tokenizer.vocab_size, self.vocab_size)
+            log.warning(
+                "tokenizer has %d tokens but the model's embedding has %d rows; instructions with ids "
+                "beyond it are refused",
+                tokenizer.vocab_size,
+                self.vocab_size,
+            )
         self.last_timings: dict[str, float] = {}
 
     # -- construction --
     @classmethod
-    def from_checkpoint(cls, path: str, step: int | None = None, *, mesh: jax.sharding.Mesh | None = None,
-                        dtype: str | None = None, tokenizer: str | None = None, seed: int = 0) -> Policy:
+    def from_checkpoint(
+        cls,
+        path: str,
+        step: int | None = None,
+        *,
+        mesh: jax.sharding.Mesh | None = None,
+        dtype: str | None = None,
+        tokenizer: str | None = None,
+        seed: int = 0,
+    ) -> Policy:
         """Restore params + meta from `<workdir>/checkpoints/<step>` (latest when `step` is None).
 
         Args:
@@ -172,30 +206,38 @@ class Policy:
         graphdef, abs_params = nnx.split(abstract, nnx.Param)
         shapes = nnx.to_pure_dict(abs_params)
         if mesh is not None:
-            shardings = _sharding.param_shardings(_sharding.logical_specs(abs_params), shapes, mesh,
-                                                  _sharding.DEFAULT_RULES)
+            shardings = _sharding.param_shardings(
+                _sharding.logical_specs(abs_params), shapes, mesh, _sharding.DEFAULT_RULES
+            )
         else:
             dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
             shardings = jax.tree.map(lambda _: dev, shapes)
         pure = _restore_params(workdir, step, meta, shapes, shardings)
         if cfg.dtype == "bfloat16":
-            pure = jax.tree.map(lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x,
-                                pure)
+            pure = jax.tree.map(lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, pure)
         nnx.replace_by_pure_dict(abs_params, pure)
         tok_path = tokenizer or meta.get("tokenizer")
         if not tok_path:
-            raise ValueError(f"checkpoint {workdir} (step {meta.get('step')}) has no tokenizer in its meta; pass "
-                             f"tokenizer=PATH (a tokenizer.json or BART vocab.json + merges.txt directory)")
+            raise ValueError(
+                f"checkpoint {workdir} (step {meta.get('step')}) has no tokenizer in its meta; pass "
+                f"tokenizer=PATH (a tokenizer.json or BART vocab.json + merges.txt directory)"
+            )
         if not os.path.isabs(tok_path):
             tok_path = os.path.join(workdir, tok_path)
         tok = _tokenizer.Tokenizer(tok_path, cfg.text_len)
-        log.info("policy: restored %s step %s (%s, %s)", workdir, meta.get("step"), cfg.dtype,
-                 "mesh " + str(dict(mesh.shape)) if mesh is not None else jax.devices()[0])
+        log.info(
+            "policy: restored %s step %s (%s, %s)",
+            workdir,
+            meta.get("step"),
+            cfg.dtype,
+            "mesh " + str(dict(mesh.shape)) if mesh is not None else jax.devices()[0],
+        )
         return cls(cfg, graphdef, abs_params, meta, tok, mesh=mesh, seed=seed)
 
     @classmethod
-    def from_model(cls, model: _xvla.XVLA, meta: Mapping[str, Any], tokenizer: _tokenizer.Tokenizer,
-                   *, seed: int = 0) -> Policy:
+    def from_model(
+        cls, model: _xvla.XVLA, meta: Mapping[str, Any], tokenizer: _tokenizer.Tokenizer, *, seed: int = 0
+    ) -> Policy:
         """Wrap an in-memory model (tests, notebooks); `meta` as in a checkpoint (only "domains" is read)."""
         graphdef, params = nnx.split(model, nnx.Param)
         return cls(model.cfg, graphdef, params, meta, tokenizer, seed=seed)
@@ -206,10 +248,16 @@ class Policy:
         if not self.domains:  # a registry-less checkpoint: any id of the model's table, model's action mode
             k = self.cfg.transformer.num_domains
             if isinstance(domain, (int, np.integer)) and not isinstance(domain, bool) and 0 <= int(domain) < k:
-                return Domain(name=str(int(domain)), domain_id=int(domain), action_mode=self.cfg.action_mode,
-                              real_action_dim=self.cfg.real_action_dim)
-            raise UnknownDomainError(f"unknown domain {domain!r}: this checkpoint has no domain registry, so domain "
-                                     f"must be an integer id in 0..{k - 1}")
+                return Domain(
+                    name=str(int(domain)),
+                    domain_id=int(domain),
+                    action_mode=self.cfg.action_mode,
+                    real_action_dim=self.cfg.real_action_dim,
+                )
+            raise UnknownDomainError(
+                f"unknown domain {domain!r}: this checkpoint has no domain registry, so domain "
+                f"must be an integer id in 0..{k - 1}"
+            )
         if isinstance(domain, str):
             if domain in self.domains:
                 return self.domains[domain]
@@ -228,19 +276,25 @@ class Policy:
         elif isinstance(images, np.ndarray) and images.ndim == 4:
             images = list(images)
         elif isinstance(images, Mapping):  # {view index or "image<i>" (the wire names): image}
-            idx = {(int(k[5:]) if isinstance(k, str) and k[:5] == "image" and k[5:].isdigit() else k): img
-                   for k, img in images.items()}
+            idx = {
+                (int(k[5:]) if isinstance(k, str) and k[:5] == "image" and k[5:].isdigit() else k): img
+                for k, img in images.items()
+            }
             bad = [k for k in idx if not isinstance(k, int) or isinstance(k, bool) or not 0 <= k < v]
             if bad:
-                raise PolicyInputError(f"{where}images: mapping keys must be view indices 0..{v - 1} or "
-                                       f"'image0'..'image{v - 1}', got {bad}")
+                raise PolicyInputError(
+                    f"{where}images: mapping keys must be view indices 0..{v - 1} or "
+                    f"'image0'..'image{v - 1}', got {bad}"
+                )
             images = [idx.get(i) for i in range(max(idx, default=-1) + 1)]
         if not isinstance(images, (list, tuple)):
-            raise PolicyInputError(f"{where}images: expected a list of uint8 HWC arrays (or encoded bytes), got "
-                                   f"{type(images).__name__}")
+            raise PolicyInputError(
+                f"{where}images: expected a list of uint8 HWC arrays (or encoded bytes), got {type(images).__name__}"
+            )
         if len(images) > v:
-            raise PolicyInputError(f"{where}images: {len(images)} views given, the model takes at most {v} "
-                                   f"(model.num_views)")
+            raise PolicyInputError(
+                f"{where}images: {len(images)} views given, the model takes at most {v} (model.num_views)"
+            )
         if not images or images[0] is None:
             raise PolicyInputError(f"{where}images: view 0 (the main camera) is required")
         out = np.zeros((v, s, s, 3), np.uint8)
@@ -251,8 +305,9 @@ class Policy:
             if not isinstance(img, (bytes, bytearray)):
                 a = np.asarray(img)
                 if a.dtype != np.uint8 or a.ndim != 3 or a.shape[-1] != 3 or 0 in a.shape:
-                    raise PolicyInputError(f"{where}images[{i}]: expected uint8 [h, w, 3] RGB, got {a.dtype} "
-                                           f"{list(a.shape)}")
+                    raise PolicyInputError(
+                        f"{where}images[{i}]: expected uint8 [h, w, 3] RGB, got {a.dtype} {list(a.shape)}"
+                    )
             try:
                 out[i] = _images.preprocess(img, s, where=f"{where}images[{i}]")
             except ValueError as e:
@@ -265,7 +320,9 @@ class Policy:
         try:
             x = np.asarray(proprio, dtype=np.float64)
         except (TypeError, ValueError):
-            raise PolicyInputError(f"{where}proprio: expected a 1-D array of numbers, got {type(proprio).__name__}")
+            raise PolicyInputError(
+                f"{where}proprio: expected a 1-D array of numbers, got {type(proprio).__name__}"
+            ) from None
         if x.ndim != 1:
             raise PolicyInputError(f"{where}proprio: expected shape [{p}], got {list(x.shape)}")
         if not np.all(np.isfinite(x)):
@@ -282,8 +339,9 @@ class Policy:
                 raise PolicyInputError(str(e)) from None
         elif x.shape[0] != p:
             want = f"[{p}] (aligned)" + (f" or [{raw}] (raw {st})" if raw else "")
-            raise PolicyInputError(f"{where}proprio: expected shape {want} for domain {dom.name!r}, got "
-                                   f"{list(x.shape)}")
+            raise PolicyInputError(
+                f"{where}proprio: expected shape {want} for domain {dom.name!r}, got {list(x.shape)}"
+            )
         x = x.astype(np.float32)
         if dom.normalize:
             mask = _normalize.default_mask(dom.action_mode, dom.real_action_dim)
@@ -298,8 +356,10 @@ class Policy:
         except UnicodeDecodeError as e:
             raise PolicyInputError(f"{where}instruction: not UTF-8 ({e})") from None
         if self.vocab_size is not None and ids.size and int(ids.max()) >= self.vocab_size:
-            raise PolicyInputError(f"{where}instruction: token id {int(ids.max())} is outside the model's vocabulary "
-                                   f"({self.vocab_size}); the tokenizer does not match the checkpoint")
+            raise PolicyInputError(
+                f"{where}instruction: token id {int(ids.max())} is outside the model's vocabulary "
+                f"({self.vocab_size}); the tokenizer does not match the checkpoint"
+            )
         return ids
 
     def preprocess(self, observations: Sequence[Mapping[str, Any]]) -> tuple[_batch.Observation, list[Domain]]:
@@ -312,8 +372,10 @@ class Policy:
                 raise PolicyInputError(f"{where[:-1]}: expected a dict, got {type(ob).__name__}")
             missing = [k for k in ("images", "instruction", "proprio", "domain") if k not in ob]
             if missing:
-                raise PolicyInputError(f"{where[:-1]}: missing keys {missing}; expected images, instruction, "
-                                       f"proprio, domain (got {sorted(ob)})")
+                raise PolicyInputError(
+                    f"{where[:-1]}: missing keys {missing}; expected images, instruction, "
+                    f"proprio, domain (got {sorted(ob)})"
+                )
             dom = self.domain(ob["domain"])
             imgs, mask = self._images(ob["images"], where)
             cols["images"].append(imgs)
@@ -330,8 +392,12 @@ class Policy:
         out = []
         for a, dom in zip(np.asarray(actions, np.float32), doms):
             if dom.normalize:
-                a = _normalize.unnormalize(a, dom.stats["actions"],
-                                           _normalize.default_mask(dom.action_mode, dom.real_action_dim), dom.normalize)
+                a = _normalize.unnormalize(
+                    a,
+                    dom.stats["actions"],
+                    _normalize.default_mask(dom.action_mode, dom.real_action_dim),
+                    dom.normalize,
+                )
             out.append(a[:, : dom.action_dim(a.shape[-1])])
         return out
 
@@ -350,8 +416,13 @@ class Policy:
             rng = jax.ShapeDtypeStruct(shape, self._rng.dtype, sharding=self._in_sharding)
             fn = self._jitted_keyed if keyed else self._jitted
             self._compiled[key] = fn.lower(self._params, rng, obs, num_steps=key[0]).compile()
-            log.info("policy: compiled sampler for steps=%d batch=%d%s in %.1fs", key[0], key[1],
-                     " (per-sample keys)" if keyed else "", time.perf_counter() - t)
+            log.info(
+                "policy: compiled sampler for steps=%d batch=%d%s in %.1fs",
+                key[0],
+                key[1],
+                " (per-sample keys)" if keyed else "",
+                time.perf_counter() - t,
+            )
             while len(self._compiled) > MAX_COMPILED:
                 self._compiled.popitem(last=False)
         self._compiled.move_to_end(key)
@@ -389,14 +460,22 @@ class Policy:
         """Like `sample`, with sample i's noise drawn from `keys[i]` exactly as a batch-1 `sample(rng=keys[i])`
         draws it, so a request's actions do not depend on the other requests of a batch (the batching server)."""
         if keys.shape != (obs.batch_size,) or not jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
-            raise PolicyInputError(f"sample_keyed: expected {obs.batch_size} PRNG keys (jax.random.key), got "
-                                   f"{keys.dtype} {list(keys.shape)}")
+            raise PolicyInputError(
+                f"sample_keyed: expected {obs.batch_size} PRNG keys (jax.random.key), got "
+                f"{keys.dtype} {list(keys.shape)}"
+            )
         fn = self.compiled(num_steps, obs.batch_size, keyed=True)
         obs = jax.device_put(obs, self._in_sharding)
         return np.asarray(fn(self._params, jax.device_put(keys, self._in_sharding), obs))
 
-    def predict_batch(self, observations: Sequence[Mapping[str, Any]], *, num_steps: int = 10,
-                      seed: int | None = None, rng: jax.Array | None = None) -> list[np.ndarray]:
+    def predict_batch(
+        self,
+        observations: Sequence[Mapping[str, Any]],
+        *,
+        num_steps: int = 10,
+        seed: int | None = None,
+        rng: jax.Array | None = None,
+    ) -> list[np.ndarray]:
         """Actions `[t, a_domain]` per observation (a list: domains may differ in action width)."""
         if seed is not None:
             rng = jax.random.key(seed)
@@ -407,12 +486,21 @@ class Policy:
         t2 = time.perf_counter()
         out = self.postprocess(raw, doms)
         t3 = time.perf_counter()
-        self.last_timings = {"preprocess_ms": 1e3 * (t1 - t0), "sample_ms": 1e3 * (t2 - t1),
-                             "postprocess_ms": 1e3 * (t3 - t2)}
+        self.last_timings = {
+            "preprocess_ms": 1e3 * (t1 - t0),
+            "sample_ms": 1e3 * (t2 - t1),
+            "postprocess_ms": 1e3 * (t3 - t2),
+        }
         return out
 
-    def predict(self, observation: Mapping[str, Any], *, num_steps: int = 10, seed: int | None = None,
-                rng: jax.Array | None = None) -> np.ndarray:
+    def predict(
+        self,
+        observation: Mapping[str, Any],
+        *,
+        num_steps: int = 10,
+        seed: int | None = None,
+        rng: jax.Array | None = None,
+    ) -> np.ndarray:
         """Actions `[chunk_len, action_dim]` for one observation (`seed`/`rng` fix the noise; else a stream)."""
         return self.predict_batch([observation], num_steps=num_steps, seed=seed, rng=rng)[0]
 
@@ -422,14 +510,22 @@ class Policy:
         tc = self.cfg.transformer
         n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(self._params)))
         return {
-            "domains": {d.name: {"domain_id": d.domain_id, "action_mode": d.action_mode,
-                                 "action_dim": d.action_dim(tc.dim_action), "normalized": d.normalize is not None}
-                        for d in sorted(self.domains.values(), key=lambda d: d.domain_id)},
+            "domains": {
+                d.name: {
+                    "domain_id": d.domain_id,
+                    "action_mode": d.action_mode,
+                    "action_dim": d.action_dim(tc.dim_action),
+                    "normalized": d.normalize is not None,
+                }
+                for d in sorted(self.domains.values(), key=lambda d: d.domain_id)
+            },
             "num_domains": tc.num_domains,
             "action_mode": self.cfg.action_mode,
-            "action_layout": ("ee6d: per arm [xyz(3), rot6d(6), gripper prob(1)], left 0-9, right 10-19"
-                              if self.cfg.action_mode == "ee6d" else
-                              f"auto: the first real_action_dim of {tc.dim_action} dims"),
+            "action_layout": (
+                "ee6d: per arm [xyz(3), rot6d(6), gripper prob(1)], left 0-9, right 10-19"
+                if self.cfg.action_mode == "ee6d"
+                else f"auto: the first real_action_dim of {tc.dim_action} dims"
+            ),
             "chunk_len": tc.num_actions,
             "action_dim": tc.dim_action,
             "proprio_dim": tc.dim_proprio,
@@ -448,7 +544,7 @@ def _vocab_rows(params) -> int | None:
     try:
         specs = _sharding.tree_paths(_sharding.logical_specs(params))
         shapes = _sharding.tree_paths(nnx.to_pure_dict(params))
-    except Exception:  # noqa: BLE001 - a model without logical metadata: skip the check
+    except Exception:
         return None
     for path, spec in specs.items():
         if spec and next(iter(spec)) == "vocab" and path in shapes:
@@ -480,9 +576,11 @@ def _restore_params(workdir: str, step: int, meta: Mapping[str, Any], shapes, sh
             mngr.check_params(step, shapes)
     pure = _checkpoint.restore_params(workdir, step, shardings=shardings)[0]
     got, want = _sharding.tree_paths(pure), _sharding.tree_paths(shapes)
-    bad = sorted(k for k in set(got) | set(want) if k not in got or k not in want
-                 or tuple(got[k].shape) != tuple(want[k].shape))
+    bad = sorted(
+        k for k in set(got) | set(want) if k not in got or k not in want or tuple(got[k].shape) != tuple(want[k].shape)
+    )
     if bad:
-        raise _checkpoint.ShapeMismatchError(f"{workdir} step {step}: params {bad[:10]} do not match the model "
-                                             f"built from meta['model']")
+        raise _checkpoint.ShapeMismatchError(
+            f"{workdir} step {step}: params {bad[:10]} do not match the model built from meta['model']"
+        )
     return pure

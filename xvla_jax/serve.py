@@ -29,8 +29,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling noise stream")
     p.add_argument("--warmup-steps", type=int, nargs="*", default=[10], help="step counts compiled at start-up")
     p.add_argument("--max-steps", type=int, default=100, help="largest accepted `steps`")
-    p.add_argument("--encoded-bgr", action="store_true",
-                   help="feed encoded-byte images as BGR, as the original server's cv2.imdecode did")
+    p.add_argument(
+        "--encoded-bgr",
+        action="store_true",
+        help="feed encoded-byte images as BGR, as the original server's cv2.imdecode did",
+    )
     p.add_argument("--info-file", default=None, help="write {host, port} JSON here once ready")
     p.add_argument("--log-level", default="info")
     p.add_argument("--debug", action="store_true", help="full tracebacks for checkpoint errors (XVLA_DEBUG=1)")
@@ -51,7 +54,8 @@ def load_policy(path: str, step: int | None = None, **kwargs):
             except _checkpoint.CheckpointDamagedError as e:
                 raise _checkpoint.damaged_step_error(m, e) from e
         return _checkpoint.newest_restorable(
-            m, steps, lambda s: _policy.Policy.from_checkpoint(workdir, s, **kwargs), explicit=False)
+            m, steps, lambda s: _policy.Policy.from_checkpoint(workdir, s, **kwargs), explicit=False
+        )
 
 
 def main(argv=None) -> int:

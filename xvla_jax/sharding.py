@@ -77,8 +77,10 @@ def make_mesh(axes: Sequence[Sequence[Any]] | Mapping[str, int], devices: Sequen
             raise ValueError(f"mesh {items}: {n} devices are not divisible by the fixed axis sizes (product {known})")
         sizes[fills[0]] = n // known
     if math.prod(sizes) != n:
-        raise ValueError(f"mesh {items}: axis sizes multiply to {math.prod(sizes)} but there are {n} devices; "
-                         f"use -1 for one axis to fill")
+        raise ValueError(
+            f"mesh {items}: axis sizes multiply to {math.prod(sizes)} but there are {n} devices; "
+            f"use -1 for one axis to fill"
+        )
     dev = np.asarray(devices, dtype=object).reshape(sizes)
     return Mesh(dev, tuple(names), axis_types=(AxisType.Auto,) * len(names))
 
@@ -112,8 +114,9 @@ def _rule_table(rules: Iterable[Sequence[Any]]) -> dict[str, tuple[str, ...]]:
     return table
 
 
-def logical_to_mesh(logical: Sequence[str | None], shape: Sequence[int], mesh: Mesh, rules,
-                    *, min_bytes: int = 0, itemsize: int = 4) -> P:
+def logical_to_mesh(
+    logical: Sequence[str | None], shape: Sequence[int], mesh: Mesh, rules, *, min_bytes: int = 0, itemsize: int = 4
+) -> P:
     """One tensor's logical names → a PartitionSpec over `mesh`.
 
     Mesh axes missing from the mesh or of size 1 are dropped; a mesh axis is used at most once (first dim wins);
@@ -128,8 +131,10 @@ def logical_to_mesh(logical: Sequence[str | None], shape: Sequence[int], mesh: M
     spec = []
     for name, dim in zip(logical, shape):
         if name is not None and name not in table:
-            raise ValueError(f"logical axis {name!r} has no sharding rule; rules cover {sorted(table)} "
-                             f"(add ({name!r}, None) to sharding_rules to replicate it)")
+            raise ValueError(
+                f"logical axis {name!r} has no sharding rule; rules cover {sorted(table)} "
+                f"(add ({name!r}, None) to sharding_rules to replicate it)"
+            )
         axes = [a for a in table.get(name, ()) if a in mesh.shape and mesh.shape[a] > 1 and a not in used]
         size = math.prod(mesh.shape[a] for a in axes)
         if not axes or dim % size:
@@ -154,8 +159,15 @@ def _is_spec(x) -> bool:
     return isinstance(x, P)
 
 
-def param_shardings(specs: Any, shapes: Any, mesh: Mesh, rules, *, min_bytes: int = DEFAULT_MIN_BYTES,
-                    replicate: Sequence[str] = DEFAULT_REPLICATE) -> Any:
+def param_shardings(
+    specs: Any,
+    shapes: Any,
+    mesh: Mesh,
+    rules,
+    *,
+    min_bytes: int = DEFAULT_MIN_BYTES,
+    replicate: Sequence[str] = DEFAULT_REPLICATE,
+) -> Any:
     """NamedSharding tree for params, from trees of logical specs and of shapes/ShapeDtypeStructs.
 
     Params whose path matches a regex in `replicate` are replicated whatever their logical names say.
@@ -166,8 +178,9 @@ def param_shardings(specs: Any, shapes: Any, mesh: Mesh, rules, *, min_bytes: in
         if any(p.search(path_str(path)) for p in pats):
             return NamedSharding(mesh, P())
         itemsize = np.dtype(getattr(x, "dtype", np.float32)).itemsize
-        return NamedSharding(mesh, logical_to_mesh(tuple(spec), tuple(x.shape), mesh, rules, min_bytes=min_bytes,
-                                                   itemsize=itemsize))
+        return NamedSharding(
+            mesh, logical_to_mesh(tuple(spec), tuple(x.shape), mesh, rules, min_bytes=min_bytes, itemsize=itemsize)
+        )
 
     return jax.tree_util.tree_map_with_path(one, specs, shapes, is_leaf=_is_spec)
 
@@ -194,8 +207,10 @@ def check_batch_size(batch_size: int, mesh: Mesh, rules, *, what: str = "batch_s
     axes = (axes,) if isinstance(axes, str) else tuple(axes or ())
     n = math.prod(mesh.shape[a] for a in axes)
     if batch_size % n:
-        raise ValueError(f"{what}={batch_size} is not divisible by the {n} batch shards (mesh axes {axes} of "
-                         f"{dict(mesh.shape)}); choose a multiple of {n}")
+        raise ValueError(
+            f"{what}={batch_size} is not divisible by the {n} batch shards (mesh axes {axes} of "
+            f"{dict(mesh.shape)}); choose a multiple of {n}"
+        )
 
 
 def path_str(path) -> str:
@@ -248,8 +263,10 @@ def report(shapes: Any, shardings: Any, *, min_bytes: int = REPORT_MIN_BYTES) ->
         s = flat_s[name]
         shard = s.shard_shape(tuple(x.shape))
         per_dev = math.prod(shard) * np.dtype(x.dtype).itemsize
-        lines.append(f"  {name:60s} {tuple(x.shape)!s:22s} {tuple(s.spec)!s:34s} "
-                     f"{nbytes / 2**20:8.2f} MiB → {per_dev / 2**20:8.2f} MiB/device")
+        lines.append(
+            f"  {name:60s} {tuple(x.shape)!s:22s} {tuple(s.spec)!s:34s} "
+            f"{nbytes / 2**20:8.2f} MiB → {per_dev / 2**20:8.2f} MiB/device"
+        )
     return lines
 
 

@@ -96,23 +96,34 @@ def data_config(config, mcfg: _model_config.XVLAConfig, workdir: str = "."):
 
             if _distributed.is_main_process():
                 _say(f"writing the synthetic dataset to {syn['dir']} ({syn['episodes']} episodes per domain)")
-                synthetic.write_synthetic(syn["dir"], episodes_per_domain=int(syn["episodes"]),
-                                          image_size=int(syn["image_size"]))
+                synthetic.write_synthetic(
+                    syn["dir"], episodes_per_domain=int(syn["episodes"]), image_size=int(syn["image_size"])
+                )
             _barrier("synthetic")
         with open(path) as f:
             gen = json.load(f)
         d["domains"] = d["domains"] or gen["domains"]
         d["tokenizer_path"] = d["tokenizer_path"] or gen["tokenizer_path"]
     if not d["domains"]:
-        raise ValueError("config.data.domains is empty: list DomainSpec dicts, set config.synthetic.dir, or set "
-                         "config.fake_data=True")
+        raise ValueError(
+            "config.data.domains is empty: list DomainSpec dicts, set config.synthetic.dir, or set "
+            "config.fake_data=True"
+        )
     d["mixture"] = d.get("mixture") or None
     n_act = mcfg.transformer.num_actions
     if d.get("chunk_len") not in (None, n_act):  # the model predicts num_actions steps: one number, two names
-        raise ValueError(f"config.data.chunk_len={d['chunk_len']} != model.transformer.num_actions={n_act}; set "
-                         f"only model.transformer.num_actions (data.chunk_len follows it)")
-    d.update(image_size=mcfg.image_size, text_len=mcfg.text_len, num_views=mcfg.num_views,
-             num_domains=mcfg.transformer.num_domains, seed=int(config.seed), chunk_len=n_act)
+        raise ValueError(
+            f"config.data.chunk_len={d['chunk_len']} != model.transformer.num_actions={n_act}; set "
+            f"only model.transformer.num_actions (data.chunk_len follows it)"
+        )
+    d.update(
+        image_size=mcfg.image_size,
+        text_len=mcfg.text_len,
+        num_views=mcfg.num_views,
+        num_domains=mcfg.transformer.num_domains,
+        seed=int(config.seed),
+        chunk_len=n_act,
+    )
     dcfg = _data_config.DataConfig.from_dict(d)
     if not dcfg.tokenizer_path:
         dcfg = dcfg.replace(tokenizer_path=auto_tokenizer(dcfg, workdir))
@@ -127,8 +138,10 @@ def auto_tokenizer(dcfg, workdir: str) -> str:
     out = os.path.join(workdir, "auto_tokenizer")
     if _distributed.is_main_process():
         path, n = _tokenizer.build_from_datasets(dcfg, out)
-        _say(f"tokenizer: none named (data.tokenizer_path); using a word-level tokenizer of the datasets' "
-             f"instructions ({n} tokens), stored in {path}")
+        _say(
+            f"tokenizer: none named (data.tokenizer_path); using a word-level tokenizer of the datasets' "
+            f"instructions ({n} tokens), stored in {path}"
+        )
     _barrier("auto_tokenizer")
     return out
 
@@ -139,9 +152,11 @@ def check_vocab(tokenizer_path: str, mcfg) -> None:
 
     have, rows = _tokenizer.load(tokenizer_path, mcfg.text_len).vocab_size, _fake_data.vocab_size(mcfg)
     if rows is not None and have > rows:
-        raise ValueError(f"tokenizer {tokenizer_path} has {have} tokens but the model's token embedding has {rows} "
-                         f"rows (model.encoder vocab_size); ids >= {rows} would be out of range: use a larger "
-                         f"vocab_size or a smaller tokenizer")
+        raise ValueError(
+            f"tokenizer {tokenizer_path} has {have} tokens but the model's token embedding has {rows} "
+            f"rows (model.encoder vocab_size); ids >= {rows} would be out of range: use a larger "
+            f"vocab_size or a smaller tokenizer"
+        )
 
 
 def schedule_notice(prev_config, config, ocfg) -> str | None:
@@ -159,8 +174,10 @@ def schedule_notice(prev_config, config, ocfg) -> str | None:
     if not changed:
         return None
     what = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in changed.items())
-    return (f"WARNING: LR schedule changed on resume ({what}): the learning rate from here on follows the new "
-            f"schedule, not the one this checkpoint was trained with (set optimizer.total_steps to keep it)")
+    return (
+        f"WARNING: LR schedule changed on resume ({what}): the learning rate from here on follows the new "
+        f"schedule, not the one this checkpoint was trained with (set optimizer.total_steps to keep it)"
+    )
 
 
 def startup_skips(config, dcfg) -> dict | None:
@@ -207,8 +224,10 @@ def domains_from_json(text: str) -> dict | None:
     if isinstance(value, list):
         value = {"domains": value}
     if not isinstance(value, dict) or not isinstance(value.get("domains"), list) or not value["domains"]:
-        raise ValueError(f"{where}: expected a non-empty list of DomainSpec dicts (name, tfds_name, data_dir, "
-                         f"domain_id, standardize, ...) or an object with such a \"domains\" list")
+        raise ValueError(
+            f"{where}: expected a non-empty list of DomainSpec dicts (name, tfds_name, data_dir, "
+            f'domain_id, standardize, ...) or an object with such a "domains" list'
+        )
     if not all(isinstance(x, dict) for x in value["domains"]):
         raise ValueError(f"{where}: every entry of the domains list must be a JSON object (a DomainSpec dict)")
     return value
@@ -224,10 +243,14 @@ def _barrier(name: str) -> None:
 # ----------------------------------------------------------------------------------------------- data
 def train_iterator(config, mcfg, dcfg, local_batch: int, num_shards: int = 1):
     if dcfg is None:
-        return _fake_data.FakeIterator(mcfg, local_batch, seed=int(config.seed), process_index=jax.process_index(),
-                                       process_count=jax.process_count())
-    from xvla_jax.data import pipeline
-    from xvla_jax.data import sharded
+        return _fake_data.FakeIterator(
+            mcfg,
+            local_batch,
+            seed=int(config.seed),
+            process_index=jax.process_index(),
+            process_count=jax.process_count(),
+        )
+    from xvla_jax.data import pipeline, sharded
 
     global_batch = local_batch * jax.process_count()
     if global_batch % num_shards:
@@ -235,11 +258,13 @@ def train_iterator(config, mcfg, dcfg, local_batch: int, num_shards: int = 1):
     prefetch = int(config.data.prefetch)
 
     def shard(s: int, n: int):
-        return pipeline.make_train_iterator(dcfg, batch_size=global_batch // n, process_index=s, process_count=n,
-                                            prefetch=prefetch)
+        return pipeline.make_train_iterator(
+            dcfg, batch_size=global_batch // n, process_index=s, process_count=n, prefetch=prefetch
+        )
 
-    return sharded.ShardedIterator(shard, num_shards=num_shards, process_index=jax.process_index(),
-                                   process_count=jax.process_count())
+    return sharded.ShardedIterator(
+        shard, num_shards=num_shards, process_index=jax.process_index(), process_count=jax.process_count()
+    )
 
 
 def data_num_shards(config, mgr) -> int:
@@ -261,14 +286,25 @@ def data_num_shards(config, mgr) -> int:
 def eval_iterator(config, mcfg, dcfg, local_batch: int):
     ev = config.eval
     if dcfg is None:
-        it = _fake_data.FakeIterator(mcfg, local_batch, seed=int(config.seed) + 10_000,
-                                     process_index=jax.process_index(), process_count=jax.process_count())
+        it = _fake_data.FakeIterator(
+            mcfg,
+            local_batch,
+            seed=int(config.seed) + 10_000,
+            process_index=jax.process_index(),
+            process_count=jax.process_count(),
+        )
         return [next(it) for _ in range(int(ev.num_batches))]
     from xvla_jax.data import pipeline
 
-    return pipeline.make_eval_iterator(dcfg, batch_size=local_batch, max_batches=int(ev.num_batches),
-                                       process_index=jax.process_index(), process_count=jax.process_count(),
-                                       frames_per_episode=int(ev.frames_per_episode), drop_remainder=False)
+    return pipeline.make_eval_iterator(
+        dcfg,
+        batch_size=local_batch,
+        max_batches=int(ev.num_batches),
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
+        frames_per_episode=int(ev.frames_per_episode),
+        drop_remainder=False,
+    )
 
 
 def probe_eval_data(config, mcfg, dcfg, local_batch: int) -> None:
@@ -277,9 +313,11 @@ def probe_eval_data(config, mcfg, dcfg, local_batch: int) -> None:
     try:
         next(iter(it))
     except StopIteration:
-        raise ValueError("eval: no held-out samples (every held-out episode was skipped or has no moving frames, "
-                         "or there are none); give the domains held-out episodes (eval_fraction / eval_split) or "
-                         "set eval.num_batches=0") from None
+        raise ValueError(
+            "eval: no held-out samples (every held-out episode was skipped or has no moving frames, "
+            "or there are none); give the domains held-out episodes (eval_fraction / eval_split) or "
+            "set eval.num_batches=0"
+        ) from None
     finally:
         if hasattr(it, "close"):
             it.close()
@@ -308,8 +346,9 @@ def _pad_batch(b, size: int):
     return pad, np.arange(size) < n
 
 
-def evaluate(setup, eval_fn, model_params, batches, names: dict[int, str], seed: int, *,
-             batch_size: int | None = None) -> dict[str, float]:
+def evaluate(
+    setup, eval_fn, model_params, batches, names: dict[int, str], seed: int, *, batch_size: int | None = None
+) -> dict[str, float]:
     """Mean l1 per domain of sampled chunks over the eval batches, plus "mean" (over domains).
 
     `batch_size` (local): a smaller last batch is padded to it and its padding masked out. Raises ValueError
@@ -317,8 +356,9 @@ def evaluate(setup, eval_fn, model_params, batches, names: dict[int, str], seed:
     """
     sums: dict[str, float] = {}
     counts: dict[str, int] = {}
-    rng = jax.device_put(np.asarray(jax.random.key_data(jax.random.key(seed)), np.uint32),
-                         _sharding.replicated(setup.mesh))
+    rng = jax.device_put(
+        np.asarray(jax.random.key_data(jax.random.key(seed)), np.uint32), _sharding.replicated(setup.mesh)
+    )
     for b in batches:
         b, valid = _pad_batch(b, batch_size or int(b.actions.shape[0]))
         out = eval_fn(model_params, _step.put_batch(setup, b), rng)
@@ -334,9 +374,11 @@ def evaluate(setup, eval_fn, model_params, batches, names: dict[int, str], seed:
             sums[n] = sums.get(n, 0.0) + float(v)
             counts[n] = counts.get(n, 0) + 1
     if not counts:
-        raise ValueError("evaluation has nothing to evaluate: no held-out samples (every held-out episode was "
-                         "skipped or has no moving frames, or there are none); give the domains more held-out "
-                         "episodes (eval_fraction / eval_split) or set eval.num_batches=0")
+        raise ValueError(
+            "evaluation has nothing to evaluate: no held-out samples (every held-out episode was "
+            "skipped or has no moving frames, or there are none); give the domains more held-out "
+            "episodes (eval_fraction / eval_split) or set eval.num_batches=0"
+        )
     res = {n: sums[n] / counts[n] for n in sorted(sums)}
     res["mean"] = float(np.mean(list(res.values())))
     return res
@@ -355,14 +397,25 @@ def build_meta(config, mcfg, dcfg, workdir: str) -> dict[str, Any]:
         for name, entry in domains.items():
             entry["stats"] = stats.get(name)
         tok = copy_tokenizer(dcfg.tokenizer_path, workdir)
-    meta = {"model": mcfg.to_dict(), "data": dcfg.to_dict() if dcfg is not None else None, "domains": domains,
-            "tokenizer": tok, "versions": _checkpoint.versions(), "source": "train",
-            "config": json.loads(config.to_json_best_effort())}
+    meta = {
+        "model": mcfg.to_dict(),
+        "data": dcfg.to_dict() if dcfg is not None else None,
+        "domains": domains,
+        "tokenizer": tok,
+        "versions": _checkpoint.versions(),
+        "source": "train",
+        "config": json.loads(config.to_json_best_effort()),
+    }
     if config.lora.enabled:
-        meta["lora"] = {"rank": int(config.lora.rank), "alpha": float(config.lora.alpha),
-                        "adapters_only": bool(config.lora.adapters_only),
-                        "base": {"workdir": os.path.abspath(config.init.workdir) if config.init.workdir else None,
-                                 "step": int(config.init.step)}}
+        meta["lora"] = {
+            "rank": int(config.lora.rank),
+            "alpha": float(config.lora.alpha),
+            "adapters_only": bool(config.lora.adapters_only),
+            "base": {
+                "workdir": os.path.abspath(config.init.workdir) if config.init.workdir else None,
+                "step": int(config.init.step),
+            },
+        }
     return meta
 
 
@@ -401,9 +454,13 @@ def init_params(config, setup) -> tuple[Any, str]:
         return fresh, "fresh init"
     step = None if int(ini.step) < 0 else int(ini.step)
     pre, meta = _checkpoint.restore_params(ini.workdir, step)
-    host = _finetune.adapt(jax.device_get(fresh), pre, fresh_domains=list(ini.fresh_domains),
-                           copy_domains={int(k): int(v) for k, v in dict(ini.copy_domains).items()},
-                           where=f"init checkpoint {ini.workdir} step {meta.get('step')}")
+    host = _finetune.adapt(
+        jax.device_get(fresh),
+        pre,
+        fresh_domains=list(ini.fresh_domains),
+        copy_domains={int(k): int(v) for k, v in dict(ini.copy_domains).items()},
+        where=f"init checkpoint {ini.workdir} step {meta.get('step')}",
+    )
     return jax.device_put(host, setup.model_param_shardings), f"init from {ini.workdir} step {meta.get('step')}"
 
 
@@ -431,8 +488,11 @@ def _abstract_params_item(config, setup):
         from xvla_jax.training import lora as _lora
 
         return _lora.adapter_params(setup.abstract.params)
-    return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
-                        setup.model_param_shapes, setup.model_param_shardings)
+    return jax.tree.map(
+        lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+        setup.model_param_shapes,
+        setup.model_param_shardings,
+    )
 
 
 # ----------------------------------------------------------------------------------------------- main
@@ -516,8 +576,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
         _sharding.check_batch_size(eval_bs, mesh, rules, what="eval.batch_size")
     _say(f"{info.describe()}; platform {jax.devices()[0].platform}; mesh: {dict(mesh.shape)}")
     cache_dir = _compile_cache.enable(str(config.compile_cache), workdir, say=_say)
-    _say(f"compile cache: {cache_dir} (--config.compile_cache=off to disable)" if cache_dir
-         else "compile cache: off")
+    _say(f"compile cache: {cache_dir} (--config.compile_cache=off to disable)" if cache_dir else "compile cache: off")
 
     # -- data --
     dcfg = data_config(config, mcfg, workdir)
@@ -529,9 +588,12 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
         w = pipeline.mixture_weights(dcfg)
         _say("data mixture: " + ", ".join(f"{d.name} (id {d.domain_id}) {w[d.name]:.3f}" for d in dcfg.domains))
     skip_scan = startup_skips(config, dcfg)
-    mgr = _checkpoint.Manager(workdir, keep=int(config.checkpoint.keep) or None,
-                              keep_period=int(config.checkpoint.keep_period) or None,
-                              async_save=bool(config.checkpoint.async_save))
+    mgr = _checkpoint.Manager(
+        workdir,
+        keep=int(config.checkpoint.keep) or None,
+        keep_period=int(config.checkpoint.keep_period) or None,
+        async_save=bool(config.checkpoint.async_save),
+    )
     num_shards = data_num_shards(config, mgr) if dcfg is not None else 1
     if dcfg is not None:
         _say(f"data shards: {num_shards} ({num_shards // jax.process_count()} per process)")
@@ -542,13 +604,28 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
 
     # -- state --
     split, to_trainable = _split_for(config, mcfg)
-    setup = _state.setup(mcfg, ocfg, mesh, rules, activation_rules=act_rules,
-                         min_bytes=int(config.sharding_min_bytes), replicate=list(config.sharding_replicate),
-                         split=split)
+    setup = _state.setup(
+        mcfg,
+        ocfg,
+        mesh,
+        rules,
+        activation_rules=act_rules,
+        min_bytes=int(config.sharding_min_bytes),
+        replicate=list(config.sharding_replicate),
+        split=split,
+    )
     counts = _xvla.param_counts(_xvla.abstract(mcfg), depth=2)
-    _say(f"params: {counts['total']:,} total; " + ", ".join(
-        f"{k} {v:,}" for k, v in counts.items() if k != "total" and k.count(".") <= 1 and k.startswith(
-            ("encoder", "transformer")) and (k.count(".") == 0 or k.startswith("transformer."))))
+    _say(
+        f"params: {counts['total']:,} total; "
+        + ", ".join(
+            f"{k} {v:,}"
+            for k, v in counts.items()
+            if k != "total"
+            and k.count(".") <= 1
+            and k.startswith(("encoder", "transformer"))
+            and (k.count(".") == 0 or k.startswith("transformer."))
+        )
+    )
     trainable = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(setup.abstract.params))
     if trainable != counts["total"]:
         _say(f"trainable params: {trainable:,}")
@@ -565,19 +642,25 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
         # from the newest step that restores completely (damaged newer steps are moved aside, never deleted).
         ab_ts = train_state_item(setup.abstract, lora)
         latest, params, ts, _, damaged = mgr.restore_newest(
-            abstract_params=_abstract_params_item(config, setup), abstract_train_state=ab_ts, data_iter=it)
+            abstract_params=_abstract_params_item(config, setup), abstract_train_state=ab_ts, data_iter=it
+        )
         _set_aside_damaged(mgr, damaged, latest)
         if lora:
             frozen_params, _ = init_params(config, setup)
             _, frozen = to_trainable(frozen_params)
-            state = _state.TrainState(step=ts["step"], params=ts["trainable"], opt_state=ts["opt_state"],
-                                      rng=ts["rng"], frozen=jax.device_put(frozen, setup.shardings.frozen))
+            state = _state.TrainState(
+                step=ts["step"],
+                params=ts["trainable"],
+                opt_state=ts["opt_state"],
+                rng=ts["rng"],
+                frozen=jax.device_put(frozen, setup.shardings.frozen),
+            )
         else:
             state = _state.TrainState(step=ts["step"], params=params, opt_state=ts["opt_state"], rng=ts["rng"])
         _say(f"resumed from {mgr.directory}/{latest}")
         try:
             notice = schedule_notice(mgr.meta(latest).get("config"), config, ocfg)
-        except Exception:  # noqa: BLE001 - a notice must never stop a resume
+        except Exception:
             notice = None
         if notice:
             _say(notice)
@@ -599,9 +682,15 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
         nonlocal eval_fn
         if eval_fn is None:
             eval_fn = _step.compile_eval_step(setup, eval_bs, num_steps=int(ev.num_steps))
-        res = evaluate(setup, eval_fn, _state.model_params(setup, state),
-                       eval_iterator(config, mcfg, dcfg, eval_bs // jax.process_count()), names, int(config.seed),
-                       batch_size=eval_bs // jax.process_count())
+        res = evaluate(
+            setup,
+            eval_fn,
+            _state.model_params(setup, state),
+            eval_iterator(config, mcfg, dcfg, eval_bs // jax.process_count()),
+            names,
+            int(config.seed),
+            batch_size=eval_bs // jax.process_count(),
+        )
         _say(f"eval step {step}: l1 " + ", ".join(f"{k} {v:.4f}" for k, v in res.items()))
         writer.scalars(step, res, prefix="eval/l1/")
         return res
@@ -609,8 +698,9 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
     # -- loop --
     guard.disarm()  # from here SIGTERM saves and stops (`_Preempted`), never interrupts a save
     skip_watch = _skips.Watch(float(config.skips.max_share))
-    writer = _metrics.Writer(os.path.join(workdir, "tb"), enabled=bool(config.tensorboard),
-                             jsonl=os.path.join(workdir, "metrics.jsonl"))
+    writer = _metrics.Writer(
+        os.path.join(workdir, "tb"), enabled=bool(config.tensorboard), jsonl=os.path.join(workdir, "metrics.jsonl")
+    )
     acc = _metrics.Accumulator()
     num_steps = int(config.num_steps)
     log_every = max(int(config.log_every), 1)
@@ -644,8 +734,13 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
                 if step % log_every == 0 or save_now:
                     vals = acc.flush()  # raises NonFiniteError before anything of this window is saved
                     dt = max(time.time() - t_log, 1e-9)
-                    vals.update({"steps_per_s": n_log / dt, "samples_per_s": n_log * batch_size / dt,
-                                 "data_wait_s": data_wait / n_log})
+                    vals.update(
+                        {
+                            "steps_per_s": n_log / dt,
+                            "samples_per_s": n_log * batch_size / dt,
+                            "data_wait_s": data_wait / n_log,
+                        }
+                    )
                     writer.scalars(step, vals, prefix="train/")
                     if dcfg is not None:
                         writer.scalars(step, _skips.scalars(_skips.COUNTS.report()), prefix="data/skips/")
@@ -656,9 +751,13 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
                     t_log, n_log, data_wait = time.time(), 0, 0.0
                 if save_now:
                     running = report_running_skips(dcfg, skip_watch, step)
-                    mgr.save(step, params=params_item(config, setup, state),
-                             train_state=train_state_item(state, lora), data_iter=it,
-                             meta=dict(meta, data_skips=dict(meta["data_skips"], running=running)))
+                    mgr.save(
+                        step,
+                        params=params_item(config, setup, state),
+                        train_state=train_state_item(state, lora),
+                        data_iter=it,
+                        meta=dict(meta, data_skips=dict(meta["data_skips"], running=running)),
+                    )
                 if do_eval and not stop and ((ev_every and step % ev_every == 0) or step == num_steps):
                     last_eval = run_eval(step)
                 if stop:
@@ -712,11 +811,17 @@ def _parse_flags(argv):
     except (flags.Error, AttributeError, KeyError, TypeError, ValueError) as e:  # ml_collections: an unknown key
         if user_errors.debug_enabled("--debug" in argv):  # is an AttributeError, a bad value a TypeError
             raise
-        what = "" if isinstance(e, flags.Error) else (
-            f"a --config.* override does not fit the config ({type(e).__name__}: {user_errors.message(e)}); every "
-            f"key is listed in configs/common.py; ")
-        print(user_errors.report(ValueError(what or str(e)), "xvla_jax.train").rstrip("; "), file=sys.stderr,
-              flush=True)
+        what = (
+            ""
+            if isinstance(e, flags.Error)
+            else (
+                f"a --config.* override does not fit the config ({type(e).__name__}: {user_errors.message(e)}); every "
+                f"key is listed in configs/common.py; "
+            )
+        )
+        print(
+            user_errors.report(ValueError(what or str(e)), "xvla_jax.train").rstrip("; "), file=sys.stderr, flush=True
+        )
         sys.exit(user_errors.EXIT_USER_ERROR)
 
 
@@ -729,10 +834,12 @@ if __name__ == "__main__":
     from absl import app, flags
     from ml_collections import config_flags
 
-    config_flags.DEFINE_config_file("config", None, "experiment config file (configs/<name>.py[:<arg>])",
-                                    lock_config=True)
+    config_flags.DEFINE_config_file(
+        "config", None, "experiment config file (configs/<name>.py[:<arg>])", lock_config=True
+    )
     flags.DEFINE_string("workdir", None, "run directory: checkpoints, TensorBoard, assets")
-    flags.DEFINE_bool("debug", False, "show the full traceback of configuration / data / checkpoint errors "
-                      "(also XVLA_DEBUG=1)")
+    flags.DEFINE_bool(
+        "debug", False, "show the full traceback of configuration / data / checkpoint errors (also XVLA_DEBUG=1)"
+    )
     flags.mark_flags_as_required(["config", "workdir"])
     app.run(_cli, flags_parser=_parse_flags)

@@ -81,13 +81,13 @@ def matrix_to_quat(r: np.ndarray, *, scalar_first: bool = False) -> np.ndarray:
                 axis=1,
             )
         else:
-            i, j, l = k, (k + 1) % 3, (k + 2) % 3
-            v = np.sqrt(1.0 + s[:, i, i] - s[:, j, j] - s[:, l, l]) / 2
+            i, j, c = k, (k + 1) % 3, (k + 2) % 3
+            v = np.sqrt(1.0 + s[:, i, i] - s[:, j, j] - s[:, c, c]) / 2
             out = np.empty((s.shape[0], 4))
             out[:, i] = v
             out[:, j] = (s[:, j, i] + s[:, i, j]) / (4 * v)
-            out[:, l] = (s[:, l, i] + s[:, i, l]) / (4 * v)
-            out[:, 3] = (s[:, l, j] - s[:, j, l]) / (4 * v)
+            out[:, c] = (s[:, c, i] + s[:, i, c]) / (4 * v)
+            out[:, 3] = (s[:, c, j] - s[:, j, c]) / (4 * v)
             q[sel] = out
     q = q * np.where(q[:, 3:] < 0, -1.0, 1.0)
     q /= np.linalg.norm(q, axis=1, keepdims=True)

@@ -83,9 +83,11 @@ class DomainSpec:
         if self.action_kind not in ACTION_KINDS:
             raise ValueError(f"{where}: action_kind={self.action_kind!r}; expected one of {ACTION_KINDS}")
         if self.action_kind == "delta" and (self.proprio_key is None or self.action_mode != "auto"):
-            raise ValueError(f"{where}: action_kind='delta' needs action_mode='auto' (commands are not ee6d poses) and "
-                             f"a proprio_key (the state cannot be read off commands); got action_mode="
-                             f"{self.action_mode!r}, proprio_key={self.proprio_key!r}")
+            raise ValueError(
+                f"{where}: action_kind='delta' needs action_mode='auto' (commands are not ee6d poses) and "
+                f"a proprio_key (the state cannot be read off commands); got action_mode="
+                f"{self.action_mode!r}, proprio_key={self.proprio_key!r}"
+            )
         if (self.proprio_dims or self.proprio_standardize) and self.proprio_key is None:
             raise ValueError(f"{where}: proprio_dims / proprio_standardize select from proprio_key, which is None")
         if any(i < 0 for i in self.proprio_dims) or len(set(self.proprio_dims)) != len(self.proprio_dims):

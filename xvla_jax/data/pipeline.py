@@ -45,7 +45,7 @@ def _close_live_iterators():  # prefetch threads otherwise print errors from __d
     for it in list(_LIVE_ITERATORS):
         try:
             it.close()
-        except Exception:  # noqa: BLE001, S110 - best effort at exit
+        except Exception:
             pass
 
 

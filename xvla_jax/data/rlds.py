@@ -425,8 +425,10 @@ def standardize_proprio(spec: _config.DomainSpec, raw: np.ndarray, *, where: str
     raw = np.asarray(raw)
     if spec.proprio_dims:
         if raw.ndim == 0 or max(spec.proprio_dims) >= raw.shape[-1]:
-            raise ValueError(f"{where}proprio_dims={list(spec.proprio_dims)} select from a field of shape "
-                             f"{raw.shape}; its last dim must exceed {max(spec.proprio_dims)}")
+            raise ValueError(
+                f"{where}proprio_dims={list(spec.proprio_dims)} select from a field of shape "
+                f"{raw.shape}; its last dim must exceed {max(spec.proprio_dims)}"
+            )
         raw = raw[..., list(spec.proprio_dims)]
     name, kwargs = proprio_standardization(spec)
     # Without a selection or an own standardization, proprio is as wide as the action (the reference layout).

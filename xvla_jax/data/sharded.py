@@ -11,15 +11,18 @@ from __future__ import annotations
 
 import base64
 import json
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 
 
 def owned_shards(num_shards: int, process_index: int, process_count: int) -> list[int]:
     if num_shards < 1 or num_shards % process_count:
-        raise ValueError(f"data.num_shards={num_shards} must be a positive multiple of the process count "
-                         f"({process_count}) so that every process owns the same number of shards")
+        raise ValueError(
+            f"data.num_shards={num_shards} must be a positive multiple of the process count "
+            f"({process_count}) so that every process owns the same number of shards"
+        )
     per = num_shards // process_count
     return list(range(process_index * per, (process_index + 1) * per))
 
@@ -48,8 +51,9 @@ def _decode(state: Any) -> Any:
 class ShardedIterator(Iterator):
     """Yields the concatenation of this process's shard batches; state covers the owned shards."""
 
-    def __init__(self, make_shard: Callable[[int, int], Any], *, num_shards: int, process_index: int = 0,
-                 process_count: int = 1):
+    def __init__(
+        self, make_shard: Callable[[int, int], Any], *, num_shards: int, process_index: int = 0, process_count: int = 1
+    ):
         """`make_shard(shard_index, num_shards)` builds one shard's iterator of local shard batches."""
         self.num_shards = num_shards
         self.shards = owned_shards(num_shards, process_index, process_count)
@@ -62,16 +66,20 @@ class ShardedIterator(Iterator):
         return _concat([next(self._its[s]) for s in self.shards])
 
     def get_state(self) -> dict:
-        return {"num_shards": self.num_shards, "shards": {str(s): _encode(self._its[s].get_state())
-                                                          for s in self.shards}}
+        return {
+            "num_shards": self.num_shards,
+            "shards": {str(s): _encode(self._its[s].get_state()) for s in self.shards},
+        }
 
     def set_state(self, state: dict) -> None:
         if isinstance(state, (bytes, str)):
             state = json.loads(state)
         saved = int(state.get("num_shards", -1))
         if saved != self.num_shards:
-            raise ValueError(f"the checkpoint's data stream has num_shards={saved} but this run uses data.num_shards="
-                             f"{self.num_shards}; set --config.data.num_shards={saved} to resume it exactly")
+            raise ValueError(
+                f"the checkpoint's data stream has num_shards={saved} but this run uses data.num_shards="
+                f"{self.num_shards}; set --config.data.num_shards={saved} to resume it exactly"
+            )
         missing = [s for s in self.shards if str(s) not in state["shards"]]
         if missing:
             raise ValueError(f"the checkpoint's data state lacks shards {missing} (has {sorted(state['shards'])})")
@@ -127,8 +135,10 @@ def restore_state(it, payload: dict, *, where: str = "checkpoint") -> None:
     kind = payload.get("kind")
     if kind == "sharded":
         if not isinstance(it, ShardedIterator):
-            raise ValueError(f"{where}: the data state is sharded (num_shards={payload.get('num_shards')}) but this "
-                             "run's iterator is not; use the same data source as the saved run")
+            raise ValueError(
+                f"{where}: the data state is sharded (num_shards={payload.get('num_shards')}) but this "
+                "run's iterator is not; use the same data source as the saved run"
+            )
         it.set_state(payload)
         return
     if kind != "per_process":
@@ -140,5 +150,7 @@ def restore_state(it, payload: dict, *, where: str = "checkpoint") -> None:
     elif all(s == states[0] for s in states):  # identical per-process states (layout-independent iterators)
         it.set_state(_decode(states[0]))
     else:
-        raise ValueError(f"{where}: the data state was saved by {n} processes with different states and this run "
-                         f"has {p}; resume with {n} processes (or train with data.num_shards set)")
+        raise ValueError(
+            f"{where}: the data state was saved by {n} processes with different states and this run "
+            f"has {p}; resume with {n} processes (or train with data.num_shards set)"
+        )

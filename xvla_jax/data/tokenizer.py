@@ -115,7 +115,9 @@ def build_from_datasets(cfg, out_dir: str) -> tuple[str, int]:
     if not os.path.isfile(path):
         texts = instructions(cfg)
         if not any(t.strip() for t in texts):
-            raise ValueError("data.tokenizer_path is empty and the datasets have no instructions to build a "
-                             "tokenizer from; name a tokenizer (tokenizer.json or BART vocab.json + merges.txt)")
+            raise ValueError(
+                "data.tokenizer_path is empty and the datasets have no instructions to build a "
+                "tokenizer from; name a tokenizer (tokenizer.json or BART vocab.json + merges.txt)"
+            )
         train_word_level(texts, out_dir)
     return path, Tokenizer(path).vocab_size

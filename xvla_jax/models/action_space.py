@@ -39,8 +39,9 @@ def ee6d_loss(pred: jax.Array, target: jax.Array) -> tuple[jax.Array, dict[str, 
     # MSE(left) + MSE(right) with equal-size halves == 2 * mean over both arms' dims.
     pos = POS_WEIGHT * 2.0 * _mean_bt(sq[..., POS_IDX])
     rot = ROT_WEIGHT * 2.0 * _mean_bt(sq[..., ROT_IDX])
-    grip = GRIPPER_WEIGHT * _mean_bt(optax.sigmoid_binary_cross_entropy(pred[..., GRIPPER_IDX],
-                                                                         target[..., GRIPPER_IDX]))
+    grip = GRIPPER_WEIGHT * _mean_bt(
+        optax.sigmoid_binary_cross_entropy(pred[..., GRIPPER_IDX], target[..., GRIPPER_IDX])
+    )
     return pos + rot + grip, {"position_loss": pos, "rotate6d_loss": rot, "gripper_loss": grip}
 
 

@@ -7,7 +7,8 @@ typo in a config file fails at start-up, not as a silently ignored field.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from xvla_jax import batch as _batch
 from xvla_jax import config_keys
@@ -40,8 +41,9 @@ class TransformerConfig:
 
     def __post_init__(self):
         if self.hidden_size % self.num_heads:
-            raise ValueError(f"transformer.hidden_size={self.hidden_size} is not divisible by "
-                             f"num_heads={self.num_heads}")
+            raise ValueError(
+                f"transformer.hidden_size={self.hidden_size} is not divisible by num_heads={self.num_heads}"
+            )
         if self.dim_time % 2:
             raise ValueError(f"transformer.dim_time={self.dim_time} must be even (cos/sin halves)")
         if not 0.0 <= self.dropout < 1.0:
@@ -91,7 +93,7 @@ class XVLAConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "XVLAConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> XVLAConfig:
         d = dict(d)
         _check_keys(cls, d, "model")
         if "transformer" in d and not isinstance(d["transformer"], TransformerConfig):
@@ -101,15 +103,21 @@ class XVLAConfig:
             d["encoder"] = dict(d["encoder"])
         return cls(**d)
 
-    def replace(self, **kw) -> "XVLAConfig":
+    def replace(self, **kw) -> XVLAConfig:
         return dataclasses.replace(self, **kw)
 
     def inputs_spec(self, batch_size: int) -> _batch.Batch:
         """Abstract batch shapes for this model."""
         t = self.transformer
-        return _batch.batch_spec(batch_size, num_views=self.num_views, image_size=self.image_size,
-                                 text_len=self.text_len, proprio_dim=t.dim_proprio, chunk_len=t.num_actions,
-                                 action_dim=t.dim_action)
+        return _batch.batch_spec(
+            batch_size,
+            num_views=self.num_views,
+            image_size=self.image_size,
+            text_len=self.text_len,
+            proprio_dim=t.dim_proprio,
+            chunk_len=t.num_actions,
+            action_dim=t.dim_action,
+        )
 
 
 # Size table. Only 0.9b is released (REFERENCE §1.4); the smaller ones are ours, for tests, demos and scaling.

@@ -21,10 +21,9 @@ class DomainAwareLinear(nnx.Module):
     xavier-uniform on the 2-D `[k, in*out]` matrix: bound sqrt(6 / (k + in*out)); the bias table starts at zero.
     """
 
-    def __init__(self, din: int, dout: int, num_domains: int, *, axes=(None, None), dtype=jnp.float32,
-                 rngs: nnx.Rngs):
+    def __init__(self, din: int, dout: int, num_domains: int, *, axes=(None, None), dtype=jnp.float32, rngs: nnx.Rngs):
         bound = math.sqrt(6.0 / (num_domains + din * dout))
-        init = lambda key, shape, dt: jax.random.uniform(key, shape, dt, -bound, bound)  # noqa: E731
+        init = lambda key, shape, dt: jax.random.uniform(key, shape, dt, -bound, bound)
         self.kernel = layers.param(rngs, init, (num_domains, din, dout), ("domain", *axes))
         self.bias = layers.param(rngs, layers.zeros, (num_domains, dout), ("domain", axes[1]))
         self.dtype = dtype
@@ -40,8 +39,9 @@ class SoftPrompts(nnx.Module):
     """Learned per-domain prompt tokens `[k, len, d]`, N(0, 0.02) (the reference's `soft_prompt_hub`)."""
 
     def __init__(self, num_domains: int, length: int, dim: int, *, rngs: nnx.Rngs):
-        self.table = layers.param(rngs, nnx.initializers.normal(0.02), (num_domains, length, dim),
-                                  ("domain", "prompt", "embed"))
+        self.table = layers.param(
+            rngs, nnx.initializers.normal(0.02), (num_domains, length, dim), ("domain", "prompt", "embed")
+        )
 
     def __call__(self, domain_id: jax.Array) -> jax.Array:
         return jnp.take(self.table[...], domain_id, axis=0)

@@ -14,7 +14,8 @@ Registry: `{"kind": name, **fields}` dicts select the implementation; `build` an
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Protocol
+from collections.abc import Mapping
+from typing import Any, Protocol
 
 import jax
 from flax import nnx
@@ -24,11 +25,19 @@ class VLEncoder(Protocol):
     output_dim: int
     tokens_per_image: int
 
-    def encode(self, main_image: jax.Array, text_ids: jax.Array, main_mask: jax.Array, *, train: bool = False,
-               rng: jax.Array | None = None) -> jax.Array: ...
+    def encode(
+        self,
+        main_image: jax.Array,
+        text_ids: jax.Array,
+        main_mask: jax.Array,
+        *,
+        train: bool = False,
+        rng: jax.Array | None = None,
+    ) -> jax.Array: ...
 
-    def encode_aux(self, aux_images: jax.Array, aux_mask: jax.Array, *, train: bool = False,
-                   rng: jax.Array | None = None) -> jax.Array: ...
+    def encode_aux(
+        self, aux_images: jax.Array, aux_mask: jax.Array, *, train: bool = False, rng: jax.Array | None = None
+    ) -> jax.Array: ...
 
 
 def _module(kind: str):
@@ -60,13 +69,15 @@ def tokens_per_image(cfg: Mapping[str, Any], image_size: int) -> int:
     return _module(kind).tokens_per_image(_module(kind).config_from_dict(fields), image_size)
 
 
-def build(cfg: Mapping[str, Any], *, image_size: int, text_len: int, dtype, remat: bool = False,
-          rngs: nnx.Rngs) -> VLEncoder:
+def build(
+    cfg: Mapping[str, Any], *, image_size: int, text_len: int, dtype, remat: bool = False, rngs: nnx.Rngs
+) -> VLEncoder:
     """Construct the encoder named by `cfg["kind"]`; `remat` reaches encoders that support rematerialization."""
     import inspect
 
     kind, fields = _split(cfg)
     mod = _module(kind)
     extra = {"remat": remat} if "remat" in inspect.signature(mod.Encoder.__init__).parameters else {}
-    return mod.Encoder(mod.config_from_dict(fields), image_size=image_size, text_len=text_len, dtype=dtype,
-                       rngs=rngs, **extra)
+    return mod.Encoder(
+        mod.config_from_dict(fields), image_size=image_size, text_len=text_len, dtype=dtype, rngs=rngs, **extra
+    )

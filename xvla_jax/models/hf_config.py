@@ -36,8 +36,10 @@ def config_from_hf(hf: Mapping[str, Any], **overrides) -> _config.XVLAConfig:
     elif mode == "auto":
         dim_action = int(hf.get("max_action_dim", 20))
     else:
-        raise ValueError(f"config.json: action_mode={mode!r} is not implemented here (supported: "
-                         f"{list(_config.ACTION_MODES)}); pass action_mode= to override if the dims agree")
+        raise ValueError(
+            f"config.json: action_mode={mode!r} is not implemented here (supported: "
+            f"{list(_config.ACTION_MODES)}); pass action_mode= to override if the dims agree"
+        )
     if lerobot:
         dim_proprio = int(hf.get("max_state_dim", 32)) if hf.get("use_proprio", True) else 0
         num_actions = int(hf.get("chunk_size", 30))
@@ -46,14 +48,27 @@ def config_from_hf(hf: Mapping[str, Any], **overrides) -> _config.XVLAConfig:
         num_actions = int(hf.get("num_actions", 30))
     enc = {"kind": "florence2", **_fconfig.from_hf_florence_config(hf.get("florence_config") or {})}
     fcfg = _fconfig.config_from_dict({k: v for k, v in enc.items() if k != "kind"})
-    tf = dict(hidden_size=hf.get("hidden_size", 1024), depth=hf.get("depth", 24), num_heads=hf.get("num_heads", 16),
-              mlp_ratio=float(hf.get("mlp_ratio", 4.0)), num_domains=hf.get("num_domains", 30),
-              len_soft_prompts=hf.get("len_soft_prompts", 32), dim_time=hf.get("dim_time", 32),
-              max_len_seq=hf.get("max_len_seq", 512), dim_action=dim_action, dim_proprio=dim_proprio,
-              num_actions=num_actions, vl_dim=fcfg.projection_dim)
+    tf = dict(
+        hidden_size=hf.get("hidden_size", 1024),
+        depth=hf.get("depth", 24),
+        num_heads=hf.get("num_heads", 16),
+        mlp_ratio=float(hf.get("mlp_ratio", 4.0)),
+        num_domains=hf.get("num_domains", 30),
+        len_soft_prompts=hf.get("len_soft_prompts", 32),
+        dim_time=hf.get("dim_time", 32),
+        max_len_seq=hf.get("max_len_seq", 512),
+        dim_action=dim_action,
+        dim_proprio=dim_proprio,
+        num_actions=num_actions,
+        vl_dim=fcfg.projection_dim,
+    )
     tf.update(overrides.pop("transformer", {}))
-    kw: dict[str, Any] = dict(action_mode=mode, num_views=int(hf.get("num_image_views") or 3), image_size=224,
-                              text_len=int(hf.get("tokenizer_max_length", 50)) if lerobot else 50)
+    kw: dict[str, Any] = dict(
+        action_mode=mode,
+        num_views=int(hf.get("num_image_views") or 3),
+        image_size=224,
+        text_len=int(hf.get("tokenizer_max_length", 50)) if lerobot else 50,
+    )
     if mode == "auto":
         kw["real_action_dim"] = int(hf.get("real_action_dim", dim_action))
     kw.update(overrides)
@@ -67,39 +82,79 @@ def config_to_hf(cfg: _config.XVLAConfig, layout: str = "official") -> dict[str,
     `config_from_hf` as overrides.
     """
     f, t = _florence(cfg), cfg.transformer
-    vision: dict[str, Any] = dict(depths=list(f.depths), num_heads=list(f.num_heads), num_groups=list(f.num_groups),
-                                  patch_size=list(f.patch_size), patch_stride=list(f.patch_stride),
-                                  patch_padding=list(f.patch_padding), patch_prenorm=list(f.patch_prenorm),
-                                  window_size=f.window_size, mlp_ratio=f.mlp_ratio, drop_path_rate=f.drop_path_rate,
-                                  projection_dim=f.projection_dim)
-    text = dict(vocab_size=f.vocab_size, d_model=f.d_model, encoder_layers=f.encoder_layers,
-                encoder_attention_heads=f.encoder_attention_heads, encoder_ffn_dim=f.encoder_ffn_dim,
-                max_position_embeddings=f.max_position_embeddings, dropout=f.dropout,
-                attention_dropout=f.attention_dropout, activation_dropout=f.activation_dropout,
-                activation_function="gelu", scale_embedding=False)
+    vision: dict[str, Any] = dict(
+        depths=list(f.depths),
+        num_heads=list(f.num_heads),
+        num_groups=list(f.num_groups),
+        patch_size=list(f.patch_size),
+        patch_stride=list(f.patch_stride),
+        patch_padding=list(f.patch_padding),
+        patch_prenorm=list(f.patch_prenorm),
+        window_size=f.window_size,
+        mlp_ratio=f.mlp_ratio,
+        drop_path_rate=f.drop_path_rate,
+        projection_dim=f.projection_dim,
+    )
+    text = dict(
+        vocab_size=f.vocab_size,
+        d_model=f.d_model,
+        encoder_layers=f.encoder_layers,
+        encoder_attention_heads=f.encoder_attention_heads,
+        encoder_ffn_dim=f.encoder_ffn_dim,
+        max_position_embeddings=f.max_position_embeddings,
+        dropout=f.dropout,
+        attention_dropout=f.attention_dropout,
+        activation_dropout=f.activation_dropout,
+        activation_function="gelu",
+        scale_embedding=False,
+    )
     if layout == "official":
-        vision.update(model_type="davit", dim_embed=list(f.embed_dim),
-                      image_pos_embed={"type": "learned_abs_2d", "max_pos_embeddings": f.image_pos_max},
-                      visual_temporal_embedding={"type": "COSINE", "max_temporal_embeddings": 100},
-                      image_feature_source=["spatial_avg_pool", "temporal_avg_pool"])
+        vision.update(
+            model_type="davit",
+            dim_embed=list(f.embed_dim),
+            image_pos_embed={"type": "learned_abs_2d", "max_pos_embeddings": f.image_pos_max},
+            visual_temporal_embedding={"type": "COSINE", "max_temporal_embeddings": 100},
+            image_feature_source=["spatial_avg_pool", "temporal_avg_pool"],
+        )
         text["model_type"] = "florence2_language"
     elif layout == "lerobot":
-        vision.update(model_type="florence_vision", embed_dim=list(f.embed_dim), max_position_embeddings=f.image_pos_max,
-                      max_temporal_embeddings=100)
+        vision.update(
+            model_type="florence_vision",
+            embed_dim=list(f.embed_dim),
+            max_position_embeddings=f.image_pos_max,
+            max_temporal_embeddings=100,
+        )
         text["model_type"] = "bart"
     else:
         raise ValueError(f"unknown checkpoint layout {layout!r}; expected 'official' or 'lerobot'")
-    out: dict[str, Any] = dict(hidden_size=t.hidden_size, depth=t.depth, num_heads=t.num_heads, mlp_ratio=t.mlp_ratio,
-                               num_domains=t.num_domains, len_soft_prompts=t.len_soft_prompts, dim_time=t.dim_time,
-                               max_len_seq=t.max_len_seq, use_hetero_proj=False, action_mode=cfg.action_mode,
-                               max_action_dim=t.dim_action,
-                               florence_config={"vision_config": vision, "text_config": text})
+    out: dict[str, Any] = dict(
+        hidden_size=t.hidden_size,
+        depth=t.depth,
+        num_heads=t.num_heads,
+        mlp_ratio=t.mlp_ratio,
+        num_domains=t.num_domains,
+        len_soft_prompts=t.len_soft_prompts,
+        dim_time=t.dim_time,
+        max_len_seq=t.max_len_seq,
+        use_hetero_proj=False,
+        action_mode=cfg.action_mode,
+        max_action_dim=t.dim_action,
+        florence_config={"vision_config": vision, "text_config": text},
+    )
     if layout == "official":
         out.update(model_type="xvla", num_actions=t.num_actions, real_action_dim=cfg.real_action_dim)
         if t.dim_proprio != t.dim_action:
-            raise ValueError(f"the official format ties dim_proprio to dim_action; got {t.dim_proprio} vs "
-                             f"{t.dim_action}")
+            raise ValueError(
+                f"the official format ties dim_proprio to dim_action; got {t.dim_proprio} vs {t.dim_action}"
+            )
     else:
-        out.update(type="xvla", chunk_size=t.num_actions, n_action_steps=t.num_actions, max_state_dim=t.dim_proprio,
-                   use_proprio=t.dim_proprio > 0, tokenizer_max_length=cfg.text_len, num_image_views=cfg.num_views)
+        out.update(
+            type="xvla",
+            chunk_size=t.num_actions,
+            n_action_steps=t.num_actions,
+            max_state_dim=t.dim_proprio,
+            use_proprio=t.dim_proprio > 0,
+            tokenizer_max_length=cfg.text_len,
+            num_image_views=cfg.num_views,
+        )
     return out

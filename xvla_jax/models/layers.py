@@ -13,7 +13,7 @@ Conventions every module follows:
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -76,8 +76,17 @@ def split_rng(rng: jax.Array | None, n: int) -> list[jax.Array | None]:
 class Linear(nnx.Module):
     """y = x @ W + b with logical names on W `[in, out]`."""
 
-    def __init__(self, din: int, dout: int, *, axes: Axes = (None, None), use_bias: bool = True,
-                 dtype=jnp.float32, kernel_init=xavier_uniform, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        din: int,
+        dout: int,
+        *,
+        axes: Axes = (None, None),
+        use_bias: bool = True,
+        dtype=jnp.float32,
+        kernel_init=xavier_uniform,
+        rngs: nnx.Rngs,
+    ):
         self.kernel = param(rngs, kernel_init, (din, dout), axes)
         self.bias = param(rngs, zeros, (dout,), (axes[1],)) if use_bias else None
         self.dtype = dtype
@@ -92,8 +101,9 @@ class Linear(nnx.Module):
 class LayerNorm(nnx.Module):
     """LayerNorm with affine scale/bias, eps 1e-5 (torch default), statistics in float32."""
 
-    def __init__(self, dim: int, *, axis_name: str | None = "embed", eps: float = 1e-5, dtype=jnp.float32,
-                 rngs: nnx.Rngs):
+    def __init__(
+        self, dim: int, *, axis_name: str | None = "embed", eps: float = 1e-5, dtype=jnp.float32, rngs: nnx.Rngs
+    ):
         self.scale = param(rngs, nnx.initializers.ones_init(), (dim,), (axis_name,))
         self.bias = param(rngs, zeros, (dim,), (axis_name,))
         self.eps = eps
@@ -123,16 +133,15 @@ class Attention(nnx.Module):
     output dim) while letting tensor parallelism shard whole heads.
     """
 
-    def __init__(self, dim: int, num_heads: int, *, attn_dropout: float = 0.0, dtype=jnp.float32,
-                 rngs: nnx.Rngs):
+    def __init__(self, dim: int, num_heads: int, *, attn_dropout: float = 0.0, dtype=jnp.float32, rngs: nnx.Rngs):
         head_dim = dim // num_heads
         # xavier on the torch-shaped [3d, d] matrix: fan_in = d, fan_out = 3d.
         bound = math.sqrt(6.0 / (dim + 3 * dim))
-        qkv_init = lambda key, shape, dt: jax.random.uniform(key, shape, dt, -bound, bound)  # noqa: E731
+        qkv_init = lambda key, shape, dt: jax.random.uniform(key, shape, dt, -bound, bound)
         self.qkv_kernel = param(rngs, qkv_init, (dim, 3, num_heads, head_dim), ("embed", None, "heads", "kv"))
         self.qkv_bias = param(rngs, zeros, (3, num_heads, head_dim), (None, "heads", "kv"))
         proj_bound = math.sqrt(6.0 / (2 * dim))
-        proj_init = lambda key, shape, dt: jax.random.uniform(key, shape, dt, -proj_bound, proj_bound)  # noqa: E731
+        proj_init = lambda key, shape, dt: jax.random.uniform(key, shape, dt, -proj_bound, proj_bound)
         self.out_kernel = param(rngs, proj_init, (num_heads, head_dim, dim), ("heads", "kv", "embed"))
         self.out_bias = param(rngs, zeros, (dim,), ("embed",))
         self.attn_dropout = attn_dropout
@@ -150,8 +159,16 @@ class Attention(nnx.Module):
 class Mlp(nnx.Module):
     """fc1 → GELU → dropout → fc2 → dropout."""
 
-    def __init__(self, dim: int, hidden: int, *, dropout_rate: float = 0.0, approximate_gelu: bool = True,
-                 dtype=jnp.float32, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        dim: int,
+        hidden: int,
+        *,
+        dropout_rate: float = 0.0,
+        approximate_gelu: bool = True,
+        dtype=jnp.float32,
+        rngs: nnx.Rngs,
+    ):
         self.fc1 = Linear(dim, hidden, axes=("embed", "mlp"), dtype=dtype, rngs=rngs)
         self.fc2 = Linear(hidden, dim, axes=("mlp", "embed"), dtype=dtype, rngs=rngs)
         self.dropout_rate = dropout_rate
@@ -167,8 +184,9 @@ class Mlp(nnx.Module):
 class PreLNBlock(nnx.Module):
     """x + attn(LN1 x), then x + mlp(LN2 x): the X-VLA policy block (tanh-GELU, dropout 0.1)."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_dim: int, *, dropout_rate: float = 0.0, dtype=jnp.float32,
-                 rngs: nnx.Rngs):
+    def __init__(
+        self, dim: int, num_heads: int, mlp_dim: int, *, dropout_rate: float = 0.0, dtype=jnp.float32, rngs: nnx.Rngs
+    ):
         self.norm1 = LayerNorm(dim, dtype=dtype, rngs=rngs)
         self.attn = Attention(dim, num_heads, attn_dropout=dropout_rate, dtype=dtype, rngs=rngs)
         self.norm2 = LayerNorm(dim, dtype=dtype, rngs=rngs)

@@ -9,7 +9,8 @@ It is not a pretrained model: use it where Florence-2 is too large (CPU tests, t
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -34,10 +35,26 @@ class PatchTextConfig:
 
 SIZES = {
     "tiny": dict(width=32, patch_size=8, vision_depth=1, vision_heads=2, output_dim=32, text_depth=1, text_heads=2),
-    "small": dict(width=128, patch_size=8, vision_depth=2, vision_heads=4, output_dim=256, text_depth=2,
-                  text_heads=4, vocab_size=51289),
-    "base": dict(width=384, patch_size=32, vision_depth=4, vision_heads=6, output_dim=768, text_depth=4,
-                 text_heads=12, vocab_size=51289),
+    "small": dict(
+        width=128,
+        patch_size=8,
+        vision_depth=2,
+        vision_heads=4,
+        output_dim=256,
+        text_depth=2,
+        text_heads=4,
+        vocab_size=51289,
+    ),
+    "base": dict(
+        width=384,
+        patch_size=32,
+        vision_depth=4,
+        vision_heads=6,
+        output_dim=768,
+        text_depth=4,
+        text_heads=12,
+        vocab_size=51289,
+    ),
 }
 
 
@@ -57,8 +74,7 @@ def tokens_per_image(cfg: PatchTextConfig, image_size: int) -> int:
 
 
 class Encoder(nnx.Module):
-    def __init__(self, cfg: PatchTextConfig, *, image_size: int, text_len: int, dtype=jnp.float32,
-                 rngs: nnx.Rngs):
+    def __init__(self, cfg: PatchTextConfig, *, image_size: int, text_len: int, dtype=jnp.float32, rngs: nnx.Rngs):
         if image_size % cfg.patch_size:
             raise ValueError(f"image_size={image_size} is not divisible by patch_size={cfg.patch_size}")
         self.cfg = cfg
@@ -72,7 +88,9 @@ class Encoder(nnx.Module):
         self.patch_pos = layers.param(rngs, normal, (num_patches, w), (None, "embed"))
         self.vision = layers.StackedBlocks(
             lambda r: layers.PreLNBlock(w, cfg.vision_heads, 4 * w, dropout_rate=cfg.dropout, dtype=dtype, rngs=r),
-            cfg.vision_depth, rngs=rngs)
+            cfg.vision_depth,
+            rngs=rngs,
+        )
         self.vision_norm = layers.LayerNorm(w, dtype=dtype, rngs=rngs)
         self.image_proj = layers.Linear(w, d, axes=("embed", None), dtype=dtype, rngs=rngs)
         self.image_proj_norm = layers.LayerNorm(d, axis_name=None, dtype=dtype, rngs=rngs)
@@ -80,7 +98,9 @@ class Encoder(nnx.Module):
         self.text_pos = layers.param(rngs, normal, (self.tokens_per_image + text_len, d), (None, "embed"))
         self.text = layers.StackedBlocks(
             lambda r: layers.PreLNBlock(d, cfg.text_heads, 4 * d, dropout_rate=cfg.dropout, dtype=dtype, rngs=r),
-            cfg.text_depth, rngs=rngs)
+            cfg.text_depth,
+            rngs=rngs,
+        )
         self.text_norm = layers.LayerNorm(d, dtype=dtype, rngs=rngs)
         self.dtype = dtype
 

@@ -20,23 +20,28 @@ class SoftPromptedTransformer(nnx.Module):
         self.cfg = cfg
         d = cfg.hidden_size
         din = cfg.dim_action + cfg.dim_proprio + cfg.dim_time  # order: noisy action, proprio, time
-        self.action_encoder = domain.DomainAwareLinear(din, d, cfg.num_domains, axes=(None, "embed"), dtype=dtype,
-                                                       rngs=rngs)
-        self.action_decoder = domain.DomainAwareLinear(d, cfg.dim_action, cfg.num_domains, axes=("embed", None),
-                                                       dtype=dtype, rngs=rngs)
+        self.action_encoder = domain.DomainAwareLinear(
+            din, d, cfg.num_domains, axes=(None, "embed"), dtype=dtype, rngs=rngs
+        )
+        self.action_decoder = domain.DomainAwareLinear(
+            d, cfg.dim_action, cfg.num_domains, axes=("embed", None), dtype=dtype, rngs=rngs
+        )
         self.vlm_proj = layers.Linear(cfg.vl_dim, d, axes=(None, "embed"), dtype=dtype, rngs=rngs)
         self.aux_visual_proj = layers.Linear(cfg.vl_dim, d, axes=(None, "embed"), dtype=dtype, rngs=rngs)
         self.pos_emb = layers.param(rngs, nnx.initializers.normal(0.02), (cfg.max_len_seq, d), (None, "embed"))
         self.soft_prompts = domain.SoftPrompts(cfg.num_domains, cfg.len_soft_prompts, d, rngs=rngs)
         self.blocks = layers.StackedBlocks(
-            lambda r: layers.PreLNBlock(d, cfg.num_heads, cfg.mlp_dim, dropout_rate=cfg.dropout, dtype=dtype,
-                                        rngs=r),
-            cfg.depth, remat=cfg.remat, rngs=rngs)
+            lambda r: layers.PreLNBlock(d, cfg.num_heads, cfg.mlp_dim, dropout_rate=cfg.dropout, dtype=dtype, rngs=r),
+            cfg.depth,
+            remat=cfg.remat,
+            rngs=rngs,
+        )
         self.norm = layers.LayerNorm(d, dtype=dtype, rngs=rngs)
         self.dtype = dtype
 
-    def __call__(self, *, domain_id, vlm_features, aux_visual_inputs, noisy_action, proprio, t, train: bool = False,
-                 rng=None) -> jax.Array:
+    def __call__(
+        self, *, domain_id, vlm_features, aux_visual_inputs, noisy_action, proprio, t, train: bool = False, rng=None
+    ) -> jax.Array:
         """Predict the clean action chunk `[b t a]` (x0-prediction, as the reference code).
 
         Args:
@@ -47,11 +52,14 @@ class SoftPromptedTransformer(nnx.Module):
         cfg = self.cfg
         b, t_len, _ = noisy_action.shape
         time_emb = layers.timestep_embedding(t, cfg.dim_time)
-        tok = jnp.concatenate([
-            noisy_action.astype(jnp.float32),
-            jnp.broadcast_to(proprio[:, None, :].astype(jnp.float32), (b, t_len, proprio.shape[-1])),
-            jnp.broadcast_to(time_emb[:, None, :], (b, t_len, cfg.dim_time)),
-        ], axis=-1)
+        tok = jnp.concatenate(
+            [
+                noisy_action.astype(jnp.float32),
+                jnp.broadcast_to(proprio[:, None, :].astype(jnp.float32), (b, t_len, proprio.shape[-1])),
+                jnp.broadcast_to(time_emb[:, None, :], (b, t_len, cfg.dim_time)),
+            ],
+            axis=-1,
+        )
         act = ("batch", "seq", "embed")
         # Constrain each part before the concat: the projections would otherwise inherit their kernels' sharded
         # embed dim and force a full rematerialization of the concat in the backward pass.
@@ -62,8 +70,10 @@ class SoftPromptedTransformer(nnx.Module):
         x = jnp.concatenate(parts, axis=1)
         seq = x.shape[1]
         if seq > cfg.max_len_seq:
-            raise ValueError(f"sequence of {seq} action+VL+aux tokens exceeds transformer.max_len_seq="
-                             f"{cfg.max_len_seq} (positional table); raise max_len_seq or use fewer views/text")
+            raise ValueError(
+                f"sequence of {seq} action+VL+aux tokens exceeds transformer.max_len_seq="
+                f"{cfg.max_len_seq} (positional table); raise max_len_seq or use fewer views/text"
+            )
         x = x + self.pos_emb[:seq].astype(self.dtype)
         x = jnp.concatenate([x, self.soft_prompts(domain_id).astype(self.dtype)], axis=1)
         x = layers.constrain(x, act)

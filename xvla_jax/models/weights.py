@@ -34,8 +34,9 @@ class ConversionError(ValueError):
         self.problems = list(problems)
         shown = "\n  ".join(self.problems[:60])
         more = f"\n  ... and {len(self.problems) - 60} more" if len(self.problems) > 60 else ""
-        super().__init__(f"{where}: {len(self.problems)} problem(s) mapping the checkpoint onto the model:\n  "
-                         f"{shown}{more}")
+        super().__init__(
+            f"{where}: {len(self.problems)} problem(s) mapping the checkpoint onto the model:\n  {shown}{more}"
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,10 +62,13 @@ class Rule:
 
 # -- rule builders -------------------------------------------------------------------------------------------------
 
+
 def _linear(src: str, dst: Path, din: int, dout: int, index: tuple = ()) -> list[Rule]:
     """torch Linear (weight [out, in]) → our Linear (kernel [in, out])."""
-    return [Rule(f"{src}.weight", dst + ("kernel",), index, (dout, din), (1, 0)),
-            Rule(f"{src}.bias", dst + ("bias",), index, (dout,))]
+    return [
+        Rule(f"{src}.weight", dst + ("kernel",), index, (dout, din), (1, 0)),
+        Rule(f"{src}.bias", dst + ("bias",), index, (dout,)),
+    ]
 
 
 def _norm(src: str, dst: Path, dim: int, index: tuple = ()) -> list[Rule]:
@@ -73,16 +77,20 @@ def _norm(src: str, dst: Path, dim: int, index: tuple = ()) -> list[Rule]:
 
 def _fused_attn(qkv: str, proj: str, dst: Path, dim: int, index: tuple = ()) -> list[Rule]:
     """torch qkv Linear [3d, d] + proj [d, d] → qkv_kernel [d, 3, n, h], qkv_bias [3, n, h], out_kernel [n, h, d]."""
-    return [Rule(f"{qkv}.weight", dst + ("qkv_kernel",), index, (3 * dim, dim), (1, 0)),
-            Rule(f"{qkv}.bias", dst + ("qkv_bias",), index, (3 * dim,)),
-            Rule(f"{proj}.weight", dst + ("out_kernel",), index, (dim, dim), (1, 0)),
-            Rule(f"{proj}.bias", dst + ("out_bias",), index, (dim,))]
+    return [
+        Rule(f"{qkv}.weight", dst + ("qkv_kernel",), index, (3 * dim, dim), (1, 0)),
+        Rule(f"{qkv}.bias", dst + ("qkv_bias",), index, (3 * dim,)),
+        Rule(f"{proj}.weight", dst + ("out_kernel",), index, (dim, dim), (1, 0)),
+        Rule(f"{proj}.bias", dst + ("out_bias",), index, (dim,)),
+    ]
 
 
 def _conv(src: str, dst: Path, cin: int, cout: int, k: int, index: tuple = (), groups: int = 1) -> list[Rule]:
     """torch Conv2d weight [out, in/groups, kh, kw] → [kh, kw, in/groups, out]."""
-    return [Rule(f"{src}.weight", dst + ("kernel",), index, (cout, cin // groups, k, k), (2, 3, 1, 0)),
-            Rule(f"{src}.bias", dst + ("bias",), index, (cout,))]
+    return [
+        Rule(f"{src}.weight", dst + ("kernel",), index, (cout, cin // groups, k, k), (2, 3, 1, 0)),
+        Rule(f"{src}.bias", dst + ("bias",), index, (cout,)),
+    ]
 
 
 def florence_rules(fcfg: _fconfig.FlorenceConfig, layout: str, prefix: str, dst: Path = ()) -> list[Rule]:
@@ -96,16 +104,28 @@ def florence_rules(fcfg: _fconfig.FlorenceConfig, layout: str, prefix: str, dst:
     for i, c in enumerate(fcfg.embed_dim):
         conv = f"{p}vision_tower.convs.{i}." + ("proj" if off else "conv")
         rules += _conv(conv, dst + ("vision", f"embed{i}", "proj"), cin, c, fcfg.patch_size[i])
-        rules += _norm(f"{p}vision_tower.convs.{i}.norm", dst + ("vision", f"embed{i}", "norm"),
-                       cin if fcfg.patch_prenorm[i] else c)
+        rules += _norm(
+            f"{p}vision_tower.convs.{i}.norm",
+            dst + ("vision", f"embed{i}", "norm"),
+            cin if fcfg.patch_prenorm[i] else c,
+        )
         for j in range(fcfg.depths[i]):
             for kind, ours, attn in (("spatial", "spatial", "window_attn"), ("channel", "channel", "channel_attn")):
                 b = f"{p}vision_tower.blocks.{i}.{j}.{kind}_block."
                 d = dst + ("vision", f"stage{i}", "units", ours)
                 idx = (j,)
-                names = (dict(conv1="conv1.fn.dw", conv2="conv2.fn.dw", norm1=f"{attn}.norm", attn=f"{attn}.fn",
-                              norm2="ffn.norm", fc="ffn.fn.net.") if off else
-                         dict(conv1="conv1", conv2="conv2", norm1="norm1", attn=attn, norm2="norm2", fc="ffn."))
+                names = (
+                    dict(
+                        conv1="conv1.fn.dw",
+                        conv2="conv2.fn.dw",
+                        norm1=f"{attn}.norm",
+                        attn=f"{attn}.fn",
+                        norm2="ffn.norm",
+                        fc="ffn.fn.net.",
+                    )
+                    if off
+                    else dict(conv1="conv1", conv2="conv2", norm1="norm1", attn=attn, norm2="norm2", fc="ffn.")
+                )
                 rules += _conv(b + names["conv1"], d + ("conv1",), c, c, 3, idx, groups=c)
                 rules += _norm(b + names["norm1"], d + ("norm1",), c, idx)
                 adst = d + (("attn", "attn") if kind == "spatial" else ("attn",))
@@ -125,15 +145,24 @@ def florence_rules(fcfg: _fconfig.FlorenceConfig, layout: str, prefix: str, dst:
     rules += _norm(f"{mm}image_proj_norm", dst + ("image_proj_norm",), pd)
     pos = f"{mm}image_pos_embed" if off else f"{mm}image_position_embed"
     rules.append(Rule(f"{pos}.row_embeddings.weight", dst + ("image_pos_row",), (), (fcfg.image_pos_max, c // 2)))
-    rules.append(Rule(f"{pos}.column_embeddings.weight", dst + ("image_pos_col",), (),
-                      (fcfg.image_pos_max, c - c // 2)))
+    rules.append(
+        Rule(f"{pos}.column_embeddings.weight", dst + ("image_pos_col",), (), (fcfg.image_pos_max, c - c // 2))
+    )
     lm = f"{p}language_model.model." if off else f"{p}language_model."
     t = dst + ("text",)
     d = fcfg.d_model
-    rules.append(Rule(f"{lm}shared.weight", t + ("embed_tokens",), (), (fcfg.vocab_size, d),
-                      alts=(f"{lm}encoder.embed_tokens.weight",)))
-    rules.append(Rule(f"{lm}encoder.embed_positions.weight", t + ("embed_positions",), (),
-                      (fcfg.max_position_embeddings + 2, d)))
+    rules.append(
+        Rule(
+            f"{lm}shared.weight",
+            t + ("embed_tokens",),
+            (),
+            (fcfg.vocab_size, d),
+            alts=(f"{lm}encoder.embed_tokens.weight",),
+        )
+    )
+    rules.append(
+        Rule(f"{lm}encoder.embed_positions.weight", t + ("embed_positions",), (), (fcfg.max_position_embeddings + 2, d))
+    )
     rules += _norm(f"{lm}encoder.layernorm_embedding", t + ("layernorm_embedding",), d)
     for i in range(fcfg.encoder_layers):
         s = f"{lm}encoder.layers.{i}."
@@ -171,7 +200,9 @@ def transformer_rules(tcfg: _config.TransformerConfig, prefix: str, dst: Path = 
     for name, i, o in (("action_encoder", din, d), ("action_decoder", d, tcfg.dim_action)):
         rules.append(Rule(f"{p}{name}.fc.weight", dst + (name, "kernel"), (), (k, i * o)))
         rules.append(Rule(f"{p}{name}.bias.weight", dst + (name, "bias"), (), (k, o)))
-    rules.append(Rule(f"{p}soft_prompt_hub.weight", dst + ("soft_prompts", "table"), (), (k, tcfg.len_soft_prompts * d)))
+    rules.append(
+        Rule(f"{p}soft_prompt_hub.weight", dst + ("soft_prompts", "table"), (), (k, tcfg.len_soft_prompts * d))
+    )
     return rules
 
 
@@ -197,21 +228,25 @@ def xvla_rules(cfg: _config.XVLAConfig, layout: str, prefix: str | None = None) 
     vendored style).
     """
     prefix = default_prefix(layout) if prefix is None else prefix
-    return (florence_rules(florence_config(cfg), layout, f"{prefix}vlm.", ("encoder",))
-            + transformer_rules(cfg.transformer, f"{prefix}transformer."))
+    return florence_rules(florence_config(cfg), layout, f"{prefix}vlm.", ("encoder",)) + transformer_rules(
+        cfg.transformer, f"{prefix}transformer."
+    )
 
 
 def detect_layout(keys: Iterable[str]) -> tuple[str, str]:
     """(layout, prefix) of a state dict from its key names."""
     keys = list(keys)
     prefix = "model." if any(k.startswith(("model.vlm.", "model.transformer.")) for k in keys) else ""
-    vendored = any(k == f"{prefix}vlm.image_projection" or k.startswith(f"{prefix}vlm.language_model.model.")
-                   for k in keys)
+    vendored = any(
+        k == f"{prefix}vlm.image_projection" or k.startswith(f"{prefix}vlm.language_model.model.") for k in keys
+    )
     native = any(k.startswith(f"{prefix}vlm.multi_modal_projector.") for k in keys)
     if vendored == native:
         sample = ", ".join(sorted(keys)[:5])
-        raise ValueError(f"cannot tell the checkpoint layout from its keys (vendored Florence-2 keys: {vendored}, "
-                         f"native transformers keys: {native}); first keys: {sample}")
+        raise ValueError(
+            f"cannot tell the checkpoint layout from its keys (vendored Florence-2 keys: {vendored}, "
+            f"native transformers keys: {native}); first keys: {sample}"
+        )
     return ("official" if vendored else "lerobot"), prefix
 
 
@@ -242,6 +277,7 @@ def temporal_table(max_t: int, dim: int) -> np.ndarray:
 
 
 # -- apply ---------------------------------------------------------------------------------------------------------
+
 
 def _slot_shape(shape: Sequence[int], index: tuple) -> tuple[int, ...]:
     return np.broadcast_to(np.zeros((), np.int8), tuple(shape))[index].shape
@@ -275,13 +311,17 @@ def check_rules(rules: Iterable[Rule], shapes: Mapping[Path, Sequence[int]]) -> 
             raise AssertionError(f"rule {r.src} → {'.'.join(r.dst)}: no such parameter")
         slot = _slot_shape(shapes[r.dst], r.index)
         if int(np.prod(slot)) != int(np.prod(r.torch_shape)):
-            raise AssertionError(f"rule {r.src}: torch shape {r.torch_shape} does not fill slot {slot} of "
-                                 f"{'.'.join(r.dst)} {tuple(shapes[r.dst])}")
+            raise AssertionError(
+                f"rule {r.src}: torch shape {r.torch_shape} does not fill slot {slot} of "
+                f"{'.'.join(r.dst)} {tuple(shapes[r.dst])}"
+            )
         covered[r.dst] = covered.get(r.dst, 0) + int(np.prod(slot))
     for path, shape in shapes.items():
         if covered.get(path, 0) != int(np.prod(shape)):
-            raise AssertionError(f"parameter {'.'.join(path)} {tuple(shape)}: rules cover {covered.get(path, 0)} of "
-                                 f"{int(np.prod(shape))} elements")
+            raise AssertionError(
+                f"parameter {'.'.join(path)} {tuple(shape)}: rules cover {covered.get(path, 0)} of "
+                f"{int(np.prod(shape))} elements"
+            )
 
 
 def _shape_of(tensors: Mapping[str, Any], key: str) -> tuple[int, ...]:
@@ -289,8 +329,14 @@ def _shape_of(tensors: Mapping[str, Any], key: str) -> tuple[int, ...]:
     return tuple(shapes[key]) if shapes is not None else tuple(np.shape(tensors[key]))
 
 
-def to_params(tensors: Mapping[str, np.ndarray], rules: Sequence[Rule], shapes: Mapping[Path, Sequence[int]], *,
-              ignore: Mapping[str, tuple] = (), where: str = "checkpoint") -> dict[str, Any]:
+def to_params(
+    tensors: Mapping[str, np.ndarray],
+    rules: Sequence[Rule],
+    shapes: Mapping[Path, Sequence[int]],
+    *,
+    ignore: Mapping[str, tuple] = (),
+    where: str = "checkpoint",
+) -> dict[str, Any]:
     """Map a torch-named state dict onto our parameter tree (nested dict of float32 numpy arrays)."""
     ignore = dict(ignore)
     problems: list[str] = []
@@ -306,8 +352,10 @@ def to_params(tensors: Mapping[str, np.ndarray], rules: Sequence[Rule], shapes: 
         bad = False
         for k in present:
             if _shape_of(tensors, k) != r.torch_shape:
-                problems.append(f"shape mismatch {k}: checkpoint {_shape_of(tensors, k)}, model expects "
-                                f"{r.torch_shape} (→ {'.'.join(r.dst)})")
+                problems.append(
+                    f"shape mismatch {k}: checkpoint {_shape_of(tensors, k)}, model expects "
+                    f"{r.torch_shape} (→ {'.'.join(r.dst)})"
+                )
                 bad = True
         if bad:
             continue
@@ -327,8 +375,9 @@ def to_params(tensors: Mapping[str, np.ndarray], rules: Sequence[Rule], shapes: 
                 # Only row 0 is used (one frame, T=1): it must be the sin/cos of 0 this port hard-codes.
                 row0 = np.asarray(tensors[k], np.float32)[0]
                 if not np.allclose(row0, temporal_table(1, got[1])[0], atol=1e-6):
-                    problems.append(f"{k}: row 0 differs from the cosine table's (0, 1, 0, 1, ...) this port "
-                                    "hard-codes")
+                    problems.append(
+                        f"{k}: row 0 differs from the cosine table's (0, 1, 0, 1, ...) this port hard-codes"
+                    )
             continue
         problems.append(f"unmapped key {k} {_shape_of(tensors, k)}: no parameter of the model takes it")
     if problems:

@@ -39,11 +39,18 @@ class XVLA(nnx.Module):
     def __init__(self, cfg: _config.XVLAConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
         dtype = compute_dtype(cfg)
-        self.encoder = encoders.build(cfg.encoder, image_size=cfg.image_size, text_len=cfg.text_len, dtype=dtype,
-                                      remat=cfg.transformer.remat, rngs=rngs)
+        self.encoder = encoders.build(
+            cfg.encoder,
+            image_size=cfg.image_size,
+            text_len=cfg.text_len,
+            dtype=dtype,
+            remat=cfg.transformer.remat,
+            rngs=rngs,
+        )
         if self.encoder.output_dim != cfg.transformer.vl_dim:
-            raise ValueError(f"encoder emits {self.encoder.output_dim}-d tokens but transformer.vl_dim="
-                             f"{cfg.transformer.vl_dim}")
+            raise ValueError(
+                f"encoder emits {self.encoder.output_dim}-d tokens but transformer.vl_dim={cfg.transformer.vl_dim}"
+            )
         self.transformer = _transformer.SoftPromptedTransformer(cfg.transformer, dtype=dtype, rngs=rngs)
         self.dtype = dtype
 
@@ -52,14 +59,18 @@ class XVLA(nnx.Module):
         cfg = self.cfg
         exp = (cfg.num_views, cfg.image_size, cfg.image_size, 3)
         if tuple(obs.images.shape[1:]) != exp:
-            raise ValueError(f"observation.images has shape {tuple(obs.images.shape)}, expected (b, {exp[0]}, "
-                             f"{exp[1]}, {exp[2]}, 3) (model.num_views, model.image_size)")
+            raise ValueError(
+                f"observation.images has shape {tuple(obs.images.shape)}, expected (b, {exp[0]}, "
+                f"{exp[1]}, {exp[2]}, 3) (model.num_views, model.image_size)"
+            )
         if obs.text_ids.shape[1] != cfg.text_len:
-            raise ValueError(f"observation.text_ids has length {obs.text_ids.shape[1]}, expected model.text_len="
-                             f"{cfg.text_len}")
+            raise ValueError(
+                f"observation.text_ids has length {obs.text_ids.shape[1]}, expected model.text_len={cfg.text_len}"
+            )
         if obs.proprio.shape[-1] != cfg.transformer.dim_proprio:
-            raise ValueError(f"observation.proprio has dim {obs.proprio.shape[-1]}, expected "
-                             f"{cfg.transformer.dim_proprio}")
+            raise ValueError(
+                f"observation.proprio has dim {obs.proprio.shape[-1]}, expected {cfg.transformer.dim_proprio}"
+            )
 
     def encode_observation(self, obs: _batch.Observation, *, train: bool = False, rng=None):
         """→ (vlm_features `[b s d]`, aux tokens `[b s_aux d]`)."""
@@ -77,8 +88,16 @@ class XVLA(nnx.Module):
     def denoise(self, obs: _batch.Observation, vl, aux, x_t, t, *, train: bool = False, rng=None) -> jax.Array:
         """One network evaluation: Â = f(x_t, t | observation)."""
         noisy, proprio = action_space.preprocess(self.cfg.action_mode, x_t, obs.proprio.astype(jnp.float32))
-        return self.transformer(domain_id=obs.domain_id, vlm_features=vl, aux_visual_inputs=aux, noisy_action=noisy,
-                                proprio=proprio, t=t, train=train, rng=rng)
+        return self.transformer(
+            domain_id=obs.domain_id,
+            vlm_features=vl,
+            aux_visual_inputs=aux,
+            noisy_action=noisy,
+            proprio=proprio,
+            t=t,
+            train=train,
+            rng=rng,
+        )
 
     # -- public API --
     def compute_loss(self, rng: jax.Array, batch: _batch.Batch, *, train: bool = True):
@@ -92,12 +111,14 @@ class XVLA(nnx.Module):
         x_t = flow.interpolate(actions, noise, t)
         vl, aux = self.encode_observation(obs, train=train, rng=r_enc if train else None)
         pred = self.denoise(obs, vl, aux, x_t, t, train=train, rng=r_tf if train else None)
-        loss, parts = action_space.loss(self.cfg.action_mode, pred, actions, batch.action_mask,
-                                        real_dim=self.cfg.real_action_dim)
+        loss, parts = action_space.loss(
+            self.cfg.action_mode, pred, actions, batch.action_mask, real_dim=self.cfg.real_action_dim
+        )
         return loss, parts
 
-    def sample_actions(self, rng: jax.Array, obs: _batch.Observation, *, num_steps: int = 10,
-                       noise: jax.Array | None = None) -> jax.Array:
+    def sample_actions(
+        self, rng: jax.Array, obs: _batch.Observation, *, num_steps: int = 10, noise: jax.Array | None = None
+    ) -> jax.Array:
         """Sampled chunk `[b t a]` (gripper channels as probabilities in ee6d mode)."""
         tc = self.cfg.transformer
         if noise is None:

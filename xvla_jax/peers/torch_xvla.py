@@ -30,17 +30,38 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 def hf_florence_config(fields: dict[str, Any]) -> transformers.Florence2Config:
     """Our florence2 encoder fields → a native `transformers.Florence2Config` (the text decoder kept minimal)."""
     f = _fconfig.config_from_dict({k: v for k, v in fields.items() if k != "kind"})
-    vision = dict(embed_dim=list(f.embed_dim), depths=list(f.depths), num_heads=list(f.num_heads),
-                  num_groups=list(f.num_groups), patch_size=list(f.patch_size), patch_stride=list(f.patch_stride),
-                  patch_padding=list(f.patch_padding), patch_prenorm=list(f.patch_prenorm),
-                  window_size=f.window_size, mlp_ratio=f.mlp_ratio, drop_path_rate=f.drop_path_rate,
-                  projection_dim=f.projection_dim, max_position_embeddings=f.image_pos_max)
-    text = dict(model_type="bart", vocab_size=f.vocab_size, d_model=f.d_model, encoder_layers=f.encoder_layers,
-                decoder_layers=1, encoder_attention_heads=f.encoder_attention_heads,
-                decoder_attention_heads=f.encoder_attention_heads, encoder_ffn_dim=f.encoder_ffn_dim,
-                decoder_ffn_dim=f.encoder_ffn_dim, max_position_embeddings=f.max_position_embeddings,
-                dropout=f.dropout, attention_dropout=f.attention_dropout, activation_dropout=f.activation_dropout,
-                activation_function="gelu", scale_embedding=False)
+    vision = dict(
+        embed_dim=list(f.embed_dim),
+        depths=list(f.depths),
+        num_heads=list(f.num_heads),
+        num_groups=list(f.num_groups),
+        patch_size=list(f.patch_size),
+        patch_stride=list(f.patch_stride),
+        patch_padding=list(f.patch_padding),
+        patch_prenorm=list(f.patch_prenorm),
+        window_size=f.window_size,
+        mlp_ratio=f.mlp_ratio,
+        drop_path_rate=f.drop_path_rate,
+        projection_dim=f.projection_dim,
+        max_position_embeddings=f.image_pos_max,
+    )
+    text = dict(
+        model_type="bart",
+        vocab_size=f.vocab_size,
+        d_model=f.d_model,
+        encoder_layers=f.encoder_layers,
+        decoder_layers=1,
+        encoder_attention_heads=f.encoder_attention_heads,
+        decoder_attention_heads=f.encoder_attention_heads,
+        encoder_ffn_dim=f.encoder_ffn_dim,
+        decoder_ffn_dim=f.encoder_ffn_dim,
+        max_position_embeddings=f.max_position_embeddings,
+        dropout=f.dropout,
+        attention_dropout=f.attention_dropout,
+        activation_dropout=f.activation_dropout,
+        activation_function="gelu",
+        scale_embedding=False,
+    )
     return transformers.Florence2Config(vision_config=vision, text_config=text)
 
 
@@ -101,9 +122,11 @@ class SoftPromptedTransformer(torch.nn.Module):
         freqs = torch.exp(-math.log(100.0) * torch.arange(half, dtype=torch.float32) / half)
         temb = torch.cat([torch.cos(t[:, None] * freqs), torch.sin(t[:, None] * freqs)], -1)
         tok = torch.cat([action_with_noise, proprio[:, None].expand(b, n, -1), temb[:, None].expand(b, n, -1)], -1)
-        x = torch.cat([self.action_encoder(tok, domain_id), self.vlm_proj(vlm_features),
-                       self.aux_visual_proj(aux_visual_inputs)], 1)
-        x = x + self.pos_emb[:, :x.shape[1]]
+        x = torch.cat(
+            [self.action_encoder(tok, domain_id), self.vlm_proj(vlm_features), self.aux_visual_proj(aux_visual_inputs)],
+            1,
+        )
+        x = x + self.pos_emb[:, : x.shape[1]]
         x = torch.cat([x, self.soft_prompt_hub(domain_id).view(b, self.t.len_soft_prompts, -1)], 1)
         for blk in self.blocks:
             x = blk(x)
@@ -131,8 +154,9 @@ class XVLA(torch.nn.Module):
         feats = self.vlm.get_image_features(pix.flatten(0, 1)).pooler_output
         feats = (feats * image_mask.reshape(-1, 1, 1).float()).view(b, v, *feats.shape[1:])
         merged = torch.cat([feats[:, 0], self.vlm.get_input_embeddings()(text_ids.long())], 1)
-        vl = self.vlm.language_model.encoder(inputs_embeds=merged,
-                                             attention_mask=torch.ones(merged.shape[:2], dtype=torch.long))[0]
+        vl = self.vlm.language_model.encoder(
+            inputs_embeds=merged, attention_mask=torch.ones(merged.shape[:2], dtype=torch.long)
+        )[0]
         return vl, feats[:, 1:].reshape(b, -1, feats.shape[-1])
 
     def _denoise(self, domain_id, vl, aux, x_t, proprio, t):
@@ -149,13 +173,17 @@ class XVLA(torch.nn.Module):
         pred = self._denoise(domain_id, vl, aux, x_t, proprio, t)
         if self.cfg.action_mode != "ee6d":
             return action_space.AUTO_SCALE * torch.nn.functional.mse_loss(
-                pred[..., :self.cfg.real_action_dim], actions[..., :self.cfg.real_action_dim])
-        pos, rot, grip = (torch.from_numpy(i) for i in (action_space.POS_IDX, action_space.ROT_IDX,
-                                                       action_space.GRIPPER_IDX))
+                pred[..., : self.cfg.real_action_dim], actions[..., : self.cfg.real_action_dim]
+            )
+        pos, rot, grip = (
+            torch.from_numpy(i) for i in (action_space.POS_IDX, action_space.ROT_IDX, action_space.GRIPPER_IDX)
+        )
         mse = torch.nn.functional.mse_loss
-        return (action_space.POS_WEIGHT * 2 * mse(pred[..., pos], actions[..., pos])
-                + action_space.ROT_WEIGHT * 2 * mse(pred[..., rot], actions[..., rot])
-                + torch.nn.functional.binary_cross_entropy_with_logits(pred[..., grip], actions[..., grip]))
+        return (
+            action_space.POS_WEIGHT * 2 * mse(pred[..., pos], actions[..., pos])
+            + action_space.ROT_WEIGHT * 2 * mse(pred[..., rot], actions[..., rot])
+            + torch.nn.functional.binary_cross_entropy_with_logits(pred[..., grip], actions[..., grip])
+        )
 
     @torch.no_grad()
     def sample_actions(self, images, image_mask, text_ids, proprio, domain_id, noise, num_steps: int = 10):
@@ -163,8 +191,9 @@ class XVLA(torch.nn.Module):
         a_hat = torch.zeros_like(noise)
         for i in range(num_steps, 0, -1):
             t = torch.full((noise.shape[0],), i / num_steps)
-            a_hat = self._denoise(domain_id, vl, aux, t[:, None, None] * noise + (1 - t[:, None, None]) * a_hat,
-                                  proprio, t)
+            a_hat = self._denoise(
+                domain_id, vl, aux, t[:, None, None] * noise + (1 - t[:, None, None]) * a_hat, proprio, t
+            )
         if self.cfg.action_mode == "ee6d":
             a_hat[..., action_space.GRIPPER_IDX] = torch.sigmoid(a_hat[..., action_space.GRIPPER_IDX])
         return a_hat
@@ -184,8 +213,11 @@ def perturb(module: torch.nn.Module, scale: float = 0.1) -> None:
 
 def state_dict_numpy(model: XVLA) -> dict[str, np.ndarray]:
     """The model's tensors in the LeRobot checkpoint layout (`model.vlm.*`, `model.transformer.*`)."""
-    out = {f"model.vlm.{k}": v.detach().numpy() for k, v in model.vlm.state_dict().items()
-           if not k.startswith("language_model.decoder.")}
+    out = {
+        f"model.vlm.{k}": v.detach().numpy()
+        for k, v in model.vlm.state_dict().items()
+        if not k.startswith("language_model.decoder.")
+    }
     out.update({f"model.transformer.{k}": v.detach().numpy() for k, v in model.transformer.state_dict().items()})
     return out
 

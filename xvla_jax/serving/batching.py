@@ -202,7 +202,7 @@ class Batcher:
             keys = jnp.stack([r.key for r in reqs] + [jax.random.key(0)] * (b - n))
             raw = self.policy.sample_keyed(obs, keys, num_steps=steps)[:n]
             actions = self.policy.postprocess(raw, [r.domain for r in reqs])
-        except Exception as e:  # noqa: BLE001 - handed to every waiting request
+        except Exception as e:
             for r in reqs:
                 r.future.set_exception(e)
             return

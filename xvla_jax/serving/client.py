@@ -37,8 +37,9 @@ def dumps_array(a: np.ndarray) -> str:
     return json.dumps({"__numpy__": data, "dtype": descr, "shape": list(a.shape)})
 
 
-def act_payload(images: Sequence[np.ndarray | bytes], instruction: str, proprio: np.ndarray, domain_id: int,
-                steps: int = 10) -> dict[str, Any]:
+def act_payload(
+    images: Sequence[np.ndarray | bytes], instruction: str, proprio: np.ndarray, domain_id: int, steps: int = 10
+) -> dict[str, Any]:
     """The `/act` JSON body: `image0..` (uint8 HWC RGB arrays or encoded PNG/JPEG bytes), proprio, instruction."""
     if not 1 <= len(images) <= 3:
         raise ValueError(f"X-VLA takes 1 to 3 images (image0..image2), got {len(images)}")
@@ -59,8 +60,12 @@ class Client:
         self.timeout = timeout
 
     def _request(self, path: str, body: bytes | None = None) -> tuple[Any, dict[str, str]]:
-        req = urllib.request.Request(self.base + path, data=body, method="POST" if body is not None else "GET",
-                                     headers={"Content-Type": "application/json"} if body is not None else {})
+        req = urllib.request.Request(
+            self.base + path,
+            data=body,
+            method="POST" if body is not None else "GET",
+            headers={"Content-Type": "application/json"} if body is not None else {},
+        )
         try:
             with urllib.request.urlopen(req, timeout=self.timeout) as resp:
                 return json.loads(resp.read()), {k.lower(): v for k, v in resp.headers.items()}
@@ -87,8 +92,15 @@ class Client:
         data, headers = self._request("/act", json.dumps(list(payloads)).encode())
         return [np.asarray(a, dtype=np.float32) for a in data["actions"]], headers
 
-    def act(self, images: Sequence[np.ndarray | bytes], instruction: str, proprio: np.ndarray, domain_id: int,
-            steps: int = 10, seed: int | None = None) -> np.ndarray:
+    def act(
+        self,
+        images: Sequence[np.ndarray | bytes],
+        instruction: str,
+        proprio: np.ndarray,
+        domain_id: int,
+        steps: int = 10,
+        seed: int | None = None,
+    ) -> np.ndarray:
         """Actions `[chunk_len, action_dim]` for one observation (`seed`: fixed noise, a server addition)."""
         payload = act_payload(images, instruction, proprio, domain_id, steps)
         if seed is not None:

@@ -32,8 +32,7 @@ def encode(a: np.ndarray | np.generic) -> dict[str, Any]:
     """Array → the json-numpy object (same bytes and keys as `json_numpy.default`)."""
     a = np.asarray(a) if not isinstance(a, np.generic) else a
     data = a.tobytes() if isinstance(a, np.generic) else np.ascontiguousarray(a).tobytes()
-    return {KEY: base64.b64encode(data).decode(), "dtype": _npformat.dtype_to_descr(a.dtype),
-            "shape": list(a.shape)}
+    return {KEY: base64.b64encode(data).decode(), "dtype": _npformat.dtype_to_descr(a.dtype), "shape": list(a.shape)}
 
 
 def _default(o: Any) -> Any:
@@ -59,8 +58,9 @@ def loads(s: str | bytes) -> Any:
 def _from_object(d: dict, field: str, max_bytes: int | None = None) -> np.ndarray:
     missing = [k for k in (KEY, "dtype", "shape") if k not in d]
     if missing:
-        raise WireFormatError(f"{field}: json-numpy object is missing {missing}; expected keys "
-                              f"['{KEY}', 'dtype', 'shape']")
+        raise WireFormatError(
+            f"{field}: json-numpy object is missing {missing}; expected keys ['{KEY}', 'dtype', 'shape']"
+        )
     descr, shape, data = d["dtype"], d["shape"], d[KEY]
     if not isinstance(descr, str):
         raise WireFormatError(f"{field}: dtype must be a simple numpy descr string like '<f4', got {descr!r}")
@@ -70,22 +70,25 @@ def _from_object(d: dict, field: str, max_bytes: int | None = None) -> np.ndarra
         raise WireFormatError(f"{field}: unknown dtype {descr!r} ({e})") from None
     if dtype.kind not in _KINDS or dtype.fields is not None or dtype.subdtype is not None:
         raise WireFormatError(f"{field}: dtype {descr!r} is not supported; send bool, integer or float arrays")
-    if not isinstance(shape, (list, tuple)) or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0
-                                                       for n in shape):
+    if not isinstance(shape, (list, tuple)) or not all(
+        isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape
+    ):
         raise WireFormatError(f"{field}: shape must be a list of non-negative ints, got {shape!r}")
     if not isinstance(data, str):
         raise WireFormatError(f"{field}: '{KEY}' must be a base64 string, got {type(data).__name__}")
     n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     if max_bytes is not None and n > max_bytes:
-        raise WireFormatError(f"{field}: array of shape {list(shape)} {dtype} is {n} bytes, over the limit of "
-                              f"{max_bytes} bytes")
+        raise WireFormatError(
+            f"{field}: array of shape {list(shape)} {dtype} is {n} bytes, over the limit of {max_bytes} bytes"
+        )
     try:
         raw = base64.b64decode(data, validate=True)
     except (binascii.Error, ValueError) as e:
         raise WireFormatError(f"{field}: '{KEY}' is not valid base64 ({e})") from None
     if len(raw) != n:
-        raise WireFormatError(f"{field}: {len(raw)} data bytes do not fit shape {list(shape)} of dtype {descr} "
-                              f"({n} bytes expected)")
+        raise WireFormatError(
+            f"{field}: {len(raw)} data bytes do not fit shape {list(shape)} of dtype {descr} ({n} bytes expected)"
+        )
     a = np.frombuffer(raw, dtype=dtype)
     return a.reshape(shape) if shape else a.reshape(())
 
@@ -109,5 +112,6 @@ def decode(value: Any, field: str, *, max_bytes: int | None = None) -> np.ndarra
         if max_bytes is not None and a.nbytes > max_bytes:
             raise WireFormatError(f"{field}: array is {a.nbytes} bytes, over the limit of {max_bytes} bytes")
         return a
-    raise WireFormatError(f"{field}: expected a json-numpy string/object or a list of numbers, got "
-                          f"{type(value).__name__}")
+    raise WireFormatError(
+        f"{field}: expected a json-numpy string/object or a list of numbers, got {type(value).__name__}"
+    )

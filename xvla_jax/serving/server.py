@@ -135,15 +135,18 @@ def _int_field(payload: dict, key: str, default: int | None = None) -> int:
     return v
 
 
-def parse_act_request(payload: Any, limits: Limits = Limits(), *, encoded_bgr: bool = False
-                      ) -> tuple[dict[str, Any], int]:
+def parse_act_request(
+    payload: Any, limits: Limits = Limits(), *, encoded_bgr: bool = False
+) -> tuple[dict[str, Any], int]:
     """The `/act` JSON payload → (policy observation dict, steps); `RequestError` on anything malformed."""
     if not isinstance(payload, dict):
         raise RequestError(f"request body must be a JSON object, got {type(payload).__name__}")
     missing = [k for k in ("proprio", "language_instruction", "image0", "domain_id") if k not in payload]
     if missing:
-        raise RequestError(f"missing fields {missing}; the payload needs proprio, language_instruction, image0 "
-                           f"(+ image1, image2), domain_id, and optionally steps")
+        raise RequestError(
+            f"missing fields {missing}; the payload needs proprio, language_instruction, image0 "
+            f"(+ image1, image2), domain_id, and optionally steps"
+        )
     text = payload["language_instruction"]
     if not isinstance(text, str):
         raise RequestError(f"language_instruction: expected a string, got {type(text).__name__}")
@@ -161,8 +164,7 @@ def parse_act_request(payload: Any, limits: Limits = Limits(), *, encoded_bgr: b
         raise RequestError(str(e)) from None
     if proprio.dtype.kind not in "biuf":
         raise RequestError(f"proprio: expected numbers, got {proprio.dtype}")
-    images = [_image(payload[k], k, limits, encoded_bgr) if payload.get(k) is not None else None
-              for k in IMAGE_KEYS]
+    images = [_image(payload[k], k, limits, encoded_bgr) if payload.get(k) is not None else None for k in IMAGE_KEYS]
     while images and images[-1] is None:
         images.pop()
     obs = {"images": images, "instruction": text, "proprio": proprio.astype(np.float64), "domain": domain}
@@ -193,8 +195,10 @@ def _parse_body(body: bytes, limits: Limits, encoded_bgr: bool) -> tuple[list[tu
         obs, steps = parse_act_request(payload, limits, encoded_bgr=encoded_bgr)
         return [(obs, steps, parse_seed(payload))], False
     if not 1 <= len(payload) <= limits.max_batch_items:
-        raise RequestError(f"a batched request holds 1..{limits.max_batch_items} observations, got {len(payload)}",
-                           413 if len(payload) else 400)
+        raise RequestError(
+            f"a batched request holds 1..{limits.max_batch_items} observations, got {len(payload)}",
+            413 if len(payload) else 400,
+        )
     out = []
     for i, p in enumerate(payload):
         try:
@@ -205,9 +209,14 @@ def _parse_body(body: bytes, limits: Limits, encoded_bgr: bool) -> tuple[list[tu
     return out, True
 
 
-def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr: bool = False,
-               warmup_steps: tuple[int, ...] = (10,),
-               batching: _batching.BatchConfig | None = None) -> FastAPI:
+def create_app(
+    policy: _policy.Policy,
+    *,
+    limits: Limits = Limits(),
+    encoded_bgr: bool = False,
+    warmup_steps: tuple[int, ...] = (10,),
+    batching: _batching.BatchConfig | None = None,
+) -> FastAPI:
     """FastAPI app serving `policy`; compiles (and runs once) the sampler for `warmup_steps` (every batch-size
     bucket when batching) before returning. `batching=BatchConfig()` turns dynamic batching on."""
     batcher = None
@@ -218,10 +227,13 @@ def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr
         for n in warmup_steps:
             policy.warmup(n)
     lock = threading.Lock()  # unbatched: one compiled model; JAX calls and the policy's rng stream are serialized
-    meta = {**policy.metadata(), "steps": {"default": limits.default_steps, "min": limits.min_steps,
-                                           "max": limits.max_steps},
-            "limits": dataclasses.asdict(limits), "protocol": "X-VLA POST /act (json-numpy fields)",
-            "batching": dataclasses.asdict(batching) | {"buckets": list(batching.buckets)} if batching else None}
+    meta = {
+        **policy.metadata(),
+        "steps": {"default": limits.default_steps, "min": limits.min_steps, "max": limits.max_steps},
+        "limits": dataclasses.asdict(limits),
+        "protocol": "X-VLA POST /act (json-numpy fields)",
+        "batching": dataclasses.asdict(batching) | {"buckets": list(batching.buckets)} if batching else None,
+    }
     app = FastAPI(title="xvla_jax action server")
     app.state.batcher = batcher
 
@@ -229,8 +241,12 @@ def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr
         with lock:
             t = time.perf_counter()
             actions = policy.predict(obs, num_steps=steps, seed=seed)
-            return actions, {**policy.last_timings, "queue_ms": 0.0, "batch": 1,
-                             "wait_ms": 1e3 * (time.perf_counter() - t)}
+            return actions, {
+                **policy.last_timings,
+                "queue_ms": 0.0,
+                "batch": 1,
+                "wait_ms": 1e3 * (time.perf_counter() - t),
+            }
 
     def act(body: bytes, arrival: _batching.Arrival | None = None) -> JSONResponse:
         t0 = time.perf_counter()
@@ -256,11 +272,24 @@ def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr
         total = 1e3 * (time.perf_counter() - t0)
         info = results[0][1]
         pre = sum(r[1]["preprocess_ms"] for r in results)
-        log.info("POST /act domain=%s steps=%d n=%d -> %s in %.1f ms (decode %.1f, preprocess %.1f, queue %.1f, "
-                 "sample %.1f, batch %d)", items[0][0]["domain"], items[0][1], len(items), list(chunks[0].shape),
-                 total, 1e3 * (t1 - t0), pre, info["queue_ms"], info["sample_ms"], info["batch"])
-        header = (f"decode;dur={1e3 * (t1 - t0):.2f}, preprocess;dur={pre:.2f}, queue;dur={info['queue_ms']:.2f}, "
-                  f"sample;dur={info['sample_ms']:.2f}, total;dur={total:.2f}, batch;desc={info['batch']}")
+        log.info(
+            "POST /act domain=%s steps=%d n=%d -> %s in %.1f ms (decode %.1f, preprocess %.1f, queue %.1f, "
+            "sample %.1f, batch %d)",
+            items[0][0]["domain"],
+            items[0][1],
+            len(items),
+            list(chunks[0].shape),
+            total,
+            1e3 * (t1 - t0),
+            pre,
+            info["queue_ms"],
+            info["sample_ms"],
+            info["batch"],
+        )
+        header = (
+            f"decode;dur={1e3 * (t1 - t0):.2f}, preprocess;dur={pre:.2f}, queue;dur={info['queue_ms']:.2f}, "
+            f"sample;dur={info['sample_ms']:.2f}, total;dur={total:.2f}, batch;desc={info['batch']}"
+        )
         body = {"actions": [a.tolist() for a in chunks]} if batched else {"action": chunks[0].tolist()}
         return JSONResponse(body, headers={"Server-Timing": header})
 
@@ -276,8 +305,11 @@ def create_app(policy: _policy.Policy, *, limits: Limits = Limits(), encoded_bgr
             log.warning("POST /act -> %d in %.1f ms: %s", e.status, 1e3 * (time.perf_counter() - t0), e)
             return _error(str(e), e.status)
         except ClientDisconnect:  # the client went away mid-body: nothing to answer, not a server fault
-            log.info("POST /act: client %s disconnected after %.1f ms, before sending the whole body",
-                     request.client.host if request.client else "?", 1e3 * (time.perf_counter() - t0))
+            log.info(
+                "POST /act: client %s disconnected after %.1f ms, before sending the whole body",
+                request.client.host if request.client else "?",
+                1e3 * (time.perf_counter() - t0),
+            )
             return _error("client disconnected", 400)
         except Exception as e:
             log.exception("POST /act failed")
@@ -310,8 +342,9 @@ async def _read_body(request: Request, limits: Limits) -> bytes:
         elif size > limits.max_body_bytes + limits.max_drain_bytes:
             break
     if size > limits.max_body_bytes or (declared is not None and declared > limits.max_body_bytes):
-        raise RequestError(f"request body is {max(size, declared or 0)} bytes, over the limit of "
-                           f"{limits.max_body_bytes}", 413)
+        raise RequestError(
+            f"request body is {max(size, declared or 0)} bytes, over the limit of {limits.max_body_bytes}", 413
+        )
     return b"".join(chunks)
 
 
@@ -325,8 +358,15 @@ def serve(app: FastAPI, host: str = "127.0.0.1", port: int = 8010, log_level: st
 class BackgroundServer:
     """Runs an app on a loopback port in a thread (tests, benchmarks): `with BackgroundServer(app) as s: s.url`."""
 
-    def __init__(self, app: FastAPI, host: str = "127.0.0.1", port: int = 0, *, start_timeout: float = 30.0,
-                 log_level: str = "warning"):
+    def __init__(
+        self,
+        app: FastAPI,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        *,
+        start_timeout: float = 30.0,
+        log_level: str = "warning",
+    ):
         import uvicorn
 
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -341,7 +381,7 @@ class BackgroundServer:
     def _run(self):
         try:
             asyncio.run(self._server.serve(sockets=[self._sock]))
-        except BaseException as e:  # noqa: BLE001 - reported by __enter__/stop
+        except BaseException as e:
             self._error = e
 
     @property

@@ -82,7 +82,7 @@ def _episodes(tasks, n: int, seed0: int, size: int, hold: int, report: dict):
     envs = {t: _fetch.FetchEnv(t, image_size=size) for t in tasks}
     try:
         next_seed = {t: seed0 for t in tasks}
-        for i in range(n):
+        for _episode in range(n):
             for t in tasks:
                 for _ in range(MAX_TRIES):
                     seed = next_seed[t]

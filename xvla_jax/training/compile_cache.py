@@ -51,8 +51,10 @@ def enable(setting: str, workdir: str, say=print) -> str | None:
             os.makedirs(path, exist_ok=True)
         except OSError as e:
             if setting != "auto":
-                raise ValueError(f"config.compile_cache={setting!r}: cannot create {path} ({e.strerror}); set "
-                                 "--config.compile_cache=off or another directory") from e
+                raise ValueError(
+                    f"config.compile_cache={setting!r}: cannot create {path} ({e.strerror}); set "
+                    "--config.compile_cache=off or another directory"
+                ) from e
             say(f"compile cache: cannot create {path} ({e.strerror}); compiling without a persistent cache")
             path = None
     if path != jax.config.jax_compilation_cache_dir:

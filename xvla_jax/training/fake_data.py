@@ -33,8 +33,9 @@ def vocab_size(cfg: _config.XVLAConfig) -> int | None:
     return None
 
 
-def make_batch(cfg: _config.XVLAConfig, batch_size: int, seed: int, index: int, *,
-               num_domains: int | None = None, vocab: int = 100) -> _batch.Batch:
+def make_batch(
+    cfg: _config.XVLAConfig, batch_size: int, seed: int, index: int, *, num_domains: int | None = None, vocab: int = 100
+) -> _batch.Batch:
     """Global batch `index` of size `batch_size`; text ids are drawn from [0, vocab) (keep it <= the model's)."""
     rng = np.random.default_rng([seed, index])
     spec = cfg.inputs_spec(batch_size)
@@ -44,8 +45,9 @@ def make_batch(cfg: _config.XVLAConfig, batch_size: int, seed: int, index: int, 
     proprio = rng.normal(size=o.proprio.shape).astype(np.float32)
     # Learnable target: a smooth chunk from proprio and the domain (so loss can fall on fake data).
     t = np.linspace(0.0, 1.0, spec.actions.shape[1], dtype=np.float32)[None, :, None]
-    actions = (0.1 * proprio[:, None, : spec.actions.shape[2]] * (1.0 + t)
-               + 0.05 * domain_id[:, None, None]).astype(np.float32)
+    actions = (0.1 * proprio[:, None, : spec.actions.shape[2]] * (1.0 + t) + 0.05 * domain_id[:, None, None]).astype(
+        np.float32
+    )
     obs = _batch.Observation(
         images=rng.integers(0, 256, o.images.shape, dtype=np.uint8),
         image_mask=np.ones(o.image_mask.shape, bool),
@@ -59,8 +61,16 @@ def make_batch(cfg: _config.XVLAConfig, batch_size: int, seed: int, index: int, 
 class FakeIterator:
     """Infinite iterator of host batches; `get_state()`/`set_state()` like a Grain iterator (bytes state)."""
 
-    def __init__(self, cfg: _config.XVLAConfig, batch_size: int, *, seed: int = 0, num_domains: int | None = None,
-                 process_index: int = 0, process_count: int = 1):
+    def __init__(
+        self,
+        cfg: _config.XVLAConfig,
+        batch_size: int,
+        *,
+        seed: int = 0,
+        num_domains: int | None = None,
+        process_index: int = 0,
+        process_count: int = 1,
+    ):
         """`batch_size` is this process's (local) batch."""
         self.cfg, self.batch_size, self.seed = cfg, batch_size, seed
         self.num_domains, self.process_index, self.process_count = num_domains, process_index, process_count
@@ -73,13 +83,19 @@ class FakeIterator:
         return self
 
     def __next__(self) -> _batch.Batch:
-        b = make_batch(self.cfg, self.batch_size * self.process_count, self.seed, self.next_index,
-                       num_domains=self.num_domains, vocab=self.vocab)
+        b = make_batch(
+            self.cfg,
+            self.batch_size * self.process_count,
+            self.seed,
+            self.next_index,
+            num_domains=self.num_domains,
+            vocab=self.vocab,
+        )
         self.next_index += 1
         if self.process_count == 1:
             return b
         lo = self.process_index * self.batch_size
-        return jax.tree.map(lambda x: x[lo:lo + self.batch_size], b)
+        return jax.tree.map(lambda x: x[lo : lo + self.batch_size], b)
 
     def get_state(self) -> bytes:
         return json.dumps({"next_index": self.next_index}).encode()

@@ -18,17 +18,27 @@ import numpy as np
 from xvla_jax import checkpoint as _checkpoint
 from xvla_jax import sharding as _sharding
 
-DOMAIN_TABLES = ("transformer.soft_prompts.table", "transformer.action_encoder.kernel",
-                 "transformer.action_encoder.bias", "transformer.action_decoder.kernel",
-                 "transformer.action_decoder.bias")
+DOMAIN_TABLES = (
+    "transformer.soft_prompts.table",
+    "transformer.action_encoder.kernel",
+    "transformer.action_encoder.bias",
+    "transformer.action_decoder.kernel",
+    "transformer.action_decoder.bias",
+)
 
 
 def _unflatten_like(flat: Mapping[str, Any], like: Any) -> Any:
     return jax.tree_util.tree_map_with_path(lambda p, _: flat[_sharding.path_str(p)], like)
 
 
-def adapt(fresh: Any, pretrained: Any, *, fresh_domains: Sequence[int] = (),
-          copy_domains: Mapping[int, int] | None = None, where: str = "init checkpoint") -> Any:
+def adapt(
+    fresh: Any,
+    pretrained: Any,
+    *,
+    fresh_domains: Sequence[int] = (),
+    copy_domains: Mapping[int, int] | None = None,
+    where: str = "init checkpoint",
+) -> Any:
     """Host numpy pure dict: `pretrained` values mapped onto the structure/shapes of `fresh`."""
     f = {k: np.asarray(v) for k, v in _sharding.tree_paths(fresh).items()}
     p = {k: np.asarray(v) for k, v in _sharding.tree_paths(pretrained).items()}
@@ -69,7 +79,9 @@ def adapt(fresh: Any, pretrained: Any, *, fresh_domains: Sequence[int] = (),
             if k in out:
                 src_rows = p[k]
                 if src >= src_rows.shape[0]:
-                    raise ValueError(f"init.copy_domains: source domain {src} is not in the checkpoint "
-                                     f"({k} has {src_rows.shape[0]} rows)")
+                    raise ValueError(
+                        f"init.copy_domains: source domain {src} is not in the checkpoint "
+                        f"({k} has {src_rows.shape[0]} rows)"
+                    )
                 out[k][dst] = src_rows[src]
     return _unflatten_like(out, fresh)

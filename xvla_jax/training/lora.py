@@ -103,13 +103,24 @@ def make_split(cfg: LoraConfig, specs: Any):
         lora_shapes, lora_sh = {}, {}
         for path, (n_lead, _, din, dout) in tg.items():
             lead = tuple(flat_shapes[path].shape[:n_lead])
-            _set(lora_shapes, path, {"a": jax.ShapeDtypeStruct(lead + (din, cfg.rank), jnp.float32),
-                                     "b": jax.ShapeDtypeStruct(lead + (cfg.rank, dout), jnp.float32)})
+            _set(
+                lora_shapes,
+                path,
+                {
+                    "a": jax.ShapeDtypeStruct(lead + (din, cfg.rank), jnp.float32),
+                    "b": jax.ShapeDtypeStruct(lead + (cfg.rank, dout), jnp.float32),
+                },
+            )
             _set(lora_sh, path, {"a": rep, "b": rep})  # small factors: replicated
         tr_shapes, fr_shapes = _split_model(flat_shapes)
         tr_sh, fr_sh = _split_model(flat_sh)
-        return ({"lora": lora_shapes, "model": tr_shapes}, {"lora": lora_sh, "model": tr_sh}, fr_shapes, fr_sh,
-                functools.partial(_assemble, scale=cfg.scale))
+        return (
+            {"lora": lora_shapes, "model": tr_shapes},
+            {"lora": lora_sh, "model": tr_sh},
+            fr_shapes,
+            fr_sh,
+            functools.partial(_assemble, scale=cfg.scale),
+        )
 
     return split
 

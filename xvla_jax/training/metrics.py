@@ -39,9 +39,11 @@ class Accumulator:
         for s, m in zip(steps, host):
             bad = {k: float(m[k]) for k in check if k in m and not np.all(np.isfinite(m[k]))}
             if bad:
-                raise NonFiniteError(f"non-finite {bad} at step {s} (window: steps {steps[0]}..{steps[-1]}); "
-                                     f"stopping. The last good checkpoint is kept; lower the learning rate, check "
-                                     f"the data of this window, or resume from it with a different seed.")
+                raise NonFiniteError(
+                    f"non-finite {bad} at step {s} (window: steps {steps[0]}..{steps[-1]}); "
+                    f"stopping. The last good checkpoint is kept; lower the learning rate, check "
+                    f"the data of this window, or resume from it with a different seed."
+                )
         keys = host[0].keys()
         return {k: float(np.mean([np.asarray(m[k], np.float64) for m in host])) for k in keys}
 

@@ -70,10 +70,17 @@ def _with_sharding(shapes, shardings):
     return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), shapes, shardings)
 
 
-def setup(cfg: _config.XVLAConfig, opt: _optimizer.OptimizerConfig, mesh: Mesh, rules,
-          *, activation_rules=_sharding.DEFAULT_ACTIVATION_RULES, min_bytes: int = _sharding.DEFAULT_MIN_BYTES,
-          replicate=_sharding.DEFAULT_REPLICATE,
-          split=None) -> Setup:
+def setup(
+    cfg: _config.XVLAConfig,
+    opt: _optimizer.OptimizerConfig,
+    mesh: Mesh,
+    rules,
+    *,
+    activation_rules=_sharding.DEFAULT_ACTIVATION_RULES,
+    min_bytes: int = _sharding.DEFAULT_MIN_BYTES,
+    replicate=_sharding.DEFAULT_REPLICATE,
+    split=None,
+) -> Setup:
     """Abstract state + shardings. `split(model_shapes, model_specs) -> (trainable_shapes, trainable_specs,
     frozen_shapes, frozen_specs, assemble)` customizes the trainable set (LoRA); default: train everything."""
     rules = tuple(tuple(r) for r in rules)
@@ -96,9 +103,20 @@ def setup(cfg: _config.XVLAConfig, opt: _optimizer.OptimizerConfig, mesh: Mesh, 
         rng=jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=rep),
         frozen=_with_sharding(frozen_shapes, frozen_sh),
     )
-    return Setup(model_cfg=cfg, mesh=mesh, rules=rules, activation_rules=activation_rules, graphdef=graphdef, tx=tx, schedule=opt.schedule,
-                 assemble=assemble,
-                 abstract=abstract, shardings=shardings, model_param_shapes=shapes, model_param_shardings=model_sh)
+    return Setup(
+        model_cfg=cfg,
+        mesh=mesh,
+        rules=rules,
+        activation_rules=activation_rules,
+        graphdef=graphdef,
+        tx=tx,
+        schedule=opt.schedule,
+        assemble=assemble,
+        abstract=abstract,
+        shardings=shardings,
+        model_param_shapes=shapes,
+        model_param_shardings=model_sh,
+    )
 
 
 def init_model_params(s: Setup, seed: int) -> Any:
@@ -128,9 +146,13 @@ def create(s: Setup, model_params: Any, seed: int, *, to_trainable=None) -> Trai
     with jax.set_mesh(s.mesh):
         opt_state = jax.jit(s.tx.init, out_shardings=s.shardings.opt_state)(params)
     rep = s.shardings.step
-    return TrainState(step=jax.device_put(jnp.zeros((), jnp.int32), rep), params=params, opt_state=opt_state,
-                      rng=jax.device_put(jax.random.key_data(jax.random.key(seed)).astype(jnp.uint32), rep),
-                      frozen=frozen)
+    return TrainState(
+        step=jax.device_put(jnp.zeros((), jnp.int32), rep),
+        params=params,
+        opt_state=opt_state,
+        rng=jax.device_put(jax.random.key_data(jax.random.key(seed)).astype(jnp.uint32), rep),
+        frozen=frozen,
+    )
 
 
 def model_params(s: Setup, state: TrainState) -> Any:

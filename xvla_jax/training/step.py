@@ -20,8 +20,14 @@ from xvla_jax.training import schedule as _schedule
 from xvla_jax.training import state as _state
 
 
-def train_step(graphdef, tx: optax.GradientTransformation, sched: _schedule.ScheduleConfig, assemble,
-               state: _state.TrainState, batch: _batch.Batch) -> tuple[_state.TrainState, dict[str, jax.Array]]:
+def train_step(
+    graphdef,
+    tx: optax.GradientTransformation,
+    sched: _schedule.ScheduleConfig,
+    assemble,
+    state: _state.TrainState,
+    batch: _batch.Batch,
+) -> tuple[_state.TrainState, dict[str, jax.Array]]:
     """One optimizer update on the batch-mean flow-matching loss; metrics are replicated scalars."""
     rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
 
@@ -33,16 +39,16 @@ def train_step(graphdef, tx: optax.GradientTransformation, sched: _schedule.Sche
     (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = {"loss": loss, **parts, "grad_norm": optax.tree.norm(grads),
-               "param_norm": optax.tree.norm(params)}
+    metrics = {"loss": loss, **parts, "grad_norm": optax.tree.norm(grads), "param_norm": optax.tree.norm(params)}
     for g, lr in _schedule.group_lrs(state.step, sched).items():
         metrics[f"lr/{g}"] = lr
     new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
     return new, metrics
 
 
-def eval_step(graphdef, model_params: Any, batch: _batch.Batch, rng: jax.Array, *,
-              num_steps: int = 10) -> dict[str, jax.Array]:
+def eval_step(
+    graphdef, model_params: Any, batch: _batch.Batch, rng: jax.Array, *, num_steps: int = 10
+) -> dict[str, jax.Array]:
     """Per-sample l1 of a `num_steps` sampled chunk vs the target (mean over real entries) and domain ids."""
     model = nnx.merge(graphdef, model_params)
     pred = model.sample_actions(jax.random.wrap_key_data(rng), batch.observation, num_steps=num_steps)
@@ -85,10 +91,12 @@ def compile_eval_step(s: _state.Setup, batch_size: int, *, num_steps: int = 10):
     rep = _sharding.replicated(s.mesh)
     bsh = _sharding.batch_sharding(s.mesh, s.rules)
     ab = abstract_batch(s, batch_size)
-    params = jax.tree.map(lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
-                          s.model_param_shapes, s.model_param_shardings)
-    jitted = jax.jit(fn, in_shardings=(s.model_param_shardings, jax.tree.map(lambda _: bsh, ab), rep),
-                     out_shardings=rep)
+    params = jax.tree.map(
+        lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), s.model_param_shapes, s.model_param_shardings
+    )
+    jitted = jax.jit(
+        fn, in_shardings=(s.model_param_shardings, jax.tree.map(lambda _: bsh, ab), rep), out_shardings=rep
+    )
     with jax.set_mesh(s.mesh), nnx.logical_axis_rules(list(s.activation_rules)):
         return jitted.lower(params, ab, jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=rep)).compile()
 

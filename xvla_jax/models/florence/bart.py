@@ -23,13 +23,16 @@ _normal = nnx.initializers.normal(0.02)
 class EncoderLayer(nnx.Module):
     def __init__(self, cfg: _config.FlorenceConfig, *, dtype, rngs: nnx.Rngs):
         d = cfg.d_model
-        self.self_attn = layers.Attention(d, cfg.encoder_attention_heads, attn_dropout=cfg.attention_dropout,
-                                          dtype=dtype, rngs=rngs)
+        self.self_attn = layers.Attention(
+            d, cfg.encoder_attention_heads, attn_dropout=cfg.attention_dropout, dtype=dtype, rngs=rngs
+        )
         self.self_attn_layer_norm = layers.LayerNorm(d, dtype=dtype, rngs=rngs)
-        self.fc1 = layers.Linear(d, cfg.encoder_ffn_dim, axes=("embed", "mlp"), dtype=dtype, kernel_init=_normal,
-                                 rngs=rngs)
-        self.fc2 = layers.Linear(cfg.encoder_ffn_dim, d, axes=("mlp", "embed"), dtype=dtype, kernel_init=_normal,
-                                 rngs=rngs)
+        self.fc1 = layers.Linear(
+            d, cfg.encoder_ffn_dim, axes=("embed", "mlp"), dtype=dtype, kernel_init=_normal, rngs=rngs
+        )
+        self.fc2 = layers.Linear(
+            cfg.encoder_ffn_dim, d, axes=("mlp", "embed"), dtype=dtype, kernel_init=_normal, rngs=rngs
+        )
         self.final_layer_norm = layers.LayerNorm(d, dtype=dtype, rngs=rngs)
         self.dropout = cfg.dropout
         self.activation_dropout = cfg.activation_dropout
@@ -48,11 +51,13 @@ class BartEncoder(nnx.Module):
         d = cfg.d_model
         # The shared token table (`shared` / `encoder.embed_tokens`, tied in the reference).
         self.embed_tokens = layers.param(rngs, _normal, (cfg.vocab_size, d), ("vocab", "embed"))
-        self.embed_positions = layers.param(rngs, _normal, (cfg.max_position_embeddings + POSITION_OFFSET, d),
-                                            (None, "embed"))
+        self.embed_positions = layers.param(
+            rngs, _normal, (cfg.max_position_embeddings + POSITION_OFFSET, d), (None, "embed")
+        )
         self.layernorm_embedding = layers.LayerNorm(d, dtype=dtype, rngs=rngs)
-        self.layers = layers.StackedBlocks(lambda r: EncoderLayer(cfg, dtype=dtype, rngs=r), cfg.encoder_layers,
-                                           remat=remat, rngs=rngs)
+        self.layers = layers.StackedBlocks(
+            lambda r: EncoderLayer(cfg, dtype=dtype, rngs=r), cfg.encoder_layers, remat=remat, rngs=rngs
+        )
         self.dropout = cfg.dropout
         self.max_positions = cfg.max_position_embeddings
         self.dtype = dtype
@@ -67,7 +72,7 @@ class BartEncoder(nnx.Module):
         if s > self.max_positions:
             raise ValueError(f"BART encoder input of {s} tokens exceeds max_position_embeddings={self.max_positions}")
         r1, r2 = layers.split_rng(rng, 2)
-        pos = self.embed_positions[POSITION_OFFSET:POSITION_OFFSET + s].astype(self.dtype)
+        pos = self.embed_positions[POSITION_OFFSET : POSITION_OFFSET + s].astype(self.dtype)
         x = self.layernorm_embedding(inputs_embeds.astype(self.dtype) + pos)
         x = layers.dropout(x, self.dropout, train=train, rng=r1)
         return self.layers(x, train=train, rng=r2)

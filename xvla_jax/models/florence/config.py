@@ -42,20 +42,33 @@ class FlorenceConfig:
 
     def __post_init__(self):
         n = len(self.embed_dim)
-        for name in ("depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding",
-                     "patch_prenorm"):
+        for name in (
+            "depths",
+            "num_heads",
+            "num_groups",
+            "patch_size",
+            "patch_stride",
+            "patch_padding",
+            "patch_prenorm",
+        ):
             if len(getattr(self, name)) != n:
-                raise ValueError(f"florence2.{name} has {len(getattr(self, name))} entries, expected one per stage "
-                                 f"({n}, from embed_dim={self.embed_dim})")
+                raise ValueError(
+                    f"florence2.{name} has {len(getattr(self, name))} entries, expected one per stage "
+                    f"({n}, from embed_dim={self.embed_dim})"
+                )
         for i, (c, h, g) in enumerate(zip(self.embed_dim, self.num_heads, self.num_groups)):
             if c % h or c % g:
                 raise ValueError(f"florence2 stage {i}: embed_dim {c} not divisible by num_heads {h} / num_groups {g}")
         if self.projection_dim != self.d_model:
-            raise ValueError(f"florence2.projection_dim={self.projection_dim} must equal d_model={self.d_model}: image "
-                             "tokens are concatenated with the text embeddings")
+            raise ValueError(
+                f"florence2.projection_dim={self.projection_dim} must equal d_model={self.d_model}: image "
+                "tokens are concatenated with the text embeddings"
+            )
         if self.d_model % self.encoder_attention_heads:
-            raise ValueError(f"florence2.d_model={self.d_model} not divisible by encoder_attention_heads="
-                             f"{self.encoder_attention_heads}")
+            raise ValueError(
+                f"florence2.d_model={self.d_model} not divisible by encoder_attention_heads="
+                f"{self.encoder_attention_heads}"
+            )
         if self.patch_prenorm[0]:
             raise ValueError("florence2.patch_prenorm[0] must be False: stage 0 embeds raw pixels (LN after the conv)")
 
@@ -73,23 +86,62 @@ class FlorenceConfig:
 
 SIZES: dict[str, dict[str, Any]] = {
     # Ours, for tests/demos: 4 stages, a 2-unit scanned stage and a window that forces zero padding.
-    "tiny": dict(embed_dim=(16, 32, 48, 64), depths=(1, 1, 2, 1), num_heads=(2, 2, 4, 4), num_groups=(2, 2, 4, 4),
-                 window_size=3, projection_dim=32, d_model=32, encoder_layers=2, encoder_attention_heads=2,
-                 encoder_ffn_dim=64, vocab_size=1024, max_position_embeddings=256, dropout=0.0,
-                 attention_dropout=0.0, activation_dropout=0.0, drop_path_rate=0.0),
-    "small": dict(embed_dim=(64, 128, 256, 512), depths=(1, 1, 3, 1), num_heads=(2, 4, 8, 16),
-                  num_groups=(2, 4, 8, 16), projection_dim=256, d_model=256, encoder_layers=4,
-                  encoder_attention_heads=4, encoder_ffn_dim=1024, max_position_embeddings=1024),
+    "tiny": dict(
+        embed_dim=(16, 32, 48, 64),
+        depths=(1, 1, 2, 1),
+        num_heads=(2, 2, 4, 4),
+        num_groups=(2, 2, 4, 4),
+        window_size=3,
+        projection_dim=32,
+        d_model=32,
+        encoder_layers=2,
+        encoder_attention_heads=2,
+        encoder_ffn_dim=64,
+        vocab_size=1024,
+        max_position_embeddings=256,
+        dropout=0.0,
+        attention_dropout=0.0,
+        activation_dropout=0.0,
+        drop_path_rate=0.0,
+    ),
+    "small": dict(
+        embed_dim=(64, 128, 256, 512),
+        depths=(1, 1, 3, 1),
+        num_heads=(2, 4, 8, 16),
+        num_groups=(2, 4, 8, 16),
+        projection_dim=256,
+        d_model=256,
+        encoder_layers=4,
+        encoder_attention_heads=4,
+        encoder_ffn_dim=1024,
+        max_position_embeddings=1024,
+    ),
     # Florence-2-base (released by Microsoft; not used by X-VLA).
-    "base": dict(embed_dim=(128, 256, 512, 1024), num_heads=(4, 8, 16, 32), num_groups=(4, 8, 16, 32),
-                 projection_dim=768, d_model=768, encoder_layers=6, encoder_attention_heads=12, encoder_ffn_dim=3072,
-                 max_position_embeddings=1024),
+    "base": dict(
+        embed_dim=(128, 256, 512, 1024),
+        num_heads=(4, 8, 16, 32),
+        num_groups=(4, 8, 16, 32),
+        projection_dim=768,
+        d_model=768,
+        encoder_layers=6,
+        encoder_attention_heads=12,
+        encoder_ffn_dim=3072,
+        max_position_embeddings=1024,
+    ),
     # Florence-2-large as in X-VLA-0.9B (the dataclass defaults).
     "large": dict(),
 }
 
-_TUPLE_FIELDS = ("embed_dim", "depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding",
-                 "patch_prenorm")
+_TUPLE_FIELDS = (
+    "embed_dim",
+    "depths",
+    "num_heads",
+    "num_groups",
+    "patch_size",
+    "patch_stride",
+    "patch_padding",
+    "patch_prenorm",
+)
 
 
 def config_from_dict(d: Mapping[str, Any]) -> FlorenceConfig:
@@ -157,8 +209,19 @@ def from_hf_florence_config(florence: Mapping[str, Any]) -> dict[str, Any]:
     dims = vision.get("dim_embed", vision.get("embed_dim"))
     if dims is not None:
         out["embed_dim"] = list(dims)
-    for k in ("depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding", "patch_prenorm",
-              "window_size", "mlp_ratio", "drop_path_rate", "projection_dim"):
+    for k in (
+        "depths",
+        "num_heads",
+        "num_groups",
+        "patch_size",
+        "patch_stride",
+        "patch_padding",
+        "patch_prenorm",
+        "window_size",
+        "mlp_ratio",
+        "drop_path_rate",
+        "projection_dim",
+    ):
         if k in vision:
             out[k] = vision[k]
     if "projection_dim" not in out and "projection_dim" in florence:  # vendored Florence2Config also has it on top
@@ -172,19 +235,31 @@ def from_hf_florence_config(florence: Mapping[str, Any]) -> dict[str, Any]:
         out["image_pos_max"] = vision["max_position_embeddings"]
     temporal = vision.get("visual_temporal_embedding")
     if temporal is not None and temporal.get("type", "COSINE") != "COSINE":
-        raise ValueError(f"florence_config.vision_config.visual_temporal_embedding.type={temporal.get('type')!r} "
-                         "is unsupported")
+        raise ValueError(
+            f"florence_config.vision_config.visual_temporal_embedding.type={temporal.get('type')!r} is unsupported"
+        )
     src = vision.get("image_feature_source")
     if src is not None and list(src) != ["spatial_avg_pool", "temporal_avg_pool"]:
-        raise ValueError(f"florence_config.vision_config.image_feature_source={src!r} is unsupported; expected "
-                         "['spatial_avg_pool', 'temporal_avg_pool']")
+        raise ValueError(
+            f"florence_config.vision_config.image_feature_source={src!r} is unsupported; expected "
+            "['spatial_avg_pool', 'temporal_avg_pool']"
+        )
     if text.get("scale_embedding", False):
         raise ValueError("florence_config.text_config.scale_embedding=True is unsupported (X-VLA uses False)")
     act = text.get("activation_function", "gelu")
     if act != "gelu":
         raise ValueError(f"florence_config.text_config.activation_function={act!r} is unsupported (expected 'gelu')")
-    for k in ("d_model", "encoder_layers", "encoder_attention_heads", "encoder_ffn_dim", "vocab_size",
-              "max_position_embeddings", "dropout", "attention_dropout", "activation_dropout"):
+    for k in (
+        "d_model",
+        "encoder_layers",
+        "encoder_attention_heads",
+        "encoder_ffn_dim",
+        "vocab_size",
+        "max_position_embeddings",
+        "dropout",
+        "attention_dropout",
+        "activation_dropout",
+    ):
         if k in text:
             out[k] = text[k]
     return out

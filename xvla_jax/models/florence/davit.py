@@ -39,14 +39,20 @@ def _depthwise_shifted(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Arr
     y = None
     for i in range(k):
         for j in range(k):
-            term = xp[:, i:i + h, j:j + w, :] * kernel[i, j, 0]
+            term = xp[:, i : i + h, j : j + w, :] * kernel[i, j, 0]
             y = term if y is None else y + term
     return y
 
 
 def _depthwise_xla(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Array:
-    return jax.lax.conv_general_dilated(x, kernel, (1, 1), ((padding, padding), (padding, padding)),
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=x.shape[-1])
+    return jax.lax.conv_general_dilated(
+        x,
+        kernel,
+        (1, 1),
+        ((padding, padding), (padding, padding)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        feature_group_count=x.shape[-1],
+    )
 
 
 # XLA:CPU lowers grouped convolutions (and their gradients) to a slow generic loop; accelerators (cuDNN, TPU
@@ -66,8 +72,18 @@ def depthwise_conv(x: jax.Array, kernel: jax.Array, padding: int, impl: str = "a
 class Conv(nnx.Module):
     """2-D convolution on NHWC with torch-style symmetric padding; kernel `[k, k, in/groups, out]`."""
 
-    def __init__(self, cin: int, cout: int, kernel: int, *, stride: int = 1, padding: int = 0, groups: int = 1,
-                 dtype=jnp.float32, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        cin: int,
+        cout: int,
+        kernel: int,
+        *,
+        stride: int = 1,
+        padding: int = 0,
+        groups: int = 1,
+        dtype=jnp.float32,
+        rngs: nnx.Rngs,
+    ):
         self.kernel = layers.param(rngs, _normal, (kernel, kernel, cin // groups, cout), (None, None, None, "embed"))
         self.bias = layers.param(rngs, layers.zeros, (cout,), ("embed",))
         self.stride, self.padding, self.groups = stride, padding, groups
@@ -79,16 +95,22 @@ class Conv(nnx.Module):
             y = depthwise_conv(x.astype(self.dtype), self.kernel[...].astype(self.dtype), p)
             return y + self.bias[...].astype(self.dtype)
         y = jax.lax.conv_general_dilated(
-            x.astype(self.dtype), self.kernel[...].astype(self.dtype), (self.stride, self.stride), ((p, p), (p, p)),
-            dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=self.groups)
+            x.astype(self.dtype),
+            self.kernel[...].astype(self.dtype),
+            (self.stride, self.stride),
+            ((p, p), (p, p)),
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+            feature_group_count=self.groups,
+        )
         return y + self.bias[...].astype(self.dtype)
 
 
 class ConvEmbed(nnx.Module):
     """Patch embedding of one stage; `prenorm` puts the LayerNorm (over C_in) before the conv."""
 
-    def __init__(self, cin: int, cout: int, kernel: int, stride: int, padding: int, prenorm: bool, *, dtype,
-                 rngs: nnx.Rngs):
+    def __init__(
+        self, cin: int, cout: int, kernel: int, stride: int, padding: int, prenorm: bool, *, dtype, rngs: nnx.Rngs
+    ):
         self.proj = Conv(cin, cout, kernel, stride=stride, padding=padding, dtype=dtype, rngs=rngs)
         self.norm = layers.LayerNorm(cin if prenorm else cout, dtype=dtype, rngs=rngs)
         self.prenorm = prenorm
@@ -126,8 +148,9 @@ class WindowAttention(nnx.Module):
         hp, wp, n, hd = qkv.shape[1], qkv.shape[2], qkv.shape[4], qkv.shape[5]
         win = qkv.reshape(b, hp // ws, ws, wp // ws, ws, 3, n, hd).transpose(0, 1, 3, 2, 4, 5, 6, 7)
         win = win.reshape(-1, ws * ws, 3, n, hd)
-        o = layers.dot_product_attention(win[:, :, 0], win[:, :, 1], win[:, :, 2], dropout_rate=0.0, train=False,
-                                         rng=None)  # [windows, ws*ws, n, hd]
+        o = layers.dot_product_attention(
+            win[:, :, 0], win[:, :, 1], win[:, :, 2], dropout_rate=0.0, train=False, rng=None
+        )  # [windows, ws*ws, n, hd]
         o = o.reshape(b, hp // ws, wp // ws, ws, ws, n, hd).transpose(0, 1, 3, 2, 4, 5, 6).reshape(b, hp, wp, n, hd)
         o = o[:, :h, :w]
         return jnp.einsum("bxynk,nkd->bxyd", o, a.out_kernel[...].astype(dt)) + a.out_bias[...].astype(dt)
@@ -180,10 +203,12 @@ class Block(nnx.Module):
 
 class Unit(nnx.Module):
     def __init__(self, dim: int, heads: int, groups: int, window: int, mlp_ratio: float, *, dtype, rngs: nnx.Rngs):
-        self.spatial = Block(dim, WindowAttention(dim, heads, window, dtype=dtype, rngs=rngs), mlp_ratio,
-                             dtype=dtype, rngs=rngs)
-        self.channel = Block(dim, ChannelAttention(dim, groups, dtype=dtype, rngs=rngs), mlp_ratio, dtype=dtype,
-                             rngs=rngs)
+        self.spatial = Block(
+            dim, WindowAttention(dim, heads, window, dtype=dtype, rngs=rngs), mlp_ratio, dtype=dtype, rngs=rngs
+        )
+        self.channel = Block(
+            dim, ChannelAttention(dim, groups, dtype=dtype, rngs=rngs), mlp_ratio, dtype=dtype, rngs=rngs
+        )
 
     def __call__(self, x: jax.Array, rates: jax.Array, *, train: bool, rng) -> jax.Array:
         r1, r2 = layers.split_rng(rng, 2)
@@ -194,8 +219,7 @@ class Unit(nnx.Module):
 class Stage(nnx.Module):
     """`depth` units with parameters stacked on a leading "layers" axis, applied with `lax.scan`."""
 
-    def __init__(self, make_unit, depth: int, rates: list[tuple[float, float]], *, remat: bool = False,
-                 rngs: nnx.Rngs):
+    def __init__(self, make_unit, depth: int, rates: list[tuple[float, float]], *, remat: bool = False, rngs: nnx.Rngs):
         self.units = layers.stacked(make_unit, depth, rngs)
         self.depth = depth
         self.remat = remat
@@ -223,10 +247,23 @@ class DaViT(nnx.Module):
         rates = _config.drop_path_rates(cfg)
         cin = 3
         for i, c in enumerate(cfg.embed_dim):
-            setattr(self, f"embed{i}", ConvEmbed(cin, c, cfg.patch_size[i], cfg.patch_stride[i], cfg.patch_padding[i],
-                                                 cfg.patch_prenorm[i], dtype=dtype, rngs=rngs))
-            make = (lambda r, c=c, i=i: Unit(c, cfg.num_heads[i], cfg.num_groups[i], cfg.window_size, cfg.mlp_ratio,
-                                             dtype=dtype, rngs=r))
+            setattr(
+                self,
+                f"embed{i}",
+                ConvEmbed(
+                    cin,
+                    c,
+                    cfg.patch_size[i],
+                    cfg.patch_stride[i],
+                    cfg.patch_padding[i],
+                    cfg.patch_prenorm[i],
+                    dtype=dtype,
+                    rngs=rngs,
+                ),
+            )
+            make = lambda r, c=c, i=i: Unit(
+                c, cfg.num_heads[i], cfg.num_groups[i], cfg.window_size, cfg.mlp_ratio, dtype=dtype, rngs=r
+            )
             setattr(self, f"stage{i}", Stage(make, cfg.depths[i], rates[i], remat=remat, rngs=rngs))
             cin = c
         self.drop_path_rate = cfg.drop_path_rate

@@ -36,18 +36,30 @@ def temporal_embedding(dim: int) -> jax.Array:
 
 
 class Encoder(nnx.Module):
-    def __init__(self, cfg: FlorenceConfig, *, image_size: int | Sequence[int], text_len: int, dtype=jnp.float32,
-                 remat: bool = False, rngs: nnx.Rngs):
+    def __init__(
+        self,
+        cfg: FlorenceConfig,
+        *,
+        image_size: int | Sequence[int],
+        text_len: int,
+        dtype=jnp.float32,
+        remat: bool = False,
+        rngs: nnx.Rngs,
+    ):
         gh, gw = _config.stage_grids(cfg, image_size)[-1]
         if max(gh, gw) > cfg.image_pos_max:
-            raise ValueError(f"image_size={image_size} gives a {gh}x{gw} final grid, larger than the image position "
-                             f"table (image_pos_max={cfg.image_pos_max})")
+            raise ValueError(
+                f"image_size={image_size} gives a {gh}x{gw} final grid, larger than the image position "
+                f"table (image_pos_max={cfg.image_pos_max})"
+            )
         self.cfg = cfg
         self.output_dim = cfg.output_dim
         self.tokens_per_image = 1 + gh * gw
         if self.tokens_per_image + text_len > cfg.max_position_embeddings:
-            raise ValueError(f"{self.tokens_per_image} image + {text_len} text tokens exceed the BART position table "
-                             f"(max_position_embeddings={cfg.max_position_embeddings})")
+            raise ValueError(
+                f"{self.tokens_per_image} image + {text_len} text tokens exceed the BART position table "
+                f"(max_position_embeddings={cfg.max_position_embeddings})"
+            )
         c, p = cfg.vision_dim, cfg.projection_dim
         normal = nnx.initializers.normal(0.02)
         self.vision = davit.DaViT(cfg, dtype=dtype, remat=remat, rngs=rngs)
@@ -62,10 +74,13 @@ class Encoder(nnx.Module):
     def project(self, feats: jax.Array) -> jax.Array:
         """Final DaViT map `[B h w C]` → image tokens `[B 1+h·w P]` (= transformers' `pooler_output`)."""
         b, h, w, c = feats.shape
-        pos = jnp.concatenate([
-            jnp.broadcast_to(self.image_pos_col[:w][None, :, :], (h, w, c - c // 2)),
-            jnp.broadcast_to(self.image_pos_row[:h][:, None, :], (h, w, c // 2)),
-        ], axis=-1)
+        pos = jnp.concatenate(
+            [
+                jnp.broadcast_to(self.image_pos_col[:w][None, :, :], (h, w, c - c // 2)),
+                jnp.broadcast_to(self.image_pos_row[:h][:, None, :], (h, w, c // 2)),
+            ],
+            axis=-1,
+        )
         x = (feats + pos.astype(feats.dtype)).reshape(b, h * w, c) + temporal_embedding(c).astype(feats.dtype)
         x = jnp.concatenate([x.mean(axis=1, keepdims=True), x], axis=1)
         x = jnp.einsum("bnc,cp->bnp", x, self.image_projection[...].astype(self.dtype))
