@@ -168,7 +168,7 @@ def test_resolve_workdir(tiny_ckpt):
         _policy.resolve_workdir(os.path.join(ck, "1"), 2)
     with pytest.raises(FileNotFoundError, match="no checkpoints under"):
         _policy.resolve_workdir(os.path.join(workdir, "assets"))
-    with pytest.raises(FileNotFoundError, match=r"no step 5; steps are \[1\]"):
+    with pytest.raises(FileNotFoundError, match=r"step 5 not in .*checkpoints; available: \[1\]"):
         _policy.Policy.from_checkpoint(workdir, step=5)
 
 

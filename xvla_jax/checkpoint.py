@@ -14,7 +14,7 @@ written on one mesh restores onto another mesh or device count.
     mgr = checkpoint.Manager(workdir, keep=3, keep_period=1000)
     mgr.save(step, params=p, train_state=ts, data_iter=it, meta=m)
     params, ts, meta = mgr.restore(step, abstract_params=ap, abstract_train_state=ats, data_iter=it)
-    params, meta = checkpoint.restore_params(workdir)                    # eval / serving / fine-tuning
+    params, meta = checkpoint.restore_params(workdir)    # the stored params item (`loading.load`: a model)
 
 Damage (a truncated or zeroed data file, a missing `meta`/`params` item) surfaces as `CheckpointDamagedError`
 naming the step, the directory and what failed. Without an explicit step, `restore_params` and
@@ -24,6 +24,7 @@ is never deleted (a resuming trainer moves it to `<workdir>/checkpoints_damaged/
 
 from __future__ import annotations
 
+import importlib.metadata
 import logging
 import os
 import platform
@@ -32,14 +33,15 @@ from collections.abc import Mapping
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
 from xvla_jax import sharding as _sharding
+from xvla_jax.data import sharded as _sharded
 
 log = logging.getLogger(__name__)
 
-ITEMS = ("params", "train_state", "data", "meta")
 DAMAGED_DIRNAME = "checkpoints_damaged"
 
 
@@ -47,15 +49,31 @@ def checkpoint_dir(workdir: str) -> str:
     return os.path.join(os.path.abspath(workdir), "checkpoints")
 
 
+def resolve_workdir(path: str, step: int | None = None) -> tuple[str, int | None]:
+    """Accept a workdir, its `checkpoints/` dir, or a step dir `checkpoints/<step>` → (workdir, step)."""
+    path = os.path.abspath(os.fspath(path))
+    if os.path.isdir(os.path.join(path, "checkpoints")):
+        return path, step
+    base, parent = os.path.basename(path), os.path.dirname(path)
+    if base == "checkpoints" and os.path.isdir(path):
+        return parent, step
+    if base.isdigit() and os.path.basename(parent) == "checkpoints":
+        if step is not None and int(base) != step:
+            raise ValueError(f"checkpoint path {path} is step {base} but step={step} was requested")
+        return os.path.dirname(parent), int(base)
+    raise FileNotFoundError(
+        f"no checkpoints under {path!r}: expected <workdir>/checkpoints/<step>/{{params,meta}} "
+        f"(written by `python -m xvla_jax.train` or the converter)"
+    )
+
+
 def versions() -> dict[str, str]:
     """Package versions recorded in `meta`."""
-    import importlib.metadata as md
-
     out = {"python": platform.python_version()}
     for pkg in ("xvla_jax", "jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "grain", "numpy"):
         try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
             out[pkg] = "unknown"
     return out
 
@@ -64,7 +82,9 @@ class ShapeMismatchError(ValueError):
     """The checkpoint's parameters do not match the model the config builds."""
 
 
-def _shape_report(saved: Mapping[str, Any], target: Mapping[str, Any], what: str, step: int, directory: str) -> None:
+def check_shapes(saved: Mapping[str, Any], target: Mapping[str, Any], what: str, step: int, directory: str) -> None:
+    """Raises `ShapeMismatchError` listing every differing, missing and extra parameter of the flat
+    `{path: array or metadata with .shape}` maps `saved` (the checkpoint's) and `target` (the model's)."""
     mism = []
     for k in sorted(set(saved) & set(target)):
         a, b = tuple(saved[k].shape), tuple(target[k].shape)
@@ -105,8 +125,6 @@ def _short_reason(e: BaseException) -> str:
 
 
 def _leaf_checksum(x):
-    import jax.numpy as jnp
-
     dt = np.dtype(x.dtype)
     bits = {1: jnp.uint8, 2: jnp.uint16, 4: jnp.uint32}[dt.itemsize]
     u = x.astype(bits) if dt.kind in "ub" else jax.lax.bitcast_convert_type(x, bits)
@@ -245,8 +263,6 @@ class Manager:
         force: bool = True,
     ) -> bool:
         """Starts an async save of `step` (returns once the arrays are copied to host); a collective."""
-        from xvla_jax.data import sharded as _sharded
-
         meta = dict(meta, step=int(step), params_checksums=checksums(params))
         if train_state is not None:
             meta["train_state_checksums"] = checksums(train_state)
@@ -261,14 +277,12 @@ class Manager:
     # -- restore --
     def check_params(self, step: int, abstract_params: Any) -> None:
         """Raises `ShapeMismatchError` listing every parameter whose saved shape differs from the target."""
-        _shape_report(self.param_metadata(step), _flat_shapes(abstract_params), "params", step, self.directory)
+        check_shapes(self.param_metadata(step), _flat_shapes(abstract_params), "params", step, self.directory)
 
     def restore(
         self, step: int, *, abstract_params: Any, abstract_train_state: Any | None = None, data_iter: Any | None = None
     ) -> tuple[Any, Any, dict]:
         """(params, train_state or None, meta) restored into the targets' shardings; `data_iter` in place."""
-        from xvla_jax.data import sharded as _sharded
-
         self.check_params(step, abstract_params)
         items = {"params": ocp.args.StandardRestore(abstract_params), "meta": ocp.args.JsonRestore()}
         if abstract_train_state is not None:
@@ -335,9 +349,6 @@ class Manager:
         """Re-read the step list from disk (after another process changed it)."""
         self._m.reload()
 
-    def wait(self) -> None:
-        self._m.wait_until_finished()
-
     def close(self) -> None:
         self._m.wait_until_finished()
         self._m.close()
@@ -367,8 +378,25 @@ def _default_sharding():
     return jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
 
 
+def select_steps(m: Manager, step: int | None = None) -> list[int]:
+    """The steps to try, newest first: `[step]` when one is asked for, else every complete step.
+
+    Raises `FileNotFoundError` naming the directory when there is none, or when `step` is not among them
+    (listing the steps there are).
+    """
+    steps = sorted(m.all_steps(), reverse=True)
+    if not steps:
+        raise FileNotFoundError(f"no complete checkpoint in {m.directory}")
+    if step is None:
+        return steps
+    if step not in steps:
+        raise FileNotFoundError(f"checkpoint step {step} not in {m.directory}; available: {sorted(steps)}")
+    return [step]
+
+
 def restore_params(workdir: str, step: int | None = None, *, shardings: Any = None) -> tuple[Any, dict]:
-    """(pure param dict, meta) of `step` (default: the newest step that restores). No optimizer or data state.
+    """(the `params` item as stored, meta) of `step` (default: the newest step that restores). No optimizer or
+    data state; an adapters-only LoRA step holds adapters, which `xvla_jax.loading` merges into model params.
 
     `shardings`: a tree of `jax.sharding.Sharding` matching the params (e.g. from the target mesh), or one
     Sharding for every leaf; default: the first local device. Without `step`, a damaged newer step is skipped with
@@ -377,16 +405,8 @@ def restore_params(workdir: str, step: int | None = None, *, shardings: Any = No
     if not os.path.isdir(checkpoint_dir(workdir)):
         raise FileNotFoundError(f"no checkpoints under {checkpoint_dir(workdir)}")
     with Manager(workdir, read_only=True) as m:
-        steps = sorted(m.all_steps(), reverse=True)
-        if step is None and not steps:
-            raise FileNotFoundError(f"no complete checkpoint in {m.directory}")
-        if step is not None and step not in steps:
-            raise FileNotFoundError(f"checkpoint step {step} not in {m.directory}; available: {sorted(steps)}")
         return newest_restorable(
-            m,
-            [step] if step is not None else steps,
-            lambda s: restore_step_params(m, workdir, s, shardings),
-            explicit=step is not None,
+            m, select_steps(m, step), lambda s: restore_step_params(m, s, shardings), explicit=step is not None
         )
 
 
@@ -422,7 +442,7 @@ def intact_steps(m: Manager, exclude: int | None = None) -> list[int]:
             continue
         try:
             m.meta(s)
-            restore_step_params(m, m.directory, s, None, merge_lora=False)
+            restore_step_params(m, s)
         except CheckpointDamagedError:
             continue
         ok.append(s)
@@ -436,14 +456,15 @@ def damaged_step_error(m: Manager, e: CheckpointDamagedError) -> CheckpointDamag
     return CheckpointDamagedError(e.directory, e.step, f"{e.reason} ({hint})")
 
 
-def restore_step_params(m: Manager, workdir: str, step: int, shardings: Any, *, merge_lora: bool = True):
-    """(params, meta) of `step` of an open Manager (see `restore_params`); damage raises CheckpointDamagedError."""
+def restore_step_params(m: Manager, step: int, shardings: Any = None) -> tuple[Any, dict]:
+    """(params item, meta) of `step` of an open Manager, checksums verified; damage raises CheckpointDamagedError.
+
+    `shardings`: a tree matching the stored params, one Sharding for every leaf, or None (the first local device).
+    """
     meta = m.raw_meta(step)
-    adapters_only = bool((meta.get("lora") or {}).get("adapters_only"))
-    target = shardings
     md = m._reading(step, ("params",), lambda: m._m.item_metadata(step)["params"])
     md = getattr(md, "tree", md)
-    if adapters_only or shardings is None or isinstance(shardings, jax.sharding.Sharding):
+    if shardings is None or isinstance(shardings, jax.sharding.Sharding):
         sh = shardings if isinstance(shardings, jax.sharding.Sharding) else _default_sharding()
         shardings = jax.tree.map(lambda _: sh, md)
     abstract = jax.tree.map(
@@ -455,11 +476,4 @@ def restore_step_params(m: Manager, workdir: str, step: int, shardings: Any, *, 
         lambda: m._m.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract))).params,
     )
     verify_checksums(m.directory, step, params, meta)
-    meta = _public_meta(meta)
-    if adapters_only and merge_lora:
-        from xvla_jax.training import lora as _lora
-
-        params = _lora.merge_from_checkpoint(params, meta, workdir)
-        if target is not None:
-            params = jax.device_put(params, target)
-    return params, meta
+    return params, _public_meta(meta)

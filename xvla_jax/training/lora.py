@@ -1,4 +1,4 @@
-"""LoRA at the parameter level, model-agnostic (REFERENCE §4.2: r 8, alpha 16, "all-linear").
+"""LoRA at the parameter level, model-agnostic (the X-VLA paper's PEFT recipe: rank 8, alpha 16, every linear layer).
 
 For every targeted kernel W (all linear-like kernels of the encoder and the transformer; not convolutions, not
 the per-domain tables, prompts or embeddings) the base stays frozen and we train A `[*L, in, r]` and
@@ -171,16 +171,7 @@ def count(trainable: Any) -> dict[str, int]:
     return {"lora": n(trainable.get("lora", {})), "full_modules": n(trainable.get("model", {}))}
 
 
-def merge_from_checkpoint(params: Any, meta: dict, workdir: str) -> Any:
-    """Adapters-only checkpoint → merged model params, loading the base recorded in `meta["lora"]["base"]`."""
-    from xvla_jax import checkpoint as _checkpoint
-
-    lora = meta["lora"]
-    base = lora.get("base") or {}
-    if not base.get("workdir"):
-        raise ValueError(f"{workdir}: adapters-only LoRA checkpoint without a recorded base (meta.lora.base)")
-    step = base.get("step")
-    base_params, _ = _checkpoint.restore_params(base["workdir"], None if step is None or step < 0 else step)
+def merge_adapters(adapters: Any, base_params: Any, *, rank: int, alpha: float) -> Any:
+    """An adapters-only `params` item (`adapter_params`) over the base model's params → the model's params."""
     _, frozen = _split_model(_flat(base_params))
-    merged = merge(params, frozen, scale=float(lora["alpha"]) / int(lora["rank"]))
-    return jax.tree.map(np.asarray, merged)
+    return merge(adapters, frozen, scale=float(alpha) / int(rank))
