@@ -12,6 +12,7 @@ import pytest
 from PIL import Image
 from policy_fixtures import tiny_ckpt, tiny_policy  # noqa: F401
 
+from xvla_jax.serving import batching as _batching
 from xvla_jax.serving import client as _client
 from xvla_jax.serving import json_numpy as _jn
 from xvla_jax.serving import server as _server
@@ -264,7 +265,7 @@ def test_concurrent_requests_are_serialized(server):
     assert all(o.shape == (30, 20) and np.all(np.isfinite(o)) for o in outs)
 
 
-def test_cli_entry_point(tiny_ckpt, tmp_path, monkeypatch):
+def test_cli_entry_point(tiny_ckpt, tmp_path, monkeypatch, capsys):
     from xvla_jax import serve
 
     calls = []
@@ -290,5 +291,30 @@ def test_cli_entry_point(tiny_ckpt, tmp_path, monkeypatch):
     assert (host, port) == ("127.0.0.1", 8123)
     assert json.loads(info.read_text()) == {"host": "127.0.0.1", "port": 8123}
     assert {r.path for r in app.routes} >= {"/act", "/health", "/metadata"}
+    # Batching is on by default (max batch 16), says so at start-up, and the batcher is closed when serving ends.
+    assert app.state.batcher.config == _batching.BatchConfig(window_ms=5.0, max_batch=16, hold_ms=25.0)
+    assert "dynamic batching on: up to 16 concurrent requests" in capsys.readouterr().err
+    assert app.state.batcher._closed
     with pytest.raises(SystemExit):
         serve.parse_args([])  # --checkpoint is required
+
+
+def test_cli_batching_flags(capsys):
+    from xvla_jax import serve
+
+    def config(*flags):
+        return serve.batch_config(serve.parse_args(["--checkpoint", "w", *flags]))
+
+    assert config("--max-batch", "1") is None  # the lock path
+    assert "one request at a time" in serve.describe_batching(None)
+    assert config("--max-batch", "8", "--batch-window-ms", "2") == _batching.BatchConfig(2.0, 8, 25.0)
+    assert config("--batch-window-ms", "40") == _batching.BatchConfig(40.0, 16, 40.0)  # hold follows a long window
+    assert config("--batch-hold-ms", "10").hold_ms == 10.0
+    for bad, msg in (
+        (["--max-batch", "0"], "--max-batch 0: must be >= 1"),
+        (["--batch-window-ms", "-1"], "--batch-window-ms -1.0: must be >= 0"),
+        (["--batch-window-ms", "9", "--batch-hold-ms", "3"], "--batch-hold-ms 3.0 must be >= --batch-window-ms"),
+    ):
+        with pytest.raises(SystemExit):
+            config(*bad)
+        assert msg in capsys.readouterr().err

@@ -4,6 +4,10 @@ Serves `POST /act` (the original X-VLA protocol), `GET /health`, `GET /metadata`
 `--info-file PATH` writes `{"host", "port"}` once the model is compiled, like the original `deploy.py`'s
 `info.json` that the LIBERO/Calvin clients wait for with `--connection_info`.
 
+Requests are batched dynamically by default (`serving/batching.py`): concurrent requests arriving within
+`--batch-window-ms` of each other, up to `--max-batch`, share one call of the compiled sampler (batch sizes 1, 2,
+4, .. up to `--max-batch` are compiled at start-up). `--max-batch 1` serves one request at a time under a lock.
+
 Without `--step`, a damaged newer checkpoint is skipped with a warning (the newest step that restores is served);
 a damaged `--step` is an error naming the intact steps. Start-up errors: one line, exit code 2 (`--debug` or
 XVLA_DEBUG=1 for the traceback).
@@ -16,6 +20,8 @@ import json
 import logging
 import os
 import sys
+
+from xvla_jax.serving import batching as _batching
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -34,10 +40,54 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="feed encoded-byte images as BGR, as the original server's cv2.imdecode did",
     )
+    p.add_argument(
+        "--max-batch",
+        type=int,
+        default=16,
+        help="largest batch of concurrent requests sampled in one call (default 16; 1: one request at a time)",
+    )
+    p.add_argument(
+        "--batch-window-ms",
+        type=float,
+        default=5.0,
+        help="after a batch's first request, wait this long for more (only under concurrent traffic)",
+    )
+    p.add_argument(
+        "--batch-hold-ms",
+        type=float,
+        default=None,
+        help="keep a batch open up to this long for requests already arriving (default max(25, window))",
+    )
     p.add_argument("--info-file", default=None, help="write {host, port} JSON here once ready")
     p.add_argument("--log-level", default="info")
     p.add_argument("--debug", action="store_true", help="full tracebacks for checkpoint errors (XVLA_DEBUG=1)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.max_batch < 1:
+        p.error(f"--max-batch {args.max_batch}: must be >= 1 (1 serves one request at a time)")
+    if args.batch_window_ms < 0:
+        p.error(f"--batch-window-ms {args.batch_window_ms}: must be >= 0")
+    if args.batch_hold_ms is not None and args.batch_hold_ms < args.batch_window_ms:
+        p.error(f"--batch-hold-ms {args.batch_hold_ms} must be >= --batch-window-ms {args.batch_window_ms}")
+    return args
+
+
+def batch_config(args: argparse.Namespace) -> _batching.BatchConfig | None:
+    """The server's batching from the flags: None (one request at a time under a lock) for `--max-batch 1`."""
+    if args.max_batch == 1:
+        return None
+    hold = args.batch_hold_ms if args.batch_hold_ms is not None else max(25.0, args.batch_window_ms)
+    return _batching.BatchConfig(window_ms=args.batch_window_ms, max_batch=args.max_batch, hold_ms=hold)
+
+
+def describe_batching(cfg: _batching.BatchConfig | None) -> str:
+    """The start-up line saying how concurrent requests are served."""
+    if cfg is None:
+        return "serving one request at a time (--max-batch 1: concurrent requests queue behind a lock)"
+    return (
+        f"dynamic batching on: up to {cfg.max_batch} concurrent requests per sampler call, window "
+        f"{cfg.window_ms:g} ms, hold {cfg.hold_ms:g} ms, compiled batch sizes {list(cfg.buckets)} "
+        f"(--max-batch 1 turns it off)"
+    )
 
 
 def load_policy(path: str, step: int | None = None, **kwargs):
@@ -71,12 +121,20 @@ def _run(args: argparse.Namespace) -> int:
 
     pol = load_policy(args.checkpoint, args.step, dtype=args.dtype, tokenizer=args.tokenizer, seed=args.seed)
     limits = _server.Limits(max_steps=args.max_steps)
-    app = _server.create_app(pol, limits=limits, encoded_bgr=args.encoded_bgr, warmup_steps=tuple(args.warmup_steps))
+    batching = batch_config(args)
+    print(f"xvla_jax.serve: {describe_batching(batching)}", file=sys.stderr, flush=True)
+    app = _server.create_app(
+        pol, limits=limits, encoded_bgr=args.encoded_bgr, warmup_steps=tuple(args.warmup_steps), batching=batching
+    )
     if args.info_file:
         os.makedirs(os.path.dirname(os.path.abspath(args.info_file)), exist_ok=True)
         with open(args.info_file, "w") as f:
             json.dump({"host": args.host, "port": args.port}, f)
-    _server.serve(app, args.host, args.port, log_level=args.log_level.lower())
+    try:
+        _server.serve(app, args.host, args.port, log_level=args.log_level.lower())
+    finally:
+        if app.state.batcher is not None:
+            app.state.batcher.close()
     return 0
 
 
