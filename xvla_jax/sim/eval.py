@@ -1,12 +1,15 @@
 """Closed-loop success of a checkpoint on the Fetch tasks, through the public `Policy` API.
 
     python -m xvla_jax.sim.eval --workdir W [--step S] --tasks reach,push,pick_and_place --episodes 20 \\
-        [--exec 4] [--num-steps 10] [--json]
+        [--exec 4] [--executor none|interpolate|ensemble|blend] [--num-steps 10] [--json]
 
 Episodes use unseen seeds 10000, 10001, ... (demos use 0..9999), run every task's episodes in lock-step (one
-batched policy call per re-plan), execute the first `--exec` actions of each predicted chunk before asking
-again, and count an episode as a success as soon as the task's success test passes (it then stops; otherwise
-after the task's 50 steps). Prints success per task and the mean, writes the first `--gifs` episodes of each
+batched policy call per re-plan), re-plan every `--exec` env steps, and count an episode as a success as soon
+as the task's success test passes (it then stops; otherwise after the task's 50 steps). The chunks become env
+actions through `serving.executor.ChunkExecutor` (`--executor`): `none` executes the first `--exec` actions of
+each chunk (the plain chunked loop), `ensemble` averages every chunk still covering the step (ACT; `--exec 1`
+re-plans every step), `blend` cross-fades the previous chunk into the new one over `--blend-steps`, and
+`interpolate` equals `none` here (one env step per anchor, see `executor_config`). Prints success per task and the mean, writes the first `--gifs` episodes of each
 task to `W/sim_eval/step_<S>/<task>_seed<seed>_<success|fail>.gif`; with `--json` the last line is
 `{"success": {task: rate}, "mean": x, ...}`. `run_episodes(act_fn, ...)` scores any policy (the CNN baseline).
 """
@@ -22,6 +25,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from xvla_jax.serving import executor as _executor
 from xvla_jax.sim import fetch as _fetch
 
 EVAL_SEED0 = 10_000
@@ -36,18 +40,55 @@ def _write_gif(path: str, frames: list[np.ndarray], fps: float = 12.5) -> None:
     imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
 
 
+EXECUTORS = _executor.MODES
+ENSEMBLE_DECAY = 0.01  # ACT's m (weights exp(-m * i), i = 0 the oldest chunk)
+
+
+def executor_config(mode: str, chunk_len: int, exec_steps: int, *, blend_steps: int = 2) -> _executor.ExecutorConfig:
+    """The executor for Fetch's 4-d *delta* actions: one env step per anchor (`control_hz` 1, anchor k due k + 1
+    steps after its observation), so the executor only chooses or mixes anchors: a delta is a displacement per
+    anchor interval, and interpolating between anchors at another rate would not rescale it. `none` with a
+    horizon of `exec_steps` steps is exactly `chunk[:exec_steps]`; the continuous gripper passes through."""
+    if exec_steps < 1:
+        raise ValueError(f"exec_steps={exec_steps} must be >= 1")
+    return _executor.ExecutorConfig(
+        mode=mode,
+        control_hz=1.0,
+        qdur=float(chunk_len),
+        horizon_s=float(min(exec_steps, chunk_len)),  # a chunk shorter than --exec runs whole, then re-plans
+        ensemble_decay=ENSEMBLE_DECAY,
+        blend_s=float(blend_steps),
+        gripper_threshold=None,
+        layout=_executor.ActionLayout.linear(),
+    )
+
+
+def _check_chunk(chunk: np.ndarray) -> np.ndarray:
+    chunk = np.asarray(chunk)
+    if chunk.ndim != 2 or chunk.shape[-1] < _fetch.ACTION_DIM:
+        raise ValueError(
+            f"act_fn returned a chunk of shape {list(chunk.shape)}; expected [steps, >= {_fetch.ACTION_DIM}]"
+        )
+    return chunk[:, : _fetch.ACTION_DIM]
+
+
 def run_task(
     act_fn: ActFn,
     task_name: str,
     episodes: int,
     *,
     exec_steps: int,
+    executor: str = "none",
+    blend_steps: int = 2,
     image_size: int = 128,
     seed0: int = EVAL_SEED0,
     record: int = 0,
     on_done: Callable[[bool], None] | None = None,
 ) -> dict:
-    """`episodes` lock-step episodes of one task -> {"success": rate, "successes": [bool], "seeds", "steps", "frames"}."""
+    """`episodes` lock-step episodes of one task -> {"success": rate, "successes": [bool], "seeds", "steps",
+    "frames", "replans"}; `executor` is a `serving.executor` mode (see `executor_config`)."""
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor={executor!r}; expected one of {EXECUTORS}")
     if exec_steps < 1:
         raise ValueError(f"exec_steps={exec_steps} must be >= 1")
     envs = [_fetch.FetchEnv(task_name, image_size=image_size) for _ in range(episodes)]
@@ -57,28 +98,33 @@ def run_task(
         frames = [[o["image"]] if i < record else None for i, o in enumerate(obs)]
         done = [False] * episodes
         success = [False] * episodes
+        exs: list[_executor.ChunkExecutor] = []
+        replans, tick = 0, 0
         while not all(done):
-            # Every episode's latest observation (finished ones too): a constant batch compiles the policy once.
-            chunks = act_fn(obs)
-            for i, chunk in enumerate(chunks):
+            # Lock-step: every episode re-plans at the same steps; the executors share one horizon.
+            if not exs or exs[0].needs_chunk(tick):
+                # Every episode's latest observation (finished ones too): a constant batch compiles the policy once.
+                chunks = [_check_chunk(c) for c in act_fn(obs)]
+                if not exs:
+                    cfg = executor_config(executor, len(chunks[0]), exec_steps, blend_steps=blend_steps)
+                    exs = [_executor.ChunkExecutor(cfg) for _ in envs]
+                    dtype = chunks[0].dtype  # the executor computes in float64; commands go out as the policy's
+                for ex, chunk in zip(exs, chunks):
+                    ex.add_chunk(chunk, t_obs=tick)
+                replans += 1
+            for i, env in enumerate(envs):
                 if done[i]:
                     continue
-                chunk = np.asarray(chunk)
-                if chunk.ndim != 2 or chunk.shape[-1] < _fetch.ACTION_DIM:
-                    raise ValueError(
-                        f"act_fn returned a chunk of shape {list(chunk.shape)}; expected "
-                        f"[steps, >= {_fetch.ACTION_DIM}]"
-                    )
-                for a in chunk[:exec_steps, : _fetch.ACTION_DIM]:
-                    obs[i], ok = envs[i].step(a)
-                    if frames[i] is not None:
-                        frames[i].append(obs[i]["image"])
-                    if ok or envs[i].done:
-                        success[i], done[i] = ok, True
-                        if on_done is not None:
-                            on_done(ok)
-                        break
+                obs[i], ok = env.step(exs[i].command(tick).astype(dtype))
+                if frames[i] is not None:
+                    frames[i].append(obs[i]["image"])
+                if ok or env.done:
+                    success[i], done[i] = ok, True
+                    if on_done is not None:
+                        on_done(ok)
+            tick += 1
         return {
+            "replans": replans,
             "success": float(np.mean(success)),
             "successes": success,
             "seeds": seeds,
@@ -96,13 +142,16 @@ def run_episodes(
     episodes: int,
     *,
     exec_steps: int,
+    executor: str = "none",
+    blend_steps: int = 2,
     image_size: int = 128,
     seed0: int = EVAL_SEED0,
     gif_dir: str | None = None,
     gifs: int = 2,
     progress: bool = True,
 ) -> dict:
-    """Every task's episodes -> {"success": {task: rate}, "mean": x, "episodes": n, "exec": k, "details": ...}."""
+    """Every task's episodes -> {"success": {task: rate}, "mean": x, "episodes": n, "exec": k, "executor": mode,
+    "details": ...}."""
     tasks = _fetch.parse_tasks(tasks)
     pbar = None
     if progress:
@@ -126,13 +175,19 @@ def run_episodes(
                 name,
                 episodes,
                 exec_steps=exec_steps,
+                executor=executor,
+                blend_steps=blend_steps,
                 image_size=image_size,
                 seed0=seed0,
                 record=gifs if gif_dir else 0,
                 on_done=on_done,
             )
             res[name] = out["success"]
-            details[name] = {"successes": [int(x) for x in out["successes"]], "steps": out["steps"]}
+            details[name] = {
+                "successes": [int(x) for x in out["successes"]],
+                "steps": out["steps"],
+                "replans": out["replans"],
+            }
             if gif_dir:
                 os.makedirs(gif_dir, exist_ok=True)
                 for i, fr in enumerate(out["frames"]):
@@ -146,6 +201,7 @@ def run_episodes(
         "mean": float(np.mean(list(res.values()))),
         "episodes": episodes,
         "exec": exec_steps,
+        "executor": executor,
         "seconds": round(time.time() - t0, 1),
         "details": details,
     }
@@ -198,6 +254,13 @@ def main(argv=None) -> dict:
     p.add_argument("--tasks", default=",".join(_fetch.DEFAULT_TASKS), help=f"comma list of {sorted(_fetch.TASKS)}")
     p.add_argument("--episodes", type=int, default=20, help="episodes per task (seeds 10000..)")
     p.add_argument("--exec", type=int, default=4, dest="exec_steps", help="actions executed per predicted chunk")
+    p.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="none",
+        help="how chunks become env actions (serving.executor): none = first --exec actions of each chunk",
+    )
+    p.add_argument("--blend-steps", type=int, default=2, help="blend executor: cross-fade length in env steps")
     p.add_argument("--num-steps", type=int, default=10, help="flow-matching sampler steps")
     p.add_argument("--size", type=int, default=128, help="rendered image size (the policy resizes)")
     p.add_argument("--domain", default=None, help="domain name or id (default: the checkpoint's lowest id)")
@@ -210,14 +273,26 @@ def main(argv=None) -> dict:
     pol = _policy.Policy.from_checkpoint(a.workdir, a.step, seed=a.seed)
     step = pol.meta.get("step")
     actor = PolicyActor(pol, a.domain, num_steps=a.num_steps, batch_size=a.episodes)
-    gif_dir = os.path.join(os.path.abspath(a.workdir), "sim_eval", f"step_{step}") if a.gifs > 0 else None
+    tag = f"step_{step}" + (f"_{a.executor}" if a.executor != "none" else "")
+    gif_dir = os.path.join(os.path.abspath(a.workdir), "sim_eval", tag) if a.gifs > 0 else None
     res = run_episodes(
-        actor, a.tasks, a.episodes, exec_steps=a.exec_steps, image_size=a.size, gif_dir=gif_dir, gifs=a.gifs
+        actor,
+        a.tasks,
+        a.episodes,
+        exec_steps=a.exec_steps,
+        executor=a.executor,
+        blend_steps=a.blend_steps,
+        image_size=a.size,
+        gif_dir=gif_dir,
+        gifs=a.gifs,
     )
     res["step"] = step
     for k, v in res["success"].items():
         print(f"step {step} success {k}: {v:.3f}")
-    print(f"step {step} success mean: {res['mean']:.3f} ({a.episodes} episodes per task, exec {a.exec_steps})")
+    print(
+        f"step {step} success mean: {res['mean']:.3f} ({a.episodes} episodes per task, exec {a.exec_steps}, "
+        f"executor {a.executor})"
+    )
     if gif_dir:
         print(f"GIFs: {gif_dir}")
     if a.json:
