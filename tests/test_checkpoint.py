@@ -9,8 +9,8 @@ import pytest
 from training_fixtures import make_setup, micro_config
 
 from xvla_jax import checkpoint
-from xvla_jax.train import train_state_item
 from xvla_jax.training import fake_data, state
+from xvla_jax.training.run_state import train_state_item
 
 
 @pytest.fixture(scope="module")

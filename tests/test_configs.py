@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from configs import common, demo, finetune, peft, pretrain
-from xvla_jax import train
+from xvla_jax.training import experiment
 from xvla_jax.training import finetune as ft
 
 
@@ -22,8 +22,8 @@ from xvla_jax.training import finetune as ft
 def test_configs_build_typed(mod, arg):
     c = mod.get_config(arg)
     assert c.is_locked
-    m = train.model_config(c)
-    o = train.optimizer_config(c)
+    exp = experiment.from_config(c)
+    m, o = exp.model, exp.optimizer
     assert o.b1 == 0.9 and o.b2 == 0.95 and o.eps == 1e-8 and o.clip_norm == 1.0
     assert o.schedule.total_steps == c.num_steps
     assert m.transformer.num_domains >= 1

@@ -9,7 +9,9 @@ import pytest
 from data_fixtures import IMAGE, make_cfg, many_episodes_dict, synthetic_dict
 
 from xvla_jax import batch as _batch
-from xvla_jax.data import pipeline, resample, rlds
+from xvla_jax import normalization
+from xvla_jax.data import pipeline, resample, rlds, samples
+from xvla_jax.domains import Domain
 
 
 @pytest.fixture
@@ -235,7 +237,7 @@ def test_mp_prefetch_workers_resume(synth_cfg):
 
 
 def test_normalize_and_proprio_key(synth_cfg):
-    from xvla_jax.data import normalize, samples
+    from xvla_jax.data import normalize
 
     st = pipeline.domain_stats(synth_cfg)["synth_quat"]
     doms = [dict(synth_cfg.domains[0].to_dict(), normalize="mean_std", proprio_key="state")]
@@ -249,34 +251,37 @@ def test_normalize_and_proprio_key(synth_cfg):
         _, a = resample.resample(ep.t, ep.traj, f, spec.qdur)
         np.testing.assert_allclose(b["actions"][i], normalize.normalize(a, st["actions"], mask), atol=1e-5)
         np.testing.assert_allclose(b["proprio"][i], normalize.normalize(ep.proprio[f], st["proprio"], mask), atol=1e-5)
-        np.testing.assert_allclose(samples.unnormalize_actions(b["actions"][i], spec, st), a, atol=1e-4)
+        np.testing.assert_allclose(normalization.actions(b["actions"][i], Domain.from_spec(spec, st)), a, atol=1e-4)
     meta = pipeline.checkpoint_meta(cfg)
     json.dumps(meta)
     assert meta["domain_registry"] == {"synth_quat": 0} and meta["stats"]["synth_quat"]["num_episodes"] == 6
 
 
 def test_serving_observation_matches_training(synth_cfg):
-    from xvla_jax.data import samples
+    """The policy's input transform, fed the registry a training run records, sees a training frame's inputs."""
+    from xvla_jax import transforms
+    from xvla_jax.data import tokenizer
+    from xvla_jax.domains import Registry
+    from xvla_jax.models import config as model_config
 
     spec = synth_cfg.domain("synth_euler")
     ep = rlds.DomainReader(spec).read(0)
     raw = np.array([0.1, 0.2, 0.3, np.pi, 0, 0.5, 0.0])
-    obs = samples.make_observation(
-        [ep.images[c][0] for c in spec.cameras],
-        ep.text,
-        raw,
-        spec,
-        tokenizer_path=synth_cfg.tokenizer_path,
-        image_size=IMAGE,
-    )
-    o = _batch.Observation.from_dict(obs)
+    mcfg = model_config.variant("tiny", image_size=IMAGE, num_views=3, text_len=50)
+    registry = Registry.from_meta({"domains": pipeline.describe(synth_cfg), "data": synth_cfg.to_dict()}, mcfg)
+    tok = tokenizer.load(synth_cfg.tokenizer_path, 50)
+    inputs = transforms.InputTransform(mcfg, registry, tok)
+    ob = {"images": [ep.images[c][0] for c in spec.cameras], "instruction": ep.text, "proprio": raw}
+    o, doms = inputs([{**ob, "domain": spec.name}])
     assert o.images.shape == (1, 3, IMAGE, IMAGE, 3) and o.image_mask.tolist() == [[True, True, True]]
     train = samples.finalize(
-        samples.frame_sample(ep, 0, spec, chunk_len=30, text_ids=obs["text_ids"][0]), image_size=IMAGE, num_views=3
+        samples.frame_sample(ep, 0, spec, chunk_len=30, text_ids=o.text_ids[0]), image_size=IMAGE, num_views=3
     )
     np.testing.assert_array_equal(o.images[0], train["images"])
+    np.testing.assert_array_equal(o.text_ids[0], tok.encode(ep.text))
+    np.testing.assert_allclose(o.proprio[0], rlds.standardize_proprio(spec, raw), atol=1e-6)  # the reader's path
     assert o.proprio[0, 9] == 1.0  # raw gripper 0 = closed for this robot (gripper_invert)
-    assert o.domain_id.tolist() == [spec.domain_id] and o.text_ids.shape == (1, 50)
+    assert o.domain_id.tolist() == [spec.domain_id] and o.text_ids.shape == (1, 50) and doms[0].name == spec.name
 
 
 def test_epoch_shuffle_and_describe(synth_cfg):

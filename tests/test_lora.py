@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from training_fixtures import make_setup, micro_config
 
-from xvla_jax import checkpoint
+from xvla_jax import checkpoint, loading
 from xvla_jax.training import fake_data, lora, state, step
 
 
@@ -86,21 +86,25 @@ def test_lora_trains_adapters_and_full_modules_only(lora_run):
 
 def test_adapters_only_checkpoint_merges_with_base(lora_run, tmp_path):
     s, st, base, _ = lora_run
-    checkpoint.save_inference(str(tmp_path / "base"), 0, base, {"source": "convert"})
+    model = s.model_cfg.to_dict()
+    checkpoint.save_inference(str(tmp_path / "base"), 0, base, {"source": "convert", "model": model})
     meta = {
+        "model": model,
         "lora": {
             "rank": 8,
             "alpha": 16.0,
             "adapters_only": True,
             "base": {"workdir": str(tmp_path / "base"), "step": 0},
-        }
+        },
     }
     checkpoint.save_inference(str(tmp_path / "ad"), 2, lora.adapter_params(st.params), meta)
-    merged, m = checkpoint.restore_params(str(tmp_path / "ad"))
+    adapters, _ = checkpoint.restore_params(str(tmp_path / "ad"))  # storage returns the item as saved
+    assert set(adapters) == {"lora", "model"}
+    merged = loading.load(str(tmp_path / "ad")).params  # the model's params: merged with the recorded base
     want = jax.device_get(state.model_params(s, st))
     for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(merged)):
         np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-7)
     # with target shardings (what eval/serving pass) the merged params land in them
-    placed, _ = checkpoint.restore_params(str(tmp_path / "ad"), shardings=s.model_param_shardings)
+    placed = loading.load(str(tmp_path / "ad"), place=lambda *_: s.model_param_shardings).params
     k = placed["transformer"]["vlm_proj"]["kernel"]
     assert k.sharding == s.model_param_shardings["transformer"]["vlm_proj"]["kernel"]

@@ -42,7 +42,7 @@ RAW_STATES = {  # raw robot state in each synthetic domain's native layout
 def test_policy_on_trained_checkpoint(trained):
     from xvla_jax import checkpoint, policy
     from xvla_jax.data import config as data_config
-    from xvla_jax.data import samples
+    from xvla_jax.data import images, normalize, rlds, tokenizer
     from xvla_jax.models import config as model_config
     from xvla_jax.models import xvla
 
@@ -68,21 +68,21 @@ def test_policy_on_trained_checkpoint(trained):
         a = pol.predict(ob, seed=0)
         assert a.shape == (30, 20) and np.all(np.isfinite(a)), spec.name
         np.testing.assert_array_equal(a, pol.predict(ob, seed=0))
-        # preprocessing = the data pipeline's serving-side builder (standardization with the domain's options)
+        # preprocessing = the training pipeline's steps: resize (data.images), the reader's proprio
+        # standardization (rlds.standardize_proprio), the run's tokenizer
         obs, _ = pol.preprocess([ob])
-        want = samples.make_observation(
-            views,
-            ob["instruction"],
-            ob["proprio"],
-            spec,
-            tokenizer_path=os.path.join(trained, meta["tokenizer"]),
-            image_size=model.cfg.image_size,
-            num_views=model.cfg.num_views,
-            text_len=model.cfg.text_len,
-            stats=pol.domains[spec.name].stats,
-        )
-        for k, v in want.items():
-            np.testing.assert_allclose(getattr(obs, k), v, atol=1e-6, err_msg=f"{spec.name}: {k}")
+        s = model.cfg.image_size
+        for v, img in enumerate(views):
+            np.testing.assert_array_equal(obs.images[0, v], images.preprocess(img, s), err_msg=f"{spec.name}: view {v}")
+        assert obs.image_mask[0].tolist() == [v < len(views) for v in range(model.cfg.num_views)]
+        tok = tokenizer.Tokenizer(os.path.join(trained, meta["tokenizer"]), model.cfg.text_len)
+        np.testing.assert_array_equal(obs.text_ids[0], tok.encode(ob["instruction"]))
+        want = rlds.standardize_proprio(spec, np.asarray(ob["proprio"], np.float64))
+        if spec.normalize_mode:
+            st = pol.domains[spec.name].stats["proprio"]
+            want = normalize.normalize(want, st, normalize.default_mask(spec.action_mode, spec.real_action_dim))
+        np.testing.assert_allclose(obs.proprio[0], want, atol=1e-6, err_msg=f"{spec.name}: proprio")
+        assert obs.domain_id.tolist() == [spec.domain_id]
         ref = np.asarray(sample_fn(jax.random.key(0), jax.tree.map(jnp.asarray, obs)))[0]
         np.testing.assert_allclose(a, ref, rtol=1e-5, atol=1e-5, err_msg=spec.name)
 

@@ -19,7 +19,7 @@ from policy_fixtures import save_checkpoint, tiny_ckpt, tiny_policy  # noqa: F40
 from training_fixtures import micro_config, train_config
 
 from xvla_jax import checkpoint, train, user_errors
-from xvla_jax.training import config_values, workdir_lock
+from xvla_jax.training import config_values, data_setup, evaluation, experiment, workdir_lock
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -286,11 +286,11 @@ def test_eval_uses_a_short_remainder_and_refuses_nothing(tmp_path):
 
     host = [np.asarray(b.actions) for b in batches()]
     assert [len(a) for a in host] == [4]
-    res = train.evaluate(setup, fake_eval_fn, None, batches(), {cfg.domains[0].domain_id: "d"}, 0, batch_size=8)
+    res = evaluation.evaluate(setup, fake_eval_fn, None, batches(), {cfg.domains[0].domain_id: "d"}, 0, batch_size=8)
     assert seen == [8]  # padded to the compiled size
     assert res["d"] == pytest.approx(float(np.abs(host[0]).mean(axis=(1, 2)).mean()), rel=1e-6)
     with pytest.raises(ValueError, match="nothing to evaluate: no held-out samples"):
-        train.evaluate(setup, fake_eval_fn, None, [], {}, 0, batch_size=8)
+        evaluation.evaluate(setup, fake_eval_fn, None, [], {}, 0, batch_size=8)
 
 
 # ----------------------------------------------------------------------------------------------- skip counts
@@ -398,7 +398,8 @@ def test_own_dataset_from_the_command_line(skip_dataset, tmp_path):
         c = train_config(
             fake_data=False, **{"data.domains_json": value, "data.tokenizer_path": tok, "synthetic.dir": "synthetic"}
         )
-        dcfg = train.data_config(c, train.model_config(c), str(tmp_path))
+        exp = experiment.from_config(c)
+        dcfg = data_setup.resolve(exp.data, exp.model, exp.seed, str(tmp_path))
         assert [(d.name, d.domain_id, d.standardize) for d in dcfg.domains] == [("mine", 1, "ee_quat")]
         assert dcfg.tokenizer_path == tok and not os.path.exists(tmp_path / "synthetic")  # no synthetic set
     for bad, msg in (
@@ -408,7 +409,7 @@ def test_own_dataset_from_the_command_line(skip_dataset, tmp_path):
         ("[]", "non-empty list"),
     ):
         with pytest.raises((ValueError, FileNotFoundError), match=msg):
-            train.domains_from_json(bad)
+            data_setup.domains_from_json(bad)
 
 
 # ----------------------------------------------------------------------------------------------- server

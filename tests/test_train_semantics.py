@@ -1,4 +1,4 @@
-"""Start-up semantics of `xvla_jax.train`: auto tokenizer, chunk_len from the model, vocabulary range, LR notice."""
+"""Start-up semantics of a training run: auto tokenizer, chunk_len from the model, vocabulary range, LR notice."""
 
 from __future__ import annotations
 
@@ -11,8 +11,7 @@ import pytest
 from training_fixtures import micro_config, train_config
 
 from tests import data_fixtures as F
-from xvla_jax import train
-from xvla_jax.training import fake_data, optimizer
+from xvla_jax.training import data_setup, experiment, fake_data, optimizer, run_meta
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -23,9 +22,14 @@ def _synth_config(**over):
     return train_config(**{"fake_data": False, "data.domains": domains, "data.tokenizer_path": "", **over})
 
 
+def _resolve(config, workdir: str):
+    exp = experiment.from_config(config)
+    return data_setup.resolve(exp.data, exp.model, exp.seed, workdir)
+
+
 def test_auto_tokenizer_from_instructions_and_chunk_len_from_the_model(tmp_path):
     mcfg = micro_config(transformer={"num_actions": 6})
-    dcfg = train.data_config(_synth_config(), mcfg, str(tmp_path))
+    dcfg = _resolve(_synth_config(model=mcfg.to_dict()), str(tmp_path))
     assert dcfg.chunk_len == 6
     assert dcfg.tokenizer_path == str(tmp_path / "auto_tokenizer")
     from xvla_jax.data import tokenizer
@@ -36,17 +40,25 @@ def test_auto_tokenizer_from_instructions_and_chunk_len_from_the_model(tmp_path)
 
 
 def test_chunk_len_mismatch_fails_at_start_up(tmp_path):
-    c = _synth_config()
+    c = _synth_config(model=micro_config(transformer={"num_actions": 4}).to_dict())
     with c.unlocked():
         c.data.chunk_len = 30
     with pytest.raises(ValueError, match="chunk_len=30 != model.transformer.num_actions=4"):
-        train.data_config(c, micro_config(transformer={"num_actions": 4}), str(tmp_path))
+        _resolve(c, str(tmp_path))
+
+
+def test_model_owned_sizes_under_data_are_refused(tmp_path):
+    c = _synth_config()
+    with c.unlocked():
+        c.data.image_size = 32
+    with pytest.raises(ValueError, match=r"config.data sets \['image_size'\], which the model owns"):
+        experiment.from_config(c)
 
 
 def test_text_ids_out_of_the_model_vocabulary_fail_loudly(tmp_path):
     small = micro_config(encoder={"kind": "patch_text", "size": "tiny", "vocab_size": 8})
     with pytest.raises(ValueError, match="has 1[0-9] tokens but the model's token embedding has 8 rows"):
-        train.data_config(_synth_config(), small, str(tmp_path))
+        _resolve(_synth_config(model=small.to_dict()), str(tmp_path))
     assert fake_data.vocab_size(small) == 8
     batch = next(fake_data.FakeIterator(small, 4))
     assert int(np.max(batch.observation.text_ids)) < 8  # fake data draws below the model's vocabulary
@@ -55,13 +67,13 @@ def test_text_ids_out_of_the_model_vocabulary_fail_loudly(tmp_path):
 def test_schedule_notice_on_resume():
     ocfg = optimizer.from_dict({"lr": 1e-3, "use_cosine_decay": True, "total_steps": 200})
     prev = {"num_steps": 100, "optimizer": {"lr": 1e-3, "use_cosine_decay": True, "total_steps": 0}}
-    msg = train.schedule_notice(prev, None, ocfg)
+    msg = run_meta.schedule_notice(prev, ocfg)
     assert "total_steps 100 -> 200" in msg and "LR schedule changed" in msg
     same = {"num_steps": 200, "optimizer": {"lr": 1e-3, "use_cosine_decay": True, "total_steps": 0}}
-    assert train.schedule_notice(same, None, ocfg) is None
+    assert run_meta.schedule_notice(same, ocfg) is None
     const = optimizer.from_dict({"lr": 1e-3, "total_steps": 200})  # a constant LR has no length to change
-    assert train.schedule_notice({"num_steps": 100, "optimizer": {"lr": 1e-3}}, None, const) is None
-    assert "lr 0.01 -> 0.001" in train.schedule_notice({"num_steps": 200, "optimizer": {"lr": 1e-2}}, None, const)
+    assert run_meta.schedule_notice({"num_steps": 100, "optimizer": {"lr": 1e-3}}, const) is None
+    assert "lr 0.01 -> 0.001" in run_meta.schedule_notice({"num_steps": 200, "optimizer": {"lr": 1e-2}}, const)
 
 
 @pytest.mark.slow
@@ -88,6 +100,7 @@ def test_sim_fetch_config_builds_typed():
     from configs import sim_fetch
 
     c = sim_fetch.get_config("chunk=4,image=32")
-    mcfg = train.model_config(c)
+    exp = experiment.from_config(c)
+    mcfg = exp.model
     assert (mcfg.transformer.num_actions, mcfg.action_mode, mcfg.real_action_dim, mcfg.image_size) == (4, "auto", 4, 32)
-    assert c.data.tokenizer_path == "" and train.optimizer_config(c).schedule.use_cosine_decay
+    assert c.data.tokenizer_path == "" and exp.optimizer.schedule.use_cosine_decay

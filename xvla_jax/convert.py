@@ -24,8 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from xvla_jax import checkpoint
 from xvla_jax.models import config as _config
 from xvla_jax.models import hf_config, weights
+from xvla_jax.models.weights import convert_tensors  # the library half; kept here under its old name
 
 TOKENIZER_FILES = (
     "tokenizer.json",
@@ -157,32 +159,6 @@ def preprocessor_image_size(directory: str) -> int | None:
     return None
 
 
-def convert_tensors(
-    tensors: Mapping[str, np.ndarray],
-    cfg: _config.XVLAConfig,
-    *,
-    where: str = "checkpoint",
-    layout: str | None = None,
-    prefix: str | None = None,
-) -> tuple[dict[str, Any], dict[str, str]]:
-    """(params as our nested dict of float32 numpy arrays, {"layout", "prefix"}); raises ConversionError."""
-    from flax import nnx
-
-    from xvla_jax.models import xvla
-
-    if layout is None:
-        layout, detected = weights.detect_layout(tensors.keys())
-        prefix = detected if prefix is None else prefix
-    elif prefix is None:  # forced layout: still take the root prefix from the keys
-        prefix = "model." if any(k.startswith("model.") for k in tensors) else ""
-    abstract = nnx.to_pure_dict(nnx.state(xvla.abstract(cfg), nnx.Param))
-    shapes = weights.param_shapes(abstract)
-    rules = weights.xvla_rules(cfg, layout, prefix)
-    weights.check_rules(rules, shapes)
-    params = weights.to_params(tensors, rules, shapes, ignore=weights.ignorable(cfg, layout, prefix), where=where)
-    return params, {"layout": layout, "prefix": prefix}
-
-
 def domains_meta(cfg: _config.XVLAConfig) -> dict[str, dict[str, Any]]:
     """The released domain table, for a model whose domain table is large enough."""
     k = cfg.transformer.num_domains
@@ -202,8 +178,6 @@ def domains_meta(cfg: _config.XVLAConfig) -> dict[str, dict[str, Any]]:
 
 def write(out: str, step: int, params: Mapping[str, Any], meta: Mapping[str, Any]) -> None:
     """Orbax `<out>/checkpoints/<step>/{params, meta}` through the shared checkpoint module."""
-    from xvla_jax import checkpoint
-
     checkpoint.save_inference(out, step, params, dict(meta))
 
 
@@ -260,8 +234,6 @@ def main(argv: list[str] | None = None) -> int:
             domains = json.load(f)
     else:
         domains = domains_meta(cfg)
-    from xvla_jax import checkpoint
-
     meta = {
         "model": cfg.to_dict(),
         "data": None,

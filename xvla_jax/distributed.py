@@ -98,3 +98,19 @@ def is_main_process() -> bool:
     import jax
 
     return jax.process_index() == 0
+
+
+def say(msg: str) -> None:
+    """Print a start-up / progress line once (process 0)."""
+    if is_main_process():
+        print(msg, flush=True)
+
+
+def barrier(name: str) -> None:
+    """Wait for every process (a no-op for one): after process 0 wrote files the others read."""
+    import jax
+
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)

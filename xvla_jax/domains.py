@@ -61,6 +61,22 @@ class Domain:
             standardize_kwargs=dict(st_kw),
         )
 
+    @classmethod
+    def from_spec(cls, spec: Any, stats: Mapping[str, Any] | None = None) -> Domain:
+        """The entry training records for a data `DomainSpec` (`stats`: its statistics, needed when normalized)."""
+        return cls.from_meta(
+            spec.name,
+            {
+                "domain_id": spec.domain_id,
+                "action_mode": spec.action_mode,
+                "real_action_dim": spec.real_action_dim,
+                "normalize": spec.normalize_mode,
+                "stats": stats,
+                "standardize": spec.standardize,
+                "standardize_kwargs": dict(spec.standardize_kwargs),
+            },
+        )
+
     def action_dim(self, model_dim: int) -> int:
         return self.real_action_dim if self.action_mode == "auto" else model_dim
 
@@ -105,7 +121,10 @@ class Registry(Mapping[str, Domain]):
             i = _as_id(domain) if not isinstance(domain, str) else None
             if i is not None and 0 <= i < k:
                 return Domain(
-                    name=str(i), domain_id=i, action_mode=self._cfg.action_mode, real_action_dim=self._cfg.real_action_dim
+                    name=str(i),
+                    domain_id=i,
+                    action_mode=self._cfg.action_mode,
+                    real_action_dim=self._cfg.real_action_dim,
                 )
             raise UnknownDomainError(
                 f"unknown domain {domain!r}: this checkpoint has no domain registry, so domain "

@@ -17,8 +17,41 @@ import argparse
 import json
 import os
 import sys
+from collections.abc import Mapping
+from typing import Any
 
 import jax
+import numpy as np
+
+from xvla_jax import distributed, user_errors
+from xvla_jax import loading as _loading
+from xvla_jax import sharding as _sharding
+from xvla_jax.data import config as _data_config
+from xvla_jax.data import normalize as _normalize
+from xvla_jax.data import pipeline as _pipeline
+from xvla_jax.models import config as _model_config
+from xvla_jax.training import data_setup as _data_setup
+from xvla_jax.training import evaluation as _evaluation
+from xvla_jax.training import experiment as _experiment
+from xvla_jax.training import optimizer as _optimizer
+from xvla_jax.training import state as _state
+from xvla_jax.training import step as _step
+
+
+def _eval_setup(mcfg: _model_config.XVLAConfig, cfg: Mapping[str, Any], mesh) -> _state.Setup:
+    """The sharded setup of the run's model on `mesh` (default: a data-parallel mesh of the run's devices),
+    with the run's sharding rules (`meta["config"]`); the optimizer is never used."""
+    if mesh is None:
+        n = int(cfg.get("mesh_devices") or 0)
+        mesh = _sharding.make_mesh([("data", -1)], devices=jax.devices()[:n] if n else None)
+    return _state.setup(
+        mcfg,
+        _optimizer.OptimizerConfig(),
+        mesh,
+        [tuple(r) for r in cfg.get("sharding_rules", _sharding.DEFAULT_RULES)],
+        min_bytes=int(cfg.get("sharding_min_bytes", _sharding.DEFAULT_MIN_BYTES)),
+        replicate=cfg.get("sharding_replicate", _sharding.DEFAULT_REPLICATE),
+    )
 
 
 def evaluate_workdir(
@@ -31,86 +64,37 @@ def evaluate_workdir(
     mesh=None,
 ) -> dict:
     """`{"step": N, "l1": {domain: x, "mean": x}}` for a checkpoint in `workdir`."""
-    from xvla_jax import checkpoint as _checkpoint
-    from xvla_jax import sharding as _sharding
-    from xvla_jax import train as _train
-    from xvla_jax.models import config as _model_config
-    from xvla_jax.training import optimizer as _optimizer
-    from xvla_jax.training import state as _state
-    from xvla_jax.training import step as _step
+    setups: list[_state.Setup] = []
 
-    if not os.path.isdir(_checkpoint.checkpoint_dir(workdir)):
-        raise FileNotFoundError(f"no checkpoints under {_checkpoint.checkpoint_dir(workdir)}")
-    with _checkpoint.Manager(workdir, read_only=True) as m:
-        steps = sorted(m.all_steps(), reverse=True)
-        if not steps:
-            raise FileNotFoundError(f"no complete checkpoint in {m.directory}")
-        if step is not None and step not in steps:
-            raise FileNotFoundError(f"checkpoint step {step} not in {m.directory}; available: {sorted(steps)}")
+    def place(mcfg, meta, state):  # the params land in the eval setup's shardings (the last call: the step loaded)
+        del state
+        setups.append(_eval_setup(mcfg, meta.get("config") or {}, mesh))
+        return setups[-1].model_param_shardings
 
-        def load(s: int):  # meta -> model/mesh -> params of step s; a damaged step raises CheckpointDamagedError
-            meta = m.meta(s)
-            cfg = meta.get("config") or {}
-            mcfg = _model_config.XVLAConfig.from_dict(meta["model"])
-            msh = mesh
-            if msh is None:
-                n = int(cfg.get("mesh_devices") or 0)
-                msh = _sharding.make_mesh([("data", -1)], devices=jax.devices()[:n] if n else None)
-            rules = [tuple(r) for r in cfg.get("sharding_rules", _sharding.DEFAULT_RULES)]
-            setup = _state.setup(
-                mcfg,
-                _optimizer.OptimizerConfig(),
-                msh,
-                rules,
-                min_bytes=int(cfg.get("sharding_min_bytes", _sharding.DEFAULT_MIN_BYTES)),
-                replicate=cfg.get("sharding_replicate", _sharding.DEFAULT_REPLICATE),
-            )
-            params, meta = _checkpoint.restore_step_params(m, workdir, s, setup.model_param_shardings)
-            return s, meta, cfg, mcfg, setup, params
-
-        step, meta, cfg, mcfg, setup, params = _checkpoint.newest_restorable(
-            m, [step] if step is not None else steps, load, explicit=step is not None
-        )
+    loaded = _loading.load(workdir, step, place=place)
+    setup, meta, mcfg = setups[-1], loaded.meta, loaded.cfg
+    cfg = meta.get("config") or {}
+    seed = int(cfg.get("seed", 0))
     ev = cfg.get("eval", {})
     batch_size = int(batch_size or ev.get("batch_size", 8))
     num_batches = int(num_batches or ev.get("num_batches", 4) or 4)
     if batch_size % setup.mesh.size:
         batch_size = max(setup.mesh.size, batch_size - batch_size % setup.mesh.size)
+    local = batch_size // jax.process_count()
     eval_fn = _step.compile_eval_step(setup, batch_size, num_steps=num_steps)
-    if meta.get("data") is not None:
-        from xvla_jax.data import config as _data_config
-        from xvla_jax.data import pipeline
-
-        dcfg = _data_config.DataConfig.from_dict(meta["data"])
-        names = {d.domain_id: d.name for d in dcfg.domains}
-        batches = pipeline.make_eval_iterator(
-            dcfg,
-            batch_size=batch_size // jax.process_count(),
-            max_batches=num_batches,
-            process_index=jax.process_index(),
-            process_count=jax.process_count(),
-            frames_per_episode=ev.get("frames_per_episode"),
-            drop_remainder=False,
-        )
-    else:
-        from xvla_jax.training import fake_data
-
-        it = fake_data.FakeIterator(
-            mcfg,
-            batch_size // jax.process_count(),
-            seed=int(cfg.get("seed", 0)) + 10_000,
-            process_index=jax.process_index(),
-            process_count=jax.process_count(),
-        )
-        batches = [next(it) for _ in range(num_batches)]
-        names = {i: f"domain_{i}" for i in range(mcfg.transformer.num_domains)}
-    batches = list(batches)  # read once: the model and the baselines score the same samples
-    l1 = _train.evaluate(
-        setup, eval_fn, params, batches, names, int(cfg.get("seed", 0)), batch_size=batch_size // jax.process_count()
+    evc = _experiment.EvalConfig(
+        batch_size=batch_size,
+        num_batches=num_batches,
+        num_steps=num_steps,
+        frames_per_episode=ev.get("frames_per_episode"),  # None (a run without an eval config): the data's
     )
-    res = {"step": int(step), "l1": l1}
-    if meta.get("data") is not None:
-        res["baselines"] = baseline_l1(batches, dcfg, pipeline.domain_stats(dcfg), mcfg)
+    dcfg = _data_config.DataConfig.from_dict(meta["data"]) if meta.get("data") is not None else None
+    names = _data_setup.domain_names(mcfg, dcfg)
+    batches = list(_data_setup.eval_iterator(evc, mcfg, dcfg, local, seed=seed))  # read once: model + baselines
+    l1 = _evaluation.evaluate(setup, eval_fn, loaded.params, batches, names, seed, batch_size=local)
+    res = {"step": loaded.step, "l1": l1}
+    if dcfg is not None:
+        res["baselines"] = baseline_l1(batches, dcfg, _pipeline.domain_stats(dcfg), mcfg)
     return res
 
 
@@ -120,10 +104,6 @@ def baseline_l1(batches, dcfg, stats: dict, mcfg) -> dict[str, dict[str, float]]
     hold_pose: the current proprio repeated over the chunk (absolute domains; it must share the action layout),
     a zero command for `action_kind="delta"` domains. mean_chunk: the training mean action at every step.
     """
-    import numpy as np
-
-    from xvla_jax.data import normalize as _normalize
-
     specs = {d.domain_id: d for d in dcfg.domains}
     sums: dict[str, dict[str, float]] = {"hold_pose": {}, "mean_chunk": {}}
     counts: dict[str, int] = {}
@@ -174,14 +154,10 @@ def main(argv=None) -> dict:
             p.error(f"--{name.replace('_', '-')}={v}: expected >= 1")
     if not os.path.isdir(a.workdir):
         p.error(f"--workdir {a.workdir} does not exist")
-    from xvla_jax import user_errors
-
     return user_errors.run(lambda: _run(a), prog="xvla_jax.eval", debug=a.debug)
 
 
 def _run(a: argparse.Namespace) -> dict:
-    from xvla_jax import distributed
-
     distributed.initialize()
     res = evaluate_workdir(a.workdir, a.step, batch_size=a.batch_size, num_batches=a.num_batches, num_steps=a.num_steps)
     if jax.process_index() == 0:

@@ -20,16 +20,24 @@ import os
 import sys
 import time
 
+import jax
+from absl import app, flags
+from ml_collections import config_flags
+
+from xvla_jax import sharding as _sharding
+from xvla_jax.models import xvla as _xvla
+from xvla_jax.training import experiment as _experiment
+from xvla_jax.training import run_state as _run_state
+from xvla_jax.training import step as _step
+
 
 def _set_fake_devices(n: int) -> None:
     """Must run before the first JAX operation."""
     os.environ["JAX_PLATFORMS"] = "cpu"
-    flags = " ".join(
+    kept = " ".join(
         f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")
     )
-    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
-    import jax
-
+    os.environ["XLA_FLAGS"] = f"{kept} --xla_force_host_platform_device_count={n}".strip()
     jax.config.update("jax_platforms", "cpu")
     try:
         jax.config.update("jax_num_cpu_devices", n)
@@ -43,28 +51,11 @@ def _set_fake_devices(n: int) -> None:
 
 def plan(config, mesh_axes, batch_size: int) -> dict:
     """Param counts + per-device memory of the AOT-compiled train step (call after the devices exist)."""
-    from xvla_jax import sharding as _sharding
-    from xvla_jax import train as _train
-    from xvla_jax.models import xvla as _xvla
-    from xvla_jax.training import state as _state
-    from xvla_jax.training import step as _step
-
-    mcfg = _train.model_config(config)
-    ocfg = _train.optimizer_config(config)
+    exp = _experiment.from_config(config)
+    mcfg = exp.model
     mesh = _sharding.make_mesh(mesh_axes)
-    rules = [tuple(r) for r in config.sharding_rules]
-    _sharding.check_batch_size(batch_size, mesh, rules)
-    split, _ = _train._split_for(config, mcfg)
-    s = _state.setup(
-        mcfg,
-        ocfg,
-        mesh,
-        rules,
-        activation_rules=[tuple(r) for r in config.activation_rules],
-        min_bytes=int(config.sharding_min_bytes),
-        replicate=list(config.sharding_replicate),
-        split=split,
-    )
+    _sharding.check_batch_size(batch_size, mesh, list(exp.mesh.rules))
+    s, _ = _run_state.make_setup(exp, mesh)
     counts = _xvla.param_counts(_xvla.abstract(mcfg), depth=2)
     t0 = time.time()
     compiled = _step.lower_train_step(s, batch_size).compile()
@@ -93,8 +84,6 @@ def plan(config, mesh_axes, batch_size: int) -> dict:
 
 
 def _leaves(tree):
-    import jax
-
     return jax.tree.leaves(tree)
 
 
@@ -106,8 +95,6 @@ def main(argv) -> dict:
     from absl import flags
 
     cfg = flags.FLAGS.config
-    from xvla_jax import sharding as _sharding
-
     axes = _sharding.parse_mesh_arg(flags.FLAGS.mesh) if flags.FLAGS.mesh else [tuple(a) for a in cfg.mesh]
     fixed = _sharding.mesh_size(axes)
     if fixed is None:
@@ -139,9 +126,6 @@ def main(argv) -> dict:
 
 
 if __name__ == "__main__":
-    from absl import app, flags
-    from ml_collections import config_flags
-
     config_flags.DEFINE_config_file(
         "config", None, "experiment config file (configs/<name>.py[:<arg>])", lock_config=True
     )

@@ -2,7 +2,7 @@
 
     loaded = loading.load("runs/demo")                                 # the newest step that restores
     loaded = loading.load("runs/demo/checkpoints/1200", mesh=mesh, dtype="bfloat16")
-    loaded.cfg, loaded.meta, loaded.step, loaded.params, loaded.graphdef, loaded.state, loaded.tokenizer()
+    loaded.cfg, loaded.meta, loaded.step, loaded.params, loaded.state, loaded.model(), loaded.tokenizer()
 
 One open of the checkpoint manager per load: the step is picked (`checkpoint.select_steps`; without a step, a
 damaged newer one is skipped with a warning, and a damaged requested step names the intact ones), its meta gives
@@ -50,6 +50,10 @@ class Loaded:
     def params(self) -> dict:
         """The model's pure param dict."""
         return nnx.to_pure_dict(self.state)
+
+    def model(self) -> _xvla.XVLA:
+        """The model itself (graph + restored params), e.g. for eager use in notebooks and plots."""
+        return nnx.merge(self.graphdef, self.state)
 
     def tokenizer(self, path: str | None = None) -> _tokenizer.Tokenizer:
         """The run's tokenizer (meta["tokenizer"], relative to the workdir), or the one at `path`."""

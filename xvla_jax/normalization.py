@@ -36,9 +36,7 @@ def proprio(x: np.ndarray, domain: Domain, dim: int, where: str = "") -> np.ndar
             raise PolicyInputError(str(e)) from None
     elif x.shape[0] != dim:
         want = f"[{dim}] (aligned)" + (f" or [{raw}] (raw {st})" if raw else "")
-        raise PolicyInputError(
-            f"{where}proprio: expected shape {want} for domain {domain.name!r}, got {list(x.shape)}"
-        )
+        raise PolicyInputError(f"{where}proprio: expected shape {want} for domain {domain.name!r}, got {list(x.shape)}")
     x = np.asarray(x, np.float32)
     if domain.normalize:
         x = _normalize.normalize(x, domain.stats["proprio"], _mask(domain), domain.normalize)

@@ -28,6 +28,13 @@ from typing import Any
 
 import numpy as np
 
+from xvla_jax import checkpoint as _checkpoint
+from xvla_jax import loading as _loading
+from xvla_jax import normalization as _normalization
+from xvla_jax.data import config as _dconfig
+from xvla_jax.data import pipeline
+from xvla_jax.domains import Domain
+
 LINKS_FILE = "plot_links.json"
 MAX_GIFS = 24
 EE6D_NAMES = [f"{a}{n}" for a in ("", "R.") for n in ("x", "y", "z", "r0", "r1", "r2", "r3", "r4", "r5", "grip")]
@@ -240,17 +247,8 @@ SampleFn = Callable[[Any, int], np.ndarray]  # (Batch, seed) -> sampled chunks [
 
 def restore(workdir: str, step: int | None):
     """(model, meta) of a checkpoint on the first device."""
-    from flax import nnx
-
-    from xvla_jax import checkpoint as _checkpoint
-    from xvla_jax.models import config as _mconfig
-    from xvla_jax.models import xvla as _xvla
-
-    pure, meta = _checkpoint.restore_params(workdir, step)
-    cfg = _mconfig.XVLAConfig.from_dict(meta["model"])
-    graphdef, state = nnx.split(_xvla.abstract(cfg), nnx.Param)
-    nnx.replace_by_pure_dict(state, pure)
-    return nnx.merge(graphdef, state), meta
+    loaded = _loading.load(workdir, step)
+    return loaded.model(), loaded.meta
 
 
 def sampler(model, num_steps: int = 10) -> SampleFn:
@@ -262,10 +260,6 @@ def sampler(model, num_steps: int = 10) -> SampleFn:
 
 def chunk_section(meta: Mapping, sample: SampleFn, out_dir: str, *, samples: int, seeds: int, max_dims: int):
     """One chunks_<domain>.png per domain with held-out samples; returns ([png names], {domain: numbers})."""
-    from xvla_jax.data import config as _dconfig
-    from xvla_jax.data import pipeline
-    from xvla_jax.data import samples as _samples
-
     dcfg = _dconfig.DataConfig.from_dict(meta["data"])
     stats = meta.get("stats") or {}
     pngs, numbers = [], {}
@@ -275,10 +269,9 @@ def chunk_section(meta: Mapping, sample: SampleFn, out_dir: str, *, samples: int
             batch = next(pipeline.make_eval_iterator(one, batch_size=samples, frames_per_episode=samples))
         except (StopIteration, ValueError):
             continue  # no held-out episodes for this domain
-        truth = _samples.unnormalize_actions(np.asarray(batch.actions), spec, stats.get(spec.name))
-        preds = np.stack(
-            [_samples.unnormalize_actions(sample(batch, s), spec, stats.get(spec.name)) for s in range(seeds)]
-        )
+        dom = Domain.from_spec(spec, stats.get(spec.name))
+        truth = _normalization.actions(np.asarray(batch.actions), dom)
+        preds = np.stack([_normalization.actions(sample(batch, s), dom) for s in range(seeds)])
         dims = pick_dims(truth, np.asarray(batch.action_mask), max_dims)
         name = f"chunks_{spec.name}.png"
         nums = plot_chunks(
@@ -311,8 +304,6 @@ def main(argv=None) -> dict:
     if os.path.isfile(mpath):
         summary["curves"] = plot_curves(read_metrics(mpath), os.path.join(out, "curves.png"))
         sections.append(("Training curves", ["curves.png"], f"from {mpath}"))
-    from xvla_jax import checkpoint as _checkpoint
-
     if _checkpoint.latest_step(a.workdir) is not None:
         model, meta = restore(a.workdir, a.step)
         step = meta.get("step")

@@ -28,6 +28,10 @@ from typing import Any
 
 import numpy as np
 
+from xvla_jax import loading as _loading
+from xvla_jax.data import config as _dconfig
+from xvla_jax.data import pipeline
+
 FRESH = "(fresh row)"
 
 
@@ -45,8 +49,6 @@ def load_data_config(data: str) -> dict:
 
 def new_domain_config(data: Mapping[str, Any], meta: Mapping[str, Any], workdir: str, domain: str | None = None):
     """(DataConfig of the new domain, processed like the pretrained run, reading every episode of its split)."""
-    from xvla_jax.data import config as _dconfig
-
     doms = list(data.get("domains") or [])
     if domain is not None:
         doms = [d for d in doms if d.get("name") == domain]
@@ -78,8 +80,6 @@ def new_domain_config(data: Mapping[str, Any], meta: Mapping[str, Any], workdir:
 
 def shot_batches(dcfg, shots: int, frames: int) -> list:
     """`shots` batches of `frames` samples: the first episodes of the split, evenly spaced frames each."""
-    from xvla_jax.data import pipeline
-
     it = pipeline.make_eval_iterator(dcfg, batch_size=frames, frames_per_episode=frames, max_batches=shots)
     batches = list(it)
     if not batches:
@@ -128,9 +128,8 @@ def retrieve(
     out: str | None = None,
 ) -> dict:
     """Ranks the pretrained domains for the new domain; writes and returns the initialisation dict."""
-    from xvla_jax import plot as _plot
-
-    model, meta = _plot.restore(workdir, step)
+    loaded = _loading.load(workdir, step)
+    model, meta = loaded.model(), loaded.meta
     dcfg = new_domain_config(load_data_config(data), meta, workdir, domain)
     spec = dcfg.domains[0]
     trained = {n: int(d["domain_id"]) for n, d in (meta.get("domains") or {}).items()}

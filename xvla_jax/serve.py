@@ -21,7 +21,10 @@ import logging
 import os
 import sys
 
+from xvla_jax import policy as _policy
+from xvla_jax import user_errors
 from xvla_jax.serving import batching as _batching
+from xvla_jax.serving import server as _server
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -90,35 +93,18 @@ def describe_batching(cfg: _batching.BatchConfig | None) -> str:
     )
 
 
-def load_policy(path: str, step: int | None = None, **kwargs):
+def load_policy(path: str, step: int | None = None, **kwargs) -> _policy.Policy:
     """`Policy.from_checkpoint` of `step`, or of the newest step that restores (damaged newer ones skipped)."""
-    from xvla_jax import checkpoint as _checkpoint
-    from xvla_jax import policy as _policy
-
-    workdir, step = _policy.resolve_workdir(path, step)
-    with _checkpoint.Manager(workdir, read_only=True) as m:
-        steps = sorted(m.all_steps(), reverse=True)
-        if step is not None or not steps:  # nothing to fall back over: the policy's own errors
-            try:
-                return _policy.Policy.from_checkpoint(workdir, step, **kwargs)
-            except _checkpoint.CheckpointDamagedError as e:
-                raise _checkpoint.damaged_step_error(m, e) from e
-        return _checkpoint.newest_restorable(
-            m, steps, lambda s: _policy.Policy.from_checkpoint(workdir, s, **kwargs), explicit=False
-        )
+    return _policy.Policy.from_checkpoint(path, step, **kwargs)
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from xvla_jax import user_errors
-
     return user_errors.run(lambda: _run(args), prog="xvla_jax.serve", debug=args.debug)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from xvla_jax.serving import server as _server
-
     pol = load_policy(args.checkpoint, args.step, dtype=args.dtype, tokenizer=args.tokenizer, seed=args.seed)
     limits = _server.Limits(max_steps=args.max_steps)
     batching = batch_config(args)

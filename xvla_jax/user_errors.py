@@ -14,17 +14,17 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from xvla_jax import checkpoint as _checkpoint
+from xvla_jax.data import rlds as _rlds
+from xvla_jax.training import metrics as _metrics
+from xvla_jax.training import workdir_lock as _workdir_lock
+
 EXIT_USER_ERROR = 2
 DEBUG_ENV = "XVLA_DEBUG"
 
 
 def user_error_types() -> tuple[type[BaseException], ...]:
-    """Exception types reported as user errors (imported lazily: the CLI modules import this first)."""
-    from xvla_jax import checkpoint as _checkpoint
-    from xvla_jax.data import rlds as _rlds
-    from xvla_jax.training import metrics as _metrics
-    from xvla_jax.training import workdir_lock as _workdir_lock
-
+    """Exception types reported as user errors."""
     return (
         ValueError,
         KeyError,

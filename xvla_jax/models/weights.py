@@ -19,8 +19,10 @@ from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from flax import nnx
 
 from xvla_jax.models import config as _config
+from xvla_jax.models import xvla as _xvla
 from xvla_jax.models.florence import config as _fconfig
 
 LAYOUTS = ("official", "lerobot")
@@ -404,3 +406,25 @@ def from_params(params: Mapping[str, Any], rules: Sequence[Rule], *, tied: str =
         for k in keys:
             out[k] = t if k == keys[0] else t.copy()
     return out
+
+
+def convert_tensors(
+    tensors: Mapping[str, np.ndarray],
+    cfg: _config.XVLAConfig,
+    *,
+    where: str = "checkpoint",
+    layout: str | None = None,
+    prefix: str | None = None,
+) -> tuple[dict[str, Any], dict[str, str]]:
+    """(params as our nested dict of float32 numpy arrays, {"layout", "prefix"}); raises ConversionError."""
+    if layout is None:
+        layout, detected = detect_layout(tensors.keys())
+        prefix = detected if prefix is None else prefix
+    elif prefix is None:  # forced layout: still take the root prefix from the keys
+        prefix = "model." if any(k.startswith("model.") for k in tensors) else ""
+    abstract = nnx.to_pure_dict(nnx.state(_xvla.abstract(cfg), nnx.Param))
+    shapes = param_shapes(abstract)
+    rules = xvla_rules(cfg, layout, prefix)
+    check_rules(rules, shapes)
+    params = to_params(tensors, rules, shapes, ignore=ignorable(cfg, layout, prefix), where=where)
+    return params, {"layout": layout, "prefix": prefix}

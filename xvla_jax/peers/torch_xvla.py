@@ -21,6 +21,7 @@ import transformers
 
 from xvla_jax.models import action_space
 from xvla_jax.models import config as _config
+from xvla_jax.models import weights as _weights
 from xvla_jax.models.florence import config as _fconfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -224,12 +225,10 @@ def state_dict_numpy(model: XVLA) -> dict[str, np.ndarray]:
 
 def build(cfg: _config.XVLAConfig, seed: int = 0) -> tuple[XVLA, dict[str, Any]]:
     """(torch model with perturbed random weights, our params converted from its state dict)."""
-    from xvla_jax import convert
-
     torch.manual_seed(seed)
     model = XVLA(cfg)
     perturb(model)
-    params, how = convert.convert_tensors(state_dict_numpy(model), cfg)
+    params, how = _weights.convert_tensors(state_dict_numpy(model), cfg)
     if how["layout"] != "lerobot":
         raise AssertionError(f"converter detected layout {how}, expected lerobot")
     return model, params

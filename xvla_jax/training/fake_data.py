@@ -12,25 +12,17 @@ import json
 
 import jax
 import numpy as np
+from flax import nnx
 
 from xvla_jax import batch as _batch
+from xvla_jax import transforms as _transforms
 from xvla_jax.models import config as _config
+from xvla_jax.models import xvla as _xvla
 
 
 def vocab_size(cfg: _config.XVLAConfig) -> int | None:
     """Rows of the model's token embedding (the parameter whose leading logical axis is "vocab"), or None."""
-    from flax import nnx
-
-    from xvla_jax import sharding as _sharding
-    from xvla_jax.models import xvla as _xvla
-
-    _, params = nnx.split(_xvla.abstract(cfg), nnx.Param)
-    specs = _sharding.tree_paths(_sharding.logical_specs(params))
-    shapes = _sharding.tree_paths(nnx.to_pure_dict(params))
-    for path, spec in specs.items():
-        if spec and next(iter(spec)) == "vocab" and path in shapes:
-            return int(shapes[path].shape[0])
-    return None
+    return _transforms.vocab_rows(nnx.split(_xvla.abstract(cfg), nnx.Param)[1])
 
 
 def make_batch(
