@@ -193,7 +193,7 @@ def test_sigterm_during_data_setup_exits_cleanly(tmp_path, monkeypatch, capsys):
         time.sleep(5)  # the handler raises here, long before this ends
         raise AssertionError("SIGTERM did not stop the start-up")
 
-    monkeypatch.setattr(train, "train_iterator", iterator_then_sigterm)
+    monkeypatch.setattr(data_setup, "train_iterator", iterator_then_sigterm)
     out = train.main(train_config(), str(tmp_path))
     assert out["interrupted"] and out["step"] == 0
     assert "SIGTERM during start-up, before training began: exiting; nothing was lost (no checkpoint yet)" in (

@@ -11,7 +11,7 @@ import pytest
 from training_fixtures import micro_config, train_config
 
 from xvla_jax import checkpoint, train
-from xvla_jax.training import fake_data, metrics
+from xvla_jax.training import data_setup, fake_data, metrics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -98,7 +98,7 @@ class _PoisonedIterator(fake_data.FakeIterator):
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
     it = _PoisonedIterator(micro_config(), 8)
     it.bad = 2  # batch index 2 = step 3
-    monkeypatch.setattr(train, "train_iterator", lambda *a, **k: it)
+    monkeypatch.setattr(data_setup, "train_iterator", lambda *a, **k: it)
     with pytest.raises(metrics.NonFiniteError, match="at step 3"):
         train.main(train_config(num_steps=6), str(tmp_path))
     assert checkpoint.latest_step(str(tmp_path)) == 2
@@ -109,7 +109,7 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
 def test_sigterm_saves_and_exits(tmp_path, monkeypatch):
     it = _PoisonedIterator(micro_config(), 8)
     it.kill = 2  # SIGTERM while fetching the batch of step 3
-    monkeypatch.setattr(train, "train_iterator", lambda *a, **k: it)
+    monkeypatch.setattr(data_setup, "train_iterator", lambda *a, **k: it)
     out = train.main(train_config(num_steps=50, **{"checkpoint.every": 100}), str(tmp_path))
     assert out["step"] == 3 and checkpoint.latest_step(str(tmp_path)) == 3
 

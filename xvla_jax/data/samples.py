@@ -35,7 +35,7 @@ def frame_sample(
     text_ids: np.ndarray,
     norm: Mapping[str, Any] | None = None,
 ) -> dict:
-    """One training sample for frame `frame` (REFERENCE §3.5 resampling; `command_chunk` for delta actions)."""
+    """One training sample for frame `frame` (X-VLA's time resampling over the horizon; `command_chunk` for deltas)."""
     mask = action_mask(spec, chunk_len)
     if spec.action_kind == "delta":
         actions, valid = _resample.command_chunk(ep.traj, frame, chunk_len)
