@@ -7,6 +7,14 @@ holding that JSON object (`json_numpy.dumps(arr)`), inside an otherwise plain JS
 `decode` is the server side: it accepts that string, the object itself (clients that `json_numpy.patch()` the
 json module) or a nested list, and raises `WireFormatError` with the field name on anything malformed
 (bad base64, unsupported dtype, byte count not matching shape, too many bytes) instead of a numpy traceback.
+
+Speed (the server decodes two 256x256 images per request; `benchmarks/serve_latency.py`): a string in the exact
+layout `json.dumps` / `json_numpy.dumps` write (`{"__numpy__": "<base64>", ...}`) is not parsed as JSON a second
+time: the base64 is sliced out (it cannot hold a quote or a backslash) and only the short rest is parsed; any
+other layout takes the general path. With the `serve` extra (`pip install -e ".[serve]"`) `pybase64` (SIMD)
+decodes the base64 and `orjson` writes response bodies (`dumps_body`); without them the standard library does
+the same, slower. Request bodies stay with `json.loads`: it refuses deep nesting with a RecursionError, while
+orjson 3.8 crashes the process on ~200k nested brackets.
 """
 
 from __future__ import annotations
@@ -19,9 +27,20 @@ from typing import Any
 import numpy as np
 from numpy.lib import format as _npformat
 
+try:  # optional (the `serve` extra): ~40x faster base64 of large arrays, same strictness
+    import pybase64 as _b64
+except ImportError:  # pragma: no cover - exercised where the extra is absent
+    _b64 = base64
+try:  # optional (the `serve` extra): response bodies (we write them; requests are parsed by `json`)
+    import orjson as _orjson
+except ImportError:  # pragma: no cover
+    _orjson = None
+
 KEY = "__numpy__"
 # Plain numeric/bool dtypes only: object or structured dtypes from a request are refused.
 _KINDS = "biuf"
+# How json.dumps (default separators) starts a json-numpy string: the fast path's prefix.
+_PREFIX = '{"' + KEY + '": "'
 
 
 class WireFormatError(ValueError):
@@ -44,6 +63,41 @@ def _default(o: Any) -> Any:
 def dumps(obj: Any, **kw) -> str:
     """`json.dumps` with arrays (anywhere in `obj`) in json-numpy form; `dumps(arr)` is what X-VLA clients send."""
     return json.dumps(obj, default=_default, **kw)
+
+
+def dumps_body(obj: Any) -> bytes:
+    """A response (lists of floats, strings, ints) → JSON bytes; orjson writes the same numbers (shortest
+    round-trip repr of each float64) ~15x faster than `json.dumps` for an action chunk."""
+    if _orjson is not None:
+        return _orjson.dumps(obj, option=_orjson.OPT_SERIALIZE_NUMPY)
+    return json.dumps(obj, separators=(",", ":"), default=_tolist).encode()
+
+
+def _tolist(o: Any) -> Any:
+    if isinstance(o, (np.ndarray, np.generic)):
+        return o.tolist()
+    raise TypeError(f"Object of type {o.__class__.__name__} is not JSON serializable")
+
+
+def _split_string(value: str) -> dict | None:
+    """A json-numpy string in `json.dumps` layout → its object without parsing the base64 as JSON; None when the
+    layout differs (escapes, other key order, other separators): the caller then parses the whole string."""
+    if not value.startswith(_PREFIX):
+        return None
+    end = value.find('"', len(_PREFIX))
+    if end < 0 or value[end + 1 : end + 2] != ",":
+        return None
+    data = value[len(_PREFIX) : end]
+    if "\\" in data:  # a JSON escape inside the base64: let the JSON parser resolve it
+        return None
+    try:
+        rest = json.loads("{" + value[end + 2 :])
+    except (json.JSONDecodeError, RecursionError):
+        return None
+    if not isinstance(rest, dict) or KEY in rest:  # a duplicate key: JSON's last-one-wins needs the full parse
+        return None
+    rest[KEY] = data
+    return rest
 
 
 def _hook(d: dict) -> Any:
@@ -82,7 +136,7 @@ def _from_object(d: dict, field: str, max_bytes: int | None = None) -> np.ndarra
             f"{field}: array of shape {list(shape)} {dtype} is {n} bytes, over the limit of {max_bytes} bytes"
         )
     try:
-        raw = base64.b64decode(data, validate=True)
+        raw = _b64.b64decode(data, validate=True)
     except (binascii.Error, ValueError) as e:
         raise WireFormatError(f"{field}: '{KEY}' is not valid base64 ({e})") from None
     if len(raw) != n:
@@ -96,9 +150,12 @@ def _from_object(d: dict, field: str, max_bytes: int | None = None) -> np.ndarra
 def decode(value: Any, field: str, *, max_bytes: int | None = None) -> np.ndarray:
     """A request field → array: a json-numpy string, a json-numpy object, or a (nested) list of numbers."""
     if isinstance(value, (str, bytes)):
+        fast = _split_string(value) if isinstance(value, str) else None
+        if fast is not None:
+            return _from_object(fast, field, max_bytes)
         try:
             value = json.loads(value)
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
             raise WireFormatError(f"{field}: not a json-numpy string (invalid JSON: {e})") from None
     if isinstance(value, dict):
         return _from_object(value, field, max_bytes)

@@ -38,7 +38,7 @@ from typing import Any, Self
 
 import numpy as np
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
@@ -290,8 +290,10 @@ def create_app(
             f"decode;dur={1e3 * (t1 - t0):.2f}, preprocess;dur={pre:.2f}, queue;dur={info['queue_ms']:.2f}, "
             f"sample;dur={info['sample_ms']:.2f}, total;dur={total:.2f}, batch;desc={info['batch']}"
         )
-        body = {"actions": [a.tolist() for a in chunks]} if batched else {"action": chunks[0].tolist()}
-        return JSONResponse(body, headers={"Server-Timing": header})
+        # float64: the same numbers as the original server's `a.tolist()` (float32 values, shortest float64 repr)
+        chunks = [np.ascontiguousarray(a, dtype=np.float64) for a in chunks]
+        body = {"actions": chunks} if batched else {"action": chunks[0]}
+        return Response(_jn.dumps_body(body), media_type="application/json", headers={"Server-Timing": header})
 
     @app.post("/act")
     async def act_endpoint(request: Request):
