@@ -468,10 +468,14 @@ def train_state_item(state: _state.TrainState, lora: bool) -> dict:
     item = {"step": state.step, "rng": state.rng, "opt_state": state.opt_state}
     if lora:
         item["trainable"] = state.params
+    if state.ema:  # the `params` item holds the EMA (what eval/serving use); the optimizer's weights live here
+        item["online_params"] = state.params
     return item
 
 
 def params_item(config, setup, state):
+    if setup.ema_decay:
+        return state.ema
     if not config.lora.enabled:
         return state.params
     if config.lora.adapters_only:
@@ -613,6 +617,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
         min_bytes=int(config.sharding_min_bytes),
         replicate=list(config.sharding_replicate),
         split=split,
+        ema_decay=float(config.ema.decay),
     )
     counts = _xvla.param_counts(_xvla.abstract(mcfg), depth=2)
     _say(
@@ -656,7 +661,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, info, guard) -> dict
                 frozen=jax.device_put(frozen, setup.shardings.frozen),
             )
         else:
-            state = _state.TrainState(step=ts["step"], params=params, opt_state=ts["opt_state"], rng=ts["rng"])
+            ema, params = (params, ts["online_params"]) if setup.ema_decay else ({}, params)
+            state = _state.TrainState(step=ts["step"], params=params, opt_state=ts["opt_state"], rng=ts["rng"], ema=ema)
         _say(f"resumed from {mgr.directory}/{latest}")
         try:
             notice = schedule_notice(mgr.meta(latest).get("config"), config, ocfg)

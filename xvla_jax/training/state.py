@@ -20,6 +20,7 @@ from jax.sharding import Mesh
 from xvla_jax import sharding as _sharding
 from xvla_jax.models import config as _config
 from xvla_jax.models import xvla as _xvla
+from xvla_jax.training import ema as _ema
 from xvla_jax.training import optimizer as _optimizer
 from xvla_jax.training import schedule as _schedule
 
@@ -39,6 +40,7 @@ class TrainState:
     opt_state: Any
     rng: jax.Array  # uint32[2] raw key; step s uses fold_in(rng, s) (resume-exact randomness)
     frozen: Any = struct.field(default_factory=dict)  # frozen params (LoRA base); {} for full training
+    ema: Any = struct.field(default_factory=dict)  # EMA of `params` (training/ema.py); {} when off
 
 
 @dataclasses.dataclass
@@ -57,6 +59,7 @@ class Setup:
     shardings: TrainState  # NamedSharding tree
     model_param_shapes: Any  # model's pure dict of ShapeDtypeStruct
     model_param_shardings: Any  # and their shardings (what `params` checkpoints / eval use)
+    ema_decay: float = 0.0  # > 0: the step keeps an EMA of the params (training/ema.py)
 
 
 def model_abstract(cfg: _config.XVLAConfig) -> tuple[Any, Any, Any]:
@@ -80,6 +83,7 @@ def setup(
     min_bytes: int = _sharding.DEFAULT_MIN_BYTES,
     replicate=_sharding.DEFAULT_REPLICATE,
     split=None,
+    ema_decay: float = 0.0,
 ) -> Setup:
     """Abstract state + shardings. `split(model_shapes, model_specs) -> (trainable_shapes, trainable_specs,
     frozen_shapes, frozen_specs, assemble)` customizes the trainable set (LoRA); default: train everything."""
@@ -95,13 +99,18 @@ def setup(
     opt_shapes = jax.eval_shape(tx.init, train_shapes)
     opt_sh = _sharding.derived_shardings(opt_shapes, train_sh, mesh)
     rep = _sharding.replicated(mesh)
-    shardings = TrainState(step=rep, params=train_sh, opt_state=opt_sh, rng=rep, frozen=frozen_sh)
+    ema_decay = _ema.check_decay(ema_decay)
+    if ema_decay and split is not None:
+        raise ValueError("config.ema.decay > 0 is for full training; LoRA (config.lora.enabled) has no EMA")
+    ema_sh = train_sh if ema_decay else {}
+    shardings = TrainState(step=rep, params=train_sh, opt_state=opt_sh, rng=rep, frozen=frozen_sh, ema=ema_sh)
     abstract = TrainState(
         step=jax.ShapeDtypeStruct((), jnp.int32, sharding=rep),
         params=_with_sharding(train_shapes, train_sh),
         opt_state=_with_sharding(opt_shapes, opt_sh),
         rng=jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=rep),
         frozen=_with_sharding(frozen_shapes, frozen_sh),
+        ema=_with_sharding(train_shapes, train_sh) if ema_decay else {},
     )
     return Setup(
         model_cfg=cfg,
@@ -116,6 +125,7 @@ def setup(
         shardings=shardings,
         model_param_shapes=shapes,
         model_param_shardings=model_sh,
+        ema_decay=ema_decay,
     )
 
 
@@ -146,17 +156,24 @@ def create(s: Setup, model_params: Any, seed: int, *, to_trainable=None) -> Trai
     with jax.set_mesh(s.mesh):
         opt_state = jax.jit(s.tx.init, out_shardings=s.shardings.opt_state)(params)
     rep = s.shardings.step
+    ema = {}
+    if s.ema_decay:
+        with jax.set_mesh(s.mesh):
+            ema = jax.jit(_ema.init, out_shardings=s.shardings.ema)(params)
     return TrainState(
         step=jax.device_put(jnp.zeros((), jnp.int32), rep),
         params=params,
         opt_state=opt_state,
         rng=jax.device_put(jax.random.key_data(jax.random.key(seed)).astype(jnp.uint32), rep),
         frozen=frozen,
+        ema=ema,
     )
 
 
 def model_params(s: Setup, state: TrainState) -> Any:
-    """The model's pure param dict (LoRA: merged) on the training mesh."""
+    """The model's pure param dict (LoRA: merged; with an EMA: the EMA, what eval uses) on the training mesh."""
+    if s.ema_decay:
+        return state.ema
     if s.assemble is full_assemble:
         return state.params
     with jax.set_mesh(s.mesh):

@@ -16,6 +16,7 @@ from flax import nnx
 
 from xvla_jax import batch as _batch
 from xvla_jax import sharding as _sharding
+from xvla_jax.training import ema as _ema
 from xvla_jax.training import schedule as _schedule
 from xvla_jax.training import state as _state
 
@@ -27,8 +28,11 @@ def train_step(
     assemble,
     state: _state.TrainState,
     batch: _batch.Batch,
+    *,
+    ema_decay: float = 0.0,
 ) -> tuple[_state.TrainState, dict[str, jax.Array]]:
-    """One optimizer update on the batch-mean flow-matching loss; metrics are replicated scalars."""
+    """One optimizer update on the batch-mean flow-matching loss (+ the EMA update when `ema_decay` > 0);
+    metrics are replicated scalars."""
     rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
 
     def loss_fn(params):
@@ -43,6 +47,8 @@ def train_step(
     for g, lr in _schedule.group_lrs(state.step, sched).items():
         metrics[f"lr/{g}"] = lr
     new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+    if ema_decay:
+        new = new.replace(ema=_ema.update(state.ema, params, state.step, ema_decay))
     return new, metrics
 
 
@@ -69,7 +75,7 @@ def abstract_batch(s: _state.Setup, batch_size: int) -> _batch.Batch:
 
 def jit_train_step(s: _state.Setup, batch_size: int):
     """`jax.jit` of the train step with pinned in/out shardings and the state donated (not yet traced)."""
-    fn = functools.partial(train_step, s.graphdef, s.tx, s.schedule, s.assemble)
+    fn = functools.partial(train_step, s.graphdef, s.tx, s.schedule, s.assemble, ema_decay=s.ema_decay)
     rep = _sharding.replicated(s.mesh)
     bsh = jax.tree.map(lambda x: x.sharding, abstract_batch(s, batch_size))
     return jax.jit(fn, in_shardings=(s.shardings, bsh), out_shardings=(s.shardings, rep), donate_argnums=0)
