@@ -95,6 +95,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.num_shards = 0
     c.data.read_threads = 1
     c.data.color_jitter = True
+    c.data.random_shift = 0  # pixels of DrQ random shift per view in training (0 = off)
     c.data.prefetch = 2  # batches prepared ahead in a thread (num_workers == 0)
     # If set, the synthetic dataset is generated there when missing and provides domains + tokenizer
     # (a relative dir is inside the workdir).
@@ -120,6 +121,8 @@ def base_config() -> ml_collections.ConfigDict:
         adapters_only=False,  # `params` checkpoints hold adapters + fully-trained modules, not merged weights
     )
 
+    # EMA of the weights (training/ema.py): the checkpoint's `params` (eval, serving, fine-tuning) are the EMA.
+    c.ema = dict(decay=0.0)  # 0 = off; e.g. 0.999
     c.compile_cache = "auto"  # persistent XLA cache: auto (user cache dir) | workdir | off | a directory
     c.log_every = 10  # host sync, NaN/Inf check, TensorBoard, progress-bar update
     c.progress_bar = True
