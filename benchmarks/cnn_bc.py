@@ -76,6 +76,11 @@ class CNNPolicy(nnx.Module):
         return self.head(h).reshape(-1, self.chunk, self.action_dim)
 
 
+def proprio_width(spec) -> int:
+    """The proprio dims the policy sees (as X-VLA: the selected `proprio_dims`, else the action's width)."""
+    return len(spec.proprio_dims) or spec.real_action_dim
+
+
 def random_shift(rng: np.random.Generator, images: np.ndarray, pad: int = 4) -> np.ndarray:
     """DrQ-style augmentation: edge-pad by `pad` pixels and crop back at a random offset per image."""
     b, h, w, _ = images.shape
@@ -112,7 +117,7 @@ def train(cfg: _data_config.DataConfig, *, minutes: float, batch_size: int, lr: 
     vocab = _tokenizer.load(cfg.tokenizer_path, cfg.text_len).vocab_size
     model = CNNPolicy(
         vocab=vocab,
-        proprio_dim=spec.real_action_dim,
+        proprio_dim=proprio_width(spec),
         chunk=cfg.chunk_len,
         action_dim=spec.real_action_dim,
         rngs=nnx.Rngs(seed),
@@ -145,7 +150,7 @@ def train(cfg: _data_config.DataConfig, *, minutes: float, batch_size: int, lr: 
                     model,
                     opt,
                     imgs,
-                    b.observation.proprio[:, :a_dim],
+                    b.observation.proprio[:, : proprio_width(spec)],
                     b.observation.text_ids,
                     b.actions[..., :a_dim],
                     b.action_mask[..., :a_dim].astype(np.float32),
@@ -176,6 +181,7 @@ class CNNActor:
         self.model, self.cfg, self.spec = model, cfg, cfg.domains[0]
         self.stats = _pipeline.domain_stats(cfg)[self.spec.name]
         self.mask = _normalize.default_mask(self.spec.action_mode, self.spec.real_action_dim)
+        self.proprio_mask = _normalize.proprio_mask(self.spec)
         self.tok = _tokenizer.load(cfg.tokenizer_path, cfg.text_len)
         self.fn = nnx.jit(lambda m, i, p, t: m(i, p, t))
 
@@ -184,9 +190,9 @@ class CNNActor:
         imgs = np.stack([_images.preprocess(o["image"], self.cfg.image_size) for o in observations])
         prop = np.stack([_rlds.standardize_proprio(self.spec, o["state"]) for o in observations])
         if self.spec.normalize:
-            prop = _normalize.normalize(prop, self.stats["proprio"], self.mask, self.spec.normalize_mode)
+            prop = _normalize.normalize(prop, self.stats["proprio"], self.proprio_mask, self.spec.normalize_mode)
         ids = np.stack([self.tok.encode(o["instruction"]) for o in observations])
-        out = np.asarray(self.fn(self.model, imgs, prop[:, :a], ids))
+        out = np.asarray(self.fn(self.model, imgs, prop[:, : proprio_width(self.spec)], ids))
         full = np.zeros(out.shape[:-1] + (20,), np.float32)
         full[..., :a] = out
         if self.spec.normalize:

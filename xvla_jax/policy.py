@@ -36,8 +36,10 @@ from flax import nnx
 from xvla_jax import batch as _batch
 from xvla_jax import checkpoint as _checkpoint
 from xvla_jax import sharding as _sharding
+from xvla_jax.data import config as _data_config
 from xvla_jax.data import images as _images
 from xvla_jax.data import normalize as _normalize
+from xvla_jax.data import rlds as _rlds
 from xvla_jax.data import standardize as _standardize
 from xvla_jax.data import tokenizer as _tokenizer
 from xvla_jax.models import config as _config
@@ -68,6 +70,9 @@ class Domain:
     stats: Mapping[str, Any] | None = None  # {"actions": {...}, "proprio": {...}}
     standardize: str | None = None  # data.standardize name used in training (raw robot state → aligned)
     standardize_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    # The training DomainSpec when its proprio is its own (proprio_dims / proprio_standardize): a raw state is
+    # selected + standardized by `rlds.standardize_proprio`, as the reader did, not with the action's rule.
+    proprio_spec: _data_config.DomainSpec | None = None
 
     @classmethod
     def from_meta(cls, name: str, d: Mapping[str, Any], spec: Mapping[str, Any] | None = None) -> Domain:
@@ -96,6 +101,9 @@ class Domain:
             stats=d.get("stats"),
             standardize=st,
             standardize_kwargs=dict(st_kw),
+            proprio_spec=_data_config.DomainSpec.from_dict(spec)
+            if spec.get("proprio_dims") or spec.get("proprio_standardize")
+            else None,
         )
 
     def action_dim(self, model_dim: int) -> int:
@@ -332,7 +340,12 @@ class Policy:
         # with another raw width is taken as already aligned.
         st = dom.standardize or ("auto" if dom.action_mode == "auto" else None)
         raw = _standardize.get(st).raw_dim if st is not None else None
-        if st is not None and (raw == x.shape[0] or (raw is None and x.shape[0] <= p)):
+        if dom.proprio_spec is not None and x.shape[0] != p:  # the raw state of a domain with its own proprio
+            try:
+                x = _rlds.standardize_proprio(dom.proprio_spec, x, where=f"{where}proprio: ")
+            except ValueError as e:
+                raise PolicyInputError(str(e)) from None
+        elif st is not None and (raw == x.shape[0] or (raw is None and x.shape[0] <= p)):
             try:
                 x = _standardize.apply(st, x, dom.standardize_kwargs, where=f"{where}proprio: ")
             except ValueError as e:
@@ -344,7 +357,7 @@ class Policy:
             )
         x = x.astype(np.float32)
         if dom.normalize:
-            mask = _normalize.default_mask(dom.action_mode, dom.real_action_dim)
+            mask = _normalize.proprio_mask(dom.proprio_spec or dom)
             x = _normalize.normalize(x, dom.stats["proprio"], mask, dom.normalize)
         return x
 

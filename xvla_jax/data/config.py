@@ -155,6 +155,7 @@ class DataConfig:
     num_workers: int = 0  # grain mp_prefetch workers; 0 = in-process (right for 2 cores)
     read_threads: int = 0  # grain ReadOptions threads per domain for episode reads (0 = read inline)
     color_jitter: bool = True  # ColorJitter(0.2, 0.2, 0.2, 0) per view, training only
+    random_shift: int = 0  # pixels: edge-pad each view and crop back at a random offset (DrQ), training only
     seed: int = 0
     num_domains: int | None = None  # model's domain-table size; when set, domain ids must be < it
 
@@ -190,6 +191,8 @@ class DataConfig:
         for k in ("image_size", "text_len", "num_views", "chunk_len", "frames_per_episode", "shuffle_window"):
             if getattr(self, k) < 1:
                 raise ValueError(f"data.{k}={getattr(self, k)} must be >= 1")
+        if not 0 <= self.random_shift < self.image_size:
+            raise ValueError(f"data.random_shift={self.random_shift} must be in 0..image_size-1={self.image_size - 1}")
         if self.num_workers < 0 or self.read_threads < 0:
             raise ValueError(f"data.num_workers={self.num_workers} and read_threads={self.read_threads} must be >= 0")
         too_many = {d.name: len(d.cameras) for d in doms if len(d.cameras) > self.num_views}

@@ -178,6 +178,20 @@ def preprocess(
     return np.asarray(pil, dtype=np.uint8)
 
 
+def random_shift(img: np.ndarray, pad: int, rng: np.random.Generator) -> np.ndarray:
+    """DrQ's random shift: edge-pad uint8 `[h w 3]` by `pad` pixels and crop back at a random offset.
+
+    Translating the whole view by up to `pad` pixels teaches a from-scratch encoder positions relative to what
+    is in the image rather than absolute pixel coordinates (Kostrikov et al., DrQ; the CNN baseline does it).
+    """
+    if pad <= 0:
+        return img
+    h, w = img.shape[:2]
+    dy, dx = rng.integers(0, 2 * pad + 1, size=2)
+    padded = np.pad(img, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
+    return np.ascontiguousarray(padded[dy : dy + h, dx : dx + w])
+
+
 def encode(img: np.ndarray, fmt: str = "png", quality: int = 90) -> bytes:
     """uint8 HWC -> PNG/JPEG bytes (for writing datasets)."""
     buf = io.BytesIO()

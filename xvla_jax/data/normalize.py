@@ -28,6 +28,21 @@ def default_mask(action_mode: str, real_action_dim: int = 20) -> np.ndarray:
     return m
 
 
+def proprio_mask(spec) -> np.ndarray:
+    """Dims of the aligned proprio to normalize for a domain (a `DomainSpec` or anything with its
+    `action_mode`, `real_action_dim` and `proprio_dims` fields).
+
+    ee6d: as the action. auto: the proprio's own width — `len(proprio_dims)` when dims are selected (a Fetch
+    state's 13 dims beside a 4-d action), else `real_action_dim` (the reference layout: proprio as wide as the
+    action). Using the action's mask for a wider proprio left its extra dims raw (offsets of ~1 m hiding
+    +-0.15 m of variation).
+    """
+    dims = tuple(getattr(spec, "proprio_dims", ()) or ())
+    if spec.action_mode == "ee6d" or not dims:
+        return default_mask(spec.action_mode, spec.real_action_dim)
+    return default_mask("auto", min(len(dims), _ee6d.DIM))
+
+
 def _mode(mode) -> str:
     if mode is True:  # DomainSpec.normalize=True
         return "mean_std"

@@ -80,6 +80,7 @@ def _norm_for(spec: _config.DomainSpec, stats: dict | None) -> dict | None:
         "actions": stats["actions"],
         "proprio": stats["proprio"],
         "mask": _normalize.default_mask(spec.action_mode, spec.real_action_dim),
+        "proprio_mask": _normalize.proprio_mask(spec),
         "mode": spec.normalize_mode,
     }
 
@@ -236,7 +237,8 @@ def train_samples(
 
 def _finalize_fn(cfg, train: bool):
     kw = dict(image_size=cfg.image_size, num_views=cfg.num_views)
-    if train and cfg.color_jitter:
+    if train and (cfg.color_jitter or cfg.random_shift):
+        kw.update(jitter=cfg.color_jitter, shift=cfg.random_shift)
         return "random", lambda s, rng: _samples.finalize(s, rng=rng, **kw)
     return "plain", lambda s: _samples.finalize(s, **kw)
 

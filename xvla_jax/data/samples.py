@@ -46,7 +46,8 @@ def frame_sample(
         if ep.proprio is not None:
             proprio = ep.proprio[frame].astype(np.float32)
     if norm is not None:
-        proprio = _normalize.normalize(proprio, norm["proprio"], norm["mask"], norm.get("mode", "mean_std"))
+        p_mask = norm.get("proprio_mask", norm["mask"])
+        proprio = _normalize.normalize(proprio, norm["proprio"], p_mask, norm.get("mode", "mean_std"))
         actions = _normalize.normalize(actions, norm["actions"], norm["mask"], norm.get("mode", "mean_std"))
         actions = np.where(mask, actions, 0.0).astype(np.float32)  # padded steps stay zero (they are masked)
     return {
@@ -62,13 +63,24 @@ def frame_sample(
     }
 
 
-def finalize(sample: dict, *, image_size: int, num_views: int, rng: np.random.Generator | None = None) -> dict:
-    """Decode + resize the views (jitter each view independently when `rng` is given); zero-pad missing views."""
+def finalize(
+    sample: dict,
+    *,
+    image_size: int,
+    num_views: int,
+    rng: np.random.Generator | None = None,
+    jitter: bool = True,
+    shift: int = 0,
+) -> dict:
+    """Decode + resize the views; with `rng` (training) color-jitter (`jitter`) and randomly shift by up to
+    `shift` pixels each view independently; zero-pad missing views."""
     imgs = np.zeros((num_views, image_size, image_size, 3), np.uint8)
     mask = np.zeros((num_views,), bool)
     for v, raw in enumerate(sample["images_raw"]):
         where = f"dataset {sample['domain']!r} episode {int(sample['episode'])} frame {int(sample['frame'])} view {v}"
-        imgs[v] = _images.preprocess(raw, image_size, rng=rng, where=where)
+        imgs[v] = _images.preprocess(raw, image_size, rng=rng if jitter else None, where=where)
+        if rng is not None and shift:
+            imgs[v] = _images.random_shift(imgs[v], shift, rng)
         mask[v] = True
     out = {k: v for k, v in sample.items() if k != "images_raw"}
     out["images"], out["image_mask"] = imgs, mask
@@ -112,11 +124,10 @@ def make_observation(
 
     Args:
       views: main camera first, then aux cameras: uint8 HWC RGB arrays or encoded PNG/JPEG bytes.
-      raw_state: the robot's current pose in the domain's raw layout (standardized with `spec.standardize`).
+      raw_state: the robot's current state in the domain's raw `proprio_key` layout (`rlds.standardize_proprio`).
       stats: the domain's stats (checkpoint meta) when `spec.normalize` is on.
     Returns a dict that `xvla_jax.batch.Observation.from_dict` accepts.
     """
-    from xvla_jax.data import standardize as _standardize
     from xvla_jax.data import tokenizer as _tokenizer
 
     if len(views) > num_views:
@@ -126,18 +137,14 @@ def make_observation(
     for v, img in enumerate(views):
         imgs[0, v] = _images.preprocess(img, image_size, where=f"view {v}")
         view_mask[0, v] = True
-    proprio = _standardize.apply(
-        spec.standardize,
-        np.asarray(raw_state, np.float64),
-        spec.standardize_kwargs,
-        where=f"domain {spec.name!r} raw_state: ",
-        raw_dim=spec.real_action_dim,
+    # the reader's own function: proprio_dims / proprio_standardize apply here as in training
+    proprio = _rlds.standardize_proprio(
+        spec, np.asarray(raw_state, np.float64), where=f"domain {spec.name!r} raw_state: "
     )
     if spec.normalize:
         if stats is None:
             raise ValueError(f"domain {spec.name!r} is normalized but no stats were given (checkpoint meta)")
-        mask = _normalize.default_mask(spec.action_mode, spec.real_action_dim)
-        proprio = _normalize.normalize(proprio, stats["proprio"], mask, spec.normalize_mode)
+        proprio = _normalize.normalize(proprio, stats["proprio"], _normalize.proprio_mask(spec), spec.normalize_mode)
     ids = _tokenizer.load(tokenizer_path, text_len).encode(instruction)
     return {
         "images": imgs,
