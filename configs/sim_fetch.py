@@ -21,6 +21,38 @@ import ml_collections
 from configs import common
 
 
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in text.split("-"))
+
+
+def _encoder(arg) -> dict:
+    if arg.encoder == "patch":  # the patch ViT (ignores image content when trained from scratch here)
+        return {
+            "kind": "patch_text",
+            "width": arg.width,
+            "patch_size": arg.patch,
+            "vision_depth": 2,
+            "vision_heads": 4,
+            "output_dim": arg.hidden,
+            "text_depth": 1,
+            "text_heads": 2,
+            "vocab_size": 256,
+        }
+    if arg.encoder == "conv":  # conv stem + spatial-softmax keypoint tokens + pooled map tokens (localizes)
+        return {
+            "kind": "conv_text",
+            "channels": _ints(arg.convs),
+            "strides": _ints(arg.strides),
+            "keypoints": arg.keypoints,
+            "map_grid": arg.grid,
+            "output_dim": arg.hidden,
+            "text_depth": 1,
+            "text_heads": 2,
+            "vocab_size": 256,
+        }
+    raise ValueError(f"configs/sim_fetch.py: encoder={arg.encoder!r}; expected 'conv' or 'patch'")
+
+
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Sized by measured throughput on 2 shared CPU cores: 64 px with 16-px patches (16 image tokens) and a
     # 64-wide, 2-block transformer trains at ~300 samples/s; 8-px patches or 128-wide x 4 blocks are 5-20x slower.
@@ -39,6 +71,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         batch=32,
         jitter=False,
         warmup=100,
+        encoder="conv",
+        convs="32-32-64",
+        strides="2-2-2",
+        keypoints=16,
+        grid=4,
+        shift=4,
     )
     c = common.base_config()
     c.model = common.model_dict(
@@ -48,17 +86,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         text_len=16,
         action_mode="auto",
         real_action_dim=4,
-        encoder={
-            "kind": "patch_text",
-            "width": arg.width,
-            "patch_size": arg.patch,
-            "vision_depth": 2,
-            "vision_heads": 4,
-            "output_dim": arg.hidden,
-            "text_depth": 1,
-            "text_heads": 2,
-            "vocab_size": 256,
-        },
+        encoder=_encoder(arg),
         transformer={
             "hidden_size": arg.hidden,
             "depth": arg.depth,
@@ -83,6 +111,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data.frames_per_episode = 4
     c.data.shuffle_window = 1024
     c.data.color_jitter = arg.jitter
+    c.data.random_shift = arg.shift
     c.data.read_threads = 0
     c.log_every = 50
     c.checkpoint.every = 1000

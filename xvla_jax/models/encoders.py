@@ -49,7 +49,11 @@ def _module(kind: str):
         from xvla_jax.models.florence import encoder as florence_encoder
 
         return florence_encoder
-    raise ValueError(f"unknown encoder kind {kind!r}; known: ['patch_text', 'florence2']")
+    if kind == "conv_text":
+        from xvla_jax.models import conv_encoder
+
+        return conv_encoder
+    raise ValueError(f"unknown encoder kind {kind!r}; known: ['patch_text', 'florence2', 'conv_text']")
 
 
 def _split(cfg: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:

@@ -1,0 +1,117 @@
+"""The conv_text encoder: token shapes, masks, gradients into every parameter, and that it localizes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+from model_fixtures import fake_batch
+
+from xvla_jax import sharding
+from xvla_jax.models import config as _config
+from xvla_jax.models import conv_encoder, encoders, xvla
+
+ENC = {"kind": "conv_text", "channels": (8, 16), "strides": (2, 2), "keypoints": 4, "map_grid": 2, "output_dim": 32}
+
+
+def _model_cfg(**enc):
+    return _config.variant(
+        "tiny",
+        num_views=2,
+        image_size=16,
+        text_len=8,
+        encoder=dict(ENC, **enc),
+        transformer=dict(depth=1, max_len_seq=64, dropout=0.0),
+    )
+
+
+def test_tokens_masks_and_logical_axes():
+    cfg = _model_cfg()
+    assert encoders.tokens_per_image(cfg.encoder, 16) == 1 + 4 + 4
+    model = xvla.create(cfg)
+    b = fake_batch(cfg, 2)
+    mask = b.observation.image_mask.copy()
+    mask[0, 1] = False  # a missing aux view gives zero tokens, as the other encoders
+    both = jax.tree.map(lambda x, y: np.concatenate([x, y]), b.observation, b.observation.replace(image_mask=mask))
+    vl, aux = nnx.jit(lambda m, o: m.encode_observation(o))(model, both)  # one compile (eager is slow on 2 cores)
+    assert vl.shape == (4, 9 + 8, 32) and aux.shape == (4, 9, 32)
+    np.testing.assert_allclose(np.asarray(vl[2:]), np.asarray(vl[:2]), atol=1e-6)  # main views unchanged
+    aux2 = aux[2:]
+    assert np.all(np.asarray(aux2[0]) == 0) and np.any(np.asarray(aux2[1]) != 0)
+    keys = [
+        k
+        for path, _ in jax.tree_util.tree_leaves_with_path(nnx.state(model.encoder, nnx.Param).to_pure_dict())
+        for k in path
+    ]
+    assert all(isinstance(k.key, str) for k in keys)  # no list indices: Orbax restores those as strings
+    specs = sharding.logical_specs(nnx.state(model.encoder, nnx.Param))
+    assert all(
+        len(s) == len(p.shape) for s, p in zip(jax.tree.leaves(specs), jax.tree.leaves(nnx.state(model.encoder)))
+    )
+
+
+@pytest.mark.slow  # ~10 s on a loaded machine: a full loss + grad compile
+def test_gradients_reach_every_encoder_parameter():
+    cfg = _model_cfg()
+    model = xvla.create(cfg)
+    b = fake_batch(cfg, 2)
+    graphdef, params = nnx.split(model, nnx.Param)
+
+    def loss(p):
+        return jnp.mean(nnx.merge(graphdef, p).compute_loss(jax.random.key(0), b)[0])
+
+    grads = jax.jit(jax.grad(loss))(params)
+    enc = jax.tree_util.tree_leaves_with_path(grads["encoder"])
+    dead = [jax.tree_util.keystr(k) for k, g in enc if not np.any(np.asarray(g) != 0)]
+    assert not dead, f"no gradient reaches {dead}"
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="channels"):
+        conv_encoder.config_from_dict({"channels": (8, 16), "strides": (2,)})
+    with pytest.raises(ValueError, match="map_grid"), nnx.use_eager_sharding(False):
+        conv_encoder.Encoder(
+            conv_encoder.ConvTextConfig(channels=(8,), strides=(2,), map_grid=3),
+            image_size=16,
+            text_len=4,
+            rngs=nnx.Rngs(0),
+        )
+
+
+def test_spatial_softmax_reads_coordinates():
+    logits = jnp.full((1, 4, 5, 1), -1e4).at[0, 3, 1, 0].set(0.0)  # all mass at row 3 (bottom), column 1
+    xy, f = conv_encoder.spatial_softmax(logits, jnp.arange(20.0).reshape(1, 4, 5, 1))
+    np.testing.assert_allclose(np.asarray(xy[0, 0]), [-0.5, 1.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(f[0, 0]), [16.0])
+
+
+def test_learns_where_a_dot_is():
+    """Regress a bright dot's (x, y) from the keypoint tokens: the thing the patch ViT could not learn here."""
+    cfg = conv_encoder.ConvTextConfig(channels=(8, 16), strides=(2, 1), keypoints=4, map_grid=0, output_dim=16)
+    with nnx.use_eager_sharding(False):
+        enc = conv_encoder.Encoder(cfg, image_size=16, text_len=1, rngs=nnx.Rngs(0))
+    head = nnx.Linear(16 * 5, 2, rngs=nnx.Rngs(1))
+    rng = np.random.default_rng(0)
+    pos = rng.integers(1, 14, size=(32, 2))
+    imgs = np.full((32, 16, 16, 3), -1.0, np.float32)
+    for i, (r, c) in enumerate(pos):
+        imgs[i, r : r + 2, c : c + 2] = 2.0
+    target = jnp.asarray(pos / 14.0 * 2 - 1, jnp.float32)
+    models = nnx.List([enc, head])
+    opt = nnx.Optimizer(models, optax.adam(1e-2), wrt=nnx.Param)
+
+    @nnx.jit
+    def step(models, opt):
+        def loss_fn(m):
+            tok = m[0].image_tokens(jnp.asarray(imgs))
+            return jnp.mean(jnp.square(m[1](tok.reshape(32, -1)) - target))
+
+        loss, g = nnx.value_and_grad(loss_fn)(models)
+        opt.update(models, g)
+        return loss
+
+    first = float(step(models, opt))
+    for _ in range(100):
+        last = float(step(models, opt))
+    assert last < 0.1 * float(jnp.var(target)) and last < first / 10, (first, last)

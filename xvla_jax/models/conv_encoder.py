@@ -1,0 +1,217 @@
+"""A small convolutional VL encoder that localizes, for training from scratch on small images.
+
+Why: a linear patch embedding + a 2-block ViT trained from scratch on a few thousand demo frames learns a
+global image statistic, not *where* things are (swapping images between samples leaves its actions unchanged).
+The classic behaviour-cloning remedy (robomimic, DrQ) is a conv stem whose feature map keeps the geometry,
+read out by a spatial softmax: each keypoint channel's expected (x, y) is an explicit coordinate.
+
+Per image the encoder emits (same interface as `patch_text_encoder`; see models/encoders.py):
+  1 mean-pooled token | `keypoints` keypoint tokens | `map_grid`² feature-map tokens
+- conv stem: `len(channels)` 3x3 convs (stride per `strides`, GroupNorm, GELU) -> feature map `[h' w' c]`;
+- keypoint tokens: a 1x1 conv gives `keypoints` logit maps; softmax over positions gives the expected (x, y) in
+  [-1, 1] and the expected feature vector of each; token = id embedding + Linear(Fourier(x, y)) + Linear(feature);
+- map tokens: the feature map average-pooled to `map_grid x map_grid`, projected, plus a learned 2-D position
+  embedding (row + column tables);
+then the main view's tokens are prepended to the instruction's token embeddings and both run through
+`text_depth` joint pre-LN blocks (like patch_text / BART over [image | text]).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from xvla_jax import config_keys
+from xvla_jax.models import layers
+
+
+@dataclasses.dataclass(frozen=True)
+class ConvTextConfig:
+    channels: tuple[int, ...] = (32, 64, 64)  # conv stem widths
+    strides: tuple[int, ...] = (2, 2, 1)  # one per conv
+    group_norm_groups: int = 8
+    keypoints: int = 16  # spatial-softmax keypoint tokens (0: none)
+    fourier_bands: int = 4  # sin/cos frequencies per coordinate of a keypoint
+    map_grid: int = 4  # feature-map tokens per side after average pooling (0: none)
+    output_dim: int = 64  # width of the emitted VL tokens (= text encoder width)
+    text_depth: int = 1
+    text_heads: int = 2
+    vocab_size: int = 256
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
+        object.__setattr__(self, "strides", tuple(int(s) for s in self.strides))
+        where = "model.encoder (conv_text)"
+        if not self.channels or len(self.channels) != len(self.strides):
+            raise ValueError(f"{where}: channels {self.channels} and strides {self.strides} need one entry per conv")
+        bad = [c for c in self.channels if c < 1 or c % self.group_norm_groups]
+        if bad:
+            raise ValueError(f"{where}: channels {bad} are not positive multiples of group_norm_groups")
+        if self.keypoints < 0 or self.map_grid < 0 or self.keypoints + self.map_grid == 0:
+            raise ValueError(f"{where}: keypoints={self.keypoints}, map_grid={self.map_grid}: need >= 0, not both 0")
+        if self.output_dim % self.text_heads:
+            raise ValueError(f"{where}: output_dim={self.output_dim} not divisible by text_heads={self.text_heads}")
+
+
+def config_from_dict(d: Mapping[str, Any]) -> ConvTextConfig:
+    config_keys.check_keys(ConvTextConfig, d, "model.encoder (conv_text)")
+    return ConvTextConfig(**dict(d))
+
+
+def tokens_per_image(cfg: ConvTextConfig, image_size: int) -> int:
+    del image_size
+    return 1 + cfg.keypoints + cfg.map_grid**2
+
+
+def feature_size(cfg: ConvTextConfig, image_size: int) -> int:
+    """Side of the conv stem's feature map ("SAME" padding: ceil division per stride)."""
+    n = image_size
+    for s in cfg.strides:
+        n = -(-n // s)
+    return n
+
+
+def spatial_softmax(logits: jax.Array, feats: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """logits `[b h w k]`, feats `[b h w c]` -> expected (x, y) `[b k 2]` in [-1, 1] and features `[b k c]`."""
+    b, h, w, k = logits.shape
+    p = jax.nn.softmax(logits.reshape(b, h * w, k).astype(jnp.float32), axis=1)  # over positions
+    ys, xs = jnp.meshgrid(jnp.linspace(-1.0, 1.0, h), jnp.linspace(-1.0, 1.0, w), indexing="ij")
+    grid = jnp.stack([xs.reshape(-1), ys.reshape(-1)], axis=-1)  # [hw 2]
+    xy = jnp.einsum("bpk,pj->bkj", p, grid)
+    f = jnp.einsum("bpk,bpc->bkc", p, feats.reshape(b, h * w, -1).astype(jnp.float32))
+    return xy, f
+
+
+def fourier(xy: jax.Array, bands: int) -> jax.Array:
+    """`[..., 2]` coordinates -> `[..., 2 + 4 * bands]`: the coordinates and sin/cos at octave frequencies."""
+    freqs = math.pi * (2.0 ** jnp.arange(bands, dtype=jnp.float32))
+    ang = xy[..., None] * freqs  # [..., 2, bands]
+    enc = jnp.concatenate([jnp.sin(ang), jnp.cos(ang)], axis=-1).reshape(*xy.shape[:-1], -1)
+    return jnp.concatenate([xy, enc], axis=-1)
+
+
+class Conv(nnx.Module):
+    """3x3 (or k x k) NHWC convolution, "SAME" padding, kernel `[k k in out]`."""
+
+    def __init__(self, cin: int, cout: int, *, kernel: int = 3, stride: int = 1, dtype=jnp.float32, rngs: nnx.Rngs):
+        init = nnx.initializers.variance_scaling(2.0, "fan_in", "truncated_normal")  # He init (GELU/ReLU stems)
+        self.kernel = layers.param(rngs, init, (kernel, kernel, cin, cout), (None, None, None, "embed"))
+        self.bias = layers.param(rngs, layers.zeros, (cout,), ("embed",))
+        self.stride, self.dtype = stride, dtype
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = jax.lax.conv_general_dilated(
+            x.astype(self.dtype),
+            self.kernel[...].astype(self.dtype),
+            window_strides=(self.stride, self.stride),
+            padding="SAME",
+            dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        )
+        return y + self.bias[...].astype(self.dtype)
+
+
+class GroupNorm(nnx.Module):
+    """GroupNorm over (h, w, channels of a group), statistics in float32, eps 1e-5."""
+
+    def __init__(self, channels: int, groups: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.scale = layers.param(rngs, nnx.initializers.ones_init(), (channels,), ("embed",))
+        self.bias = layers.param(rngs, layers.zeros, (channels,), ("embed",))
+        self.groups, self.dtype = groups, dtype
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        b, h, w, c = x.shape
+        g = x.astype(jnp.float32).reshape(b, h, w, self.groups, c // self.groups)
+        mean = jnp.mean(g, axis=(1, 2, 4), keepdims=True)
+        var = jnp.mean(jnp.square(g - mean), axis=(1, 2, 4), keepdims=True)
+        y = ((g - mean) * jax.lax.rsqrt(var + 1e-5)).reshape(b, h, w, c)
+        return (y * self.scale[...] + self.bias[...]).astype(self.dtype)
+
+
+class Encoder(nnx.Module):
+    def __init__(self, cfg: ConvTextConfig, *, image_size: int, text_len: int, dtype=jnp.float32, rngs: nnx.Rngs):
+        if cfg.map_grid and feature_size(cfg, image_size) % cfg.map_grid:
+            raise ValueError(
+                f"model.encoder (conv_text): the {feature_size(cfg, image_size)}-px feature map of a "
+                f"{image_size}-px image does not pool evenly to map_grid={cfg.map_grid}"
+            )
+        self.cfg = cfg
+        self.output_dim = d = cfg.output_dim
+        self.tokens_per_image = tokens_per_image(cfg, image_size)
+        # Named attributes (conv0, norm0, ...), not an nnx.List: a list's integer keys come back from Orbax as
+        # strings, and the checkpoint then no longer matches the model's param tree.
+        cin = 3
+        for i, (c, s) in enumerate(zip(cfg.channels, cfg.strides)):
+            setattr(self, f"conv{i}", Conv(cin, c, stride=s, dtype=dtype, rngs=rngs))
+            setattr(self, f"norm{i}", GroupNorm(c, cfg.group_norm_groups, dtype=dtype, rngs=rngs))
+            cin = c
+        normal = nnx.initializers.normal(0.02)
+        self.global_proj = layers.Linear(cin, d, axes=(None, "embed"), dtype=dtype, rngs=rngs)
+        if cfg.keypoints:
+            self.kp_logits = Conv(cin, cfg.keypoints, kernel=1, dtype=dtype, rngs=rngs)
+            self.kp_pos_proj = layers.Linear(2 + 4 * cfg.fourier_bands, d, axes=(None, "embed"), dtype=dtype, rngs=rngs)
+            self.kp_feat_proj = layers.Linear(cin, d, axes=(None, "embed"), dtype=dtype, rngs=rngs)
+            self.kp_embed = layers.param(rngs, normal, (cfg.keypoints, d), (None, "embed"))
+        if cfg.map_grid:
+            self.map_proj = layers.Linear(cin, d, axes=(None, "embed"), dtype=dtype, rngs=rngs)
+            self.map_row = layers.param(rngs, normal, (cfg.map_grid, d), (None, "embed"))
+            self.map_col = layers.param(rngs, normal, (cfg.map_grid, d), (None, "embed"))
+        self.image_norm = layers.LayerNorm(d, axis_name=None, dtype=dtype, rngs=rngs)
+        self.token_embed = layers.param(rngs, normal, (cfg.vocab_size, d), ("vocab", "embed"))
+        self.text_pos = layers.param(rngs, normal, (self.tokens_per_image + text_len, d), (None, "embed"))
+        self.text = layers.StackedBlocks(
+            lambda r: layers.PreLNBlock(d, cfg.text_heads, 4 * d, dropout_rate=cfg.dropout, dtype=dtype, rngs=r),
+            cfg.text_depth,
+            rngs=rngs,
+        )
+        self.text_norm = layers.LayerNorm(d, dtype=dtype, rngs=rngs)
+        self.dtype = dtype
+
+    def feature_map(self, images: jax.Array) -> jax.Array:
+        """`[n h w 3]` normalized images -> conv stem features `[n h' w' c]`."""
+        x = images
+        for i in range(len(self.cfg.channels)):
+            x = jax.nn.gelu(getattr(self, f"norm{i}")(getattr(self, f"conv{i}")(x)))
+        return x
+
+    def image_tokens(self, images: jax.Array) -> jax.Array:
+        """`[n h w 3]` -> `[n tokens_per_image d]` (before the joint text blocks)."""
+        cfg = self.cfg
+        f = self.feature_map(images)
+        n, h, w, c = f.shape
+        toks = [self.global_proj(jnp.mean(f, axis=(1, 2)))[:, None]]
+        if cfg.keypoints:
+            xy, feat = spatial_softmax(self.kp_logits(f), f)
+            kp = self.kp_pos_proj(fourier(xy, cfg.fourier_bands)) + self.kp_feat_proj(feat)
+            toks.append(kp + self.kp_embed[...].astype(self.dtype))
+        if cfg.map_grid:
+            g = cfg.map_grid
+            pooled = f.reshape(n, g, h // g, g, w // g, c).mean(axis=(2, 4)).reshape(n, g * g, c)
+            pos = (self.map_row[...][:, None] + self.map_col[...][None, :]).reshape(g * g, -1)
+            toks.append(self.map_proj(pooled) + pos.astype(self.dtype))
+        return self.image_norm(jnp.concatenate(toks, axis=1))
+
+    def encode_images(self, images: jax.Array, mask: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
+        """`[b v h w 3]` -> `[b v n d]`, zeros for views where mask is False."""
+        del train, rng  # no dropout in the stem
+        b, v = images.shape[:2]
+        x = self.image_tokens(images.reshape(b * v, *images.shape[2:]))
+        x = x.reshape(b, v, self.tokens_per_image, self.output_dim)
+        return jnp.where(mask[:, :, None, None], x, 0.0).astype(self.dtype)
+
+    def encode(self, main_image, text_ids, main_mask, *, train: bool = False, rng=None) -> jax.Array:
+        img = self.encode_images(main_image[:, None], main_mask[:, None])[:, 0]
+        txt = jnp.take(self.token_embed[...], text_ids, axis=0).astype(self.dtype)
+        x = jnp.concatenate([img, txt], axis=1) + self.text_pos[...].astype(self.dtype)
+        return self.text_norm(self.text(x, train=train, rng=rng))
+
+    def encode_aux(self, aux_images, aux_mask, *, train: bool = False, rng=None) -> jax.Array:
+        b, v = aux_images.shape[:2]
+        x = self.encode_images(aux_images, aux_mask)
+        return x.reshape(b, v * self.tokens_per_image, self.output_dim)
