@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from xvla_jax.data import config as _data_config
 from xvla_jax.data import standardize as _standardize
 from xvla_jax.input_errors import UnknownDomainError
 from xvla_jax.models import config as _config
@@ -31,6 +32,9 @@ class Domain:
     stats: Mapping[str, Any] | None = None  # {"actions": {...}, "proprio": {...}}
     standardize: str | None = None  # data.standardize name used in training (raw robot state → aligned)
     standardize_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    # The training DomainSpec when its proprio is its own (proprio_dims / proprio_standardize): a raw state is
+    # selected + standardized by `rlds.standardize_proprio`, as the reader did, not with the action's rule.
+    proprio_spec: _data_config.DomainSpec | None = None
 
     @classmethod
     def from_meta(cls, name: str, d: Mapping[str, Any], spec: Mapping[str, Any] | None = None) -> Domain:
@@ -59,10 +63,13 @@ class Domain:
             stats=d.get("stats"),
             standardize=st,
             standardize_kwargs=dict(st_kw),
+            proprio_spec=_data_config.DomainSpec.from_dict(spec)
+            if spec.get("proprio_dims") or spec.get("proprio_standardize")
+            else None,
         )
 
     @classmethod
-    def from_spec(cls, spec: Any, stats: Mapping[str, Any] | None = None) -> Domain:
+    def from_spec(cls, spec: _data_config.DomainSpec, stats: Mapping[str, Any] | None = None) -> Domain:
         """The entry training records for a data `DomainSpec` (`stats`: its statistics, needed when normalized)."""
         return cls.from_meta(
             spec.name,
@@ -75,6 +82,7 @@ class Domain:
                 "standardize": spec.standardize,
                 "standardize_kwargs": dict(spec.standardize_kwargs),
             },
+            spec.to_dict(),
         )
 
     def action_dim(self, model_dim: int) -> int:

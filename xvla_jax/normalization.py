@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from xvla_jax.data import normalize as _normalize
+from xvla_jax.data import rlds as _rlds
 from xvla_jax.data import standardize as _standardize
 from xvla_jax.domains import Domain
 from xvla_jax.input_errors import PolicyInputError
@@ -25,11 +26,18 @@ def proprio(x: np.ndarray, domain: Domain, dim: int, where: str = "") -> np.ndar
 
     Standardized as the training data was whenever the width is the standardization's raw width (this includes
     the 20-d ee6d passthrough, which may reorder the Rotate6D layout); a `dim`-d state for a domain with another
-    raw width is taken as already aligned. Then normalized when the domain was trained normalized.
+    raw width is taken as already aligned. A domain with its own proprio (`proprio_dims` / `proprio_standardize`)
+    takes its raw state through the reader's `rlds.standardize_proprio`. Then normalized (with the proprio's own
+    mask, `data.normalize.proprio_mask`) when the domain was trained normalized.
     """
     st = domain.standardize or ("auto" if domain.action_mode == "auto" else None)
     raw = _standardize.get(st).raw_dim if st is not None else None
-    if st is not None and (raw == x.shape[0] or (raw is None and x.shape[0] <= dim)):
+    if domain.proprio_spec is not None and x.shape[0] != dim:  # the raw state of a domain with its own proprio
+        try:
+            x = _rlds.standardize_proprio(domain.proprio_spec, x, where=f"{where}proprio: ")
+        except ValueError as e:
+            raise PolicyInputError(str(e)) from None
+    elif st is not None and (raw == x.shape[0] or (raw is None and x.shape[0] <= dim)):
         try:
             x = _standardize.apply(st, x, domain.standardize_kwargs, where=f"{where}proprio: ")
         except ValueError as e:
@@ -39,7 +47,8 @@ def proprio(x: np.ndarray, domain: Domain, dim: int, where: str = "") -> np.ndar
         raise PolicyInputError(f"{where}proprio: expected shape {want} for domain {domain.name!r}, got {list(x.shape)}")
     x = np.asarray(x, np.float32)
     if domain.normalize:
-        x = _normalize.normalize(x, domain.stats["proprio"], _mask(domain), domain.normalize)
+        mask = _normalize.proprio_mask(domain.proprio_spec or domain)
+        x = _normalize.normalize(x, domain.stats["proprio"], mask, domain.normalize)
     return x
 
 

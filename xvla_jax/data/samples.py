@@ -46,7 +46,8 @@ def frame_sample(
         if ep.proprio is not None:
             proprio = ep.proprio[frame].astype(np.float32)
     if norm is not None:
-        proprio = _normalize.normalize(proprio, norm["proprio"], norm["mask"], norm.get("mode", "mean_std"))
+        p_mask = norm.get("proprio_mask", norm["mask"])
+        proprio = _normalize.normalize(proprio, norm["proprio"], p_mask, norm.get("mode", "mean_std"))
         actions = _normalize.normalize(actions, norm["actions"], norm["mask"], norm.get("mode", "mean_std"))
         actions = np.where(mask, actions, 0.0).astype(np.float32)  # padded steps stay zero (they are masked)
     return {
@@ -62,13 +63,24 @@ def frame_sample(
     }
 
 
-def finalize(sample: dict, *, image_size: int, num_views: int, rng: np.random.Generator | None = None) -> dict:
-    """Decode + resize the views (jitter each view independently when `rng` is given); zero-pad missing views."""
+def finalize(
+    sample: dict,
+    *,
+    image_size: int,
+    num_views: int,
+    rng: np.random.Generator | None = None,
+    jitter: bool = True,
+    shift: int = 0,
+) -> dict:
+    """Decode + resize the views; with `rng` (training) color-jitter (`jitter`) and randomly shift by up to
+    `shift` pixels each view independently; zero-pad missing views."""
     imgs = np.zeros((num_views, image_size, image_size, 3), np.uint8)
     mask = np.zeros((num_views,), bool)
     for v, raw in enumerate(sample["images_raw"]):
         where = f"dataset {sample['domain']!r} episode {int(sample['episode'])} frame {int(sample['frame'])} view {v}"
-        imgs[v] = _images.preprocess(raw, image_size, rng=rng, where=where)
+        imgs[v] = _images.preprocess(raw, image_size, rng=rng if jitter else None, where=where)
+        if rng is not None and shift:
+            imgs[v] = _images.random_shift(imgs[v], shift, rng)
         mask[v] = True
     out = {k: v for k, v in sample.items() if k != "images_raw"}
     out["images"], out["image_mask"] = imgs, mask

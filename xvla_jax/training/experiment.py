@@ -6,6 +6,7 @@
     exp.mesh        MeshConfig          axes, device count, sharding rules
     exp.data        DataSource          what to read (resolved against the model by `training.data_setup`)
     exp.checkpoint  CheckpointConfig    exp.eval  EvalConfig    exp.init  InitConfig    exp.lora  LoraRun | None
+    exp.ema         EmaConfig           an average of the weights for the checkpoint's params
 
 The helpers of a run take the part they need, so a setting travels downhill from here instead of each helper
 re-reading the dict. The data side never states the model's input sizes: `DataSource.resolve_fields` derives
@@ -25,6 +26,7 @@ from xvla_jax import config_keys
 from xvla_jax.data import config as _data_config
 from xvla_jax.models import config as _model_config
 from xvla_jax.training import config_values as _config_values
+from xvla_jax.training import ema as _ema
 from xvla_jax.training import lora as _lora
 from xvla_jax.training import optimizer as _optimizer
 
@@ -37,7 +39,7 @@ LORA_KEYS = ("enabled", "rank", "alpha", "adapters_only")
 TOP_KEYS = (
     "model", "seed", "batch_size", "num_steps", "optimizer", "mesh", "mesh_devices", "sharding_rules",
     "activation_rules", "sharding_min_bytes", "sharding_replicate", "data", "synthetic", "fake_data", "skips",
-    "init", "lora", "compile_cache", "log_every", "progress_bar", "tensorboard", "checkpoint", "eval",
+    "init", "lora", "ema", "compile_cache", "log_every", "progress_bar", "tensorboard", "checkpoint", "eval",
 )  # fmt: skip
 
 
@@ -121,6 +123,14 @@ class LoraRun:
 
 
 @dataclasses.dataclass(frozen=True)
+class EmaConfig:
+    decay: float = 0.0  # > 0: the checkpoint's `params` are an EMA of the weights (training/ema.py); 0 = off
+
+    def __post_init__(self):
+        _ema.check_decay(self.decay)
+
+
+@dataclasses.dataclass(frozen=True)
 class Experiment:
     model: _model_config.XVLAConfig
     optimizer: _optimizer.OptimizerConfig
@@ -130,6 +140,7 @@ class Experiment:
     eval: EvalConfig
     init: InitConfig
     lora: LoraRun | None
+    ema: EmaConfig
     seed: int
     batch_size: int
     num_steps: int
@@ -195,6 +206,7 @@ def from_config(config: ml_collections.ConfigDict | Mapping[str, Any]) -> Experi
         eval=_typed(EvalConfig, c["eval"], "config.eval"),
         init=_init(c["init"]),
         lora=_lora_run(c["lora"]),
+        ema=_typed(EmaConfig, c["ema"], "config.ema"),
         seed=int(c["seed"]),
         batch_size=int(c["batch_size"]),
         num_steps=int(c["num_steps"]),

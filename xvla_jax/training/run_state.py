@@ -52,6 +52,7 @@ def make_setup(exp: _experiment.Experiment, mesh: Mesh) -> tuple[_state.Setup, T
         min_bytes=exp.mesh.min_bytes,
         replicate=list(exp.mesh.replicate),
         split=split,
+        ema_decay=exp.ema.decay,
     )
     return setup, to_trainable
 
@@ -78,11 +79,16 @@ def train_state_item(state: _state.TrainState, lora: bool) -> dict:
     item = {"step": state.step, "rng": state.rng, "opt_state": state.opt_state}
     if lora:
         item["trainable"] = state.params
+    if state.ema:  # the `params` item holds the EMA (what eval/serving use); the optimizer's weights live here
+        item["online_params"] = state.params
     return item
 
 
 def params_item(lr: _experiment.LoraRun | None, setup: _state.Setup, state: _state.TrainState):
-    """The `params` checkpoint item: the model's params (LoRA merged), or the adapters of an adapters-only run."""
+    """The `params` checkpoint item: the model's params (LoRA merged; with an EMA: the average), or the adapters
+    of an adapters-only run."""
+    if setup.ema_decay:
+        return state.ema
     if lr is None:
         return state.params
     if lr.adapters_only:
@@ -112,9 +118,11 @@ def resumed_state(
     ts: dict,
     seed: int,
 ) -> _state.TrainState:
-    """The TrainState of a restored step (LoRA: the frozen base is rebuilt from the init, as at the start)."""
+    """The TrainState of a restored step (LoRA: the frozen base is rebuilt from the init, as at the start; with an
+    EMA: `params` is the average and the online weights come from the train state)."""
     if lr is None:
-        return _state.TrainState(step=ts["step"], params=params, opt_state=ts["opt_state"], rng=ts["rng"])
+        ema, params = (params, ts["online_params"]) if setup.ema_decay else ({}, params)
+        return _state.TrainState(step=ts["step"], params=params, opt_state=ts["opt_state"], rng=ts["rng"], ema=ema)
     frozen_params, _ = init_params(ini, setup, seed)
     _, frozen = to_trainable(frozen_params)
     return _state.TrainState(
