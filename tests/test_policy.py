@@ -12,6 +12,7 @@ import pytest
 from policy_fixtures import fake_stats, observation, save_checkpoint, tiny_ckpt, tiny_policy  # noqa: F401
 
 from xvla_jax import policy as _policy
+from xvla_jax import sampler as _sampler
 from xvla_jax.data import images as _images
 from xvla_jax.data import normalize as _normalize
 from xvla_jax.data import standardize as _standardize
@@ -152,9 +153,9 @@ def test_compiles_once_per_step_count(tiny_policy):
     tiny_policy.predict(observation(0), seed=0)
     tiny_policy.predict(observation(1), seed=1)
     assert tiny_policy.compiled(10, 1) is fn
-    keys = set(tiny_policy._compiled)
+    keys = set(tiny_policy.sampler._compiled)
     a2 = tiny_policy.predict(observation(0), num_steps=2, seed=0)
-    assert set(tiny_policy._compiled) == keys | {(2, 1)}
+    assert set(tiny_policy.sampler._compiled) == keys | {(2, 1)}
     assert not np.allclose(a2, tiny_policy.predict(observation(0), seed=0))
 
 
@@ -229,12 +230,12 @@ def test_compile_cache_is_bounded_lru(tiny_ckpt, tiny_policy, monkeypatch):
             return type("Lowered", (), {"compile": lambda self: f"exe{num_steps}"})()
 
     pol = _policy.Policy.from_model(tiny_ckpt[1], {}, tiny_policy.tokenizer)
-    pol._jitted = FakeJit()
-    monkeypatch.setattr(_policy, "MAX_COMPILED", 2)
+    pol.sampler._jitted = FakeJit()
+    monkeypatch.setattr(_sampler, "MAX_COMPILED", 2)
     assert pol.compiled(1) == "exe1"
     pol.compiled(2)
     pol.compiled(1)  # most recently used again
     pol.compiled(3)  # evicts steps=2
-    assert list(pol._compiled) == [(1, 1), (3, 1)]
+    assert list(pol.sampler._compiled) == [(1, 1), (3, 1)]
     with pytest.raises(_policy.PolicyInputError, match="num_steps must be >= 1"):
         pol.compiled(0)

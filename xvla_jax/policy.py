@@ -11,28 +11,23 @@
 Loading is `loading.load` (one open of the checkpoint, one shape check); the preprocessing is the training
 pipeline's (`transforms`: views resized as in training, instruction tokenized, proprio standardized and
 normalized per domain; outputs un-normalized and cut to the domain's real dims); the domain registry is
-`domains.Registry`. The model is split once; one plain `jax.jit` of a pure sampling function is AOT-compiled per
-(steps, batch size) and cached, so repeated calls never retrace. Not thread-safe: callers (the server)
-serialize calls.
+`domains.Registry`; the sampler is `sampler.Sampler` (AOT-compiled per steps and batch size, cached, so
+repeated calls never retrace). Not thread-safe: callers (the server) serialize calls.
 """
 
 from __future__ import annotations
 
-import collections
-import functools
 import logging
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
 from xvla_jax import batch as _batch
 from xvla_jax import loading as _loading
-from xvla_jax import sharding as _sharding
 from xvla_jax import transforms as _transforms
 from xvla_jax.checkpoint import resolve_workdir
 from xvla_jax.data import tokenizer as _tokenizer
@@ -40,26 +35,12 @@ from xvla_jax.domains import Domain, Registry
 from xvla_jax.input_errors import PolicyInputError, UnknownDomainError
 from xvla_jax.models import config as _config
 from xvla_jax.models import xvla as _xvla
+from xvla_jax.sampler import Sampler
 from xvla_jax.serving import views as _views
 
 __all__ = ["Domain", "Policy", "PolicyInputError", "UnknownDomainError", "resolve_workdir"]
 
 log = logging.getLogger(__name__)
-
-MAX_COMPILED = 16  # cached (num_steps, batch_size) executables; older ones are dropped and recompiled on demand
-
-
-def _sample(graphdef, params, rng, obs: _batch.Observation, *, num_steps: int) -> jax.Array:
-    model = nnx.merge(graphdef, params)
-    return model.sample_actions(rng, obs, num_steps=num_steps)
-
-
-def _sample_keyed(graphdef, params, keys, obs: _batch.Observation, *, num_steps: int) -> jax.Array:
-    """Per-sample noise: sample i draws exactly what a batch-1 `_sample` with rng `keys[i]` draws."""
-    model = nnx.merge(graphdef, params)
-    tc = model.cfg.transformer
-    noise = jax.vmap(lambda k: jax.random.normal(k, (1, tc.num_actions, tc.dim_action), jnp.float32)[0])(keys)
-    return model.sample_actions(keys[0], obs, num_steps=num_steps, noise=noise)
 
 
 class Policy:
@@ -77,7 +58,7 @@ class Policy:
         seed: int = 0,
     ):
         self.cfg, self.meta, self.tokenizer, self.mesh = cfg, dict(meta), tokenizer, mesh
-        self._graphdef, self._params = graphdef, params
+        self.sampler = Sampler(graphdef, params, cfg, mesh=mesh)
         self._rng = jax.random.key(seed)
         self.domains = Registry.from_meta(self.meta, cfg)
         self.vocab_size = _transforms.vocab_rows(params)
@@ -92,15 +73,6 @@ class Policy:
             cfg, self.domains, tokenizer, vocab_size=self.vocab_size, views=_views.views
         )
         self.outputs = _transforms.OutputTransform()
-        # (num_steps, batch_size[, "keyed"]) → compiled sampler, least recently used first; bounded (each holds
-        # an executable)
-        self._compiled: collections.OrderedDict[tuple, Any] = collections.OrderedDict()
-        self._jitted = jax.jit(functools.partial(_sample, graphdef), static_argnames=("num_steps",))
-        self._jitted_keyed = jax.jit(functools.partial(_sample_keyed, graphdef), static_argnames=("num_steps",))
-        # Inputs (one request's batch) replicated; params keep the layout they were restored with.
-        self._in_sharding = (
-            _sharding.replicated(mesh) if mesh is not None else jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        )
         self.last_timings: dict[str, float] = {}
 
     # -- construction --
@@ -152,30 +124,8 @@ class Policy:
 
     # -- sampling --
     def compiled(self, num_steps: int, batch_size: int = 1, *, keyed: bool = False):
-        """The AOT-compiled sampler for (num_steps, batch_size), compiled on first use and cached; `keyed`: the
-        variant taking one PRNG key per sample (`sample_keyed`)."""
-        key = (int(num_steps), int(batch_size)) + (("keyed",) if keyed else ())
-        if key not in self._compiled:
-            if num_steps < 1:
-                raise PolicyInputError(f"num_steps must be >= 1, got {num_steps}")
-            t = time.perf_counter()
-            spec = self.cfg.inputs_spec(batch_size).observation
-            obs = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=self._in_sharding), spec)
-            shape = (batch_size,) if keyed else self._rng.shape
-            rng = jax.ShapeDtypeStruct(shape, self._rng.dtype, sharding=self._in_sharding)
-            fn = self._jitted_keyed if keyed else self._jitted
-            self._compiled[key] = fn.lower(self._params, rng, obs, num_steps=key[0]).compile()
-            log.info(
-                "policy: compiled sampler for steps=%d batch=%d%s in %.1fs",
-                key[0],
-                key[1],
-                " (per-sample keys)" if keyed else "",
-                time.perf_counter() - t,
-            )
-            while len(self._compiled) > MAX_COMPILED:
-                self._compiled.popitem(last=False)
-        self._compiled.move_to_end(key)
-        return self._compiled[key]
+        """The AOT-compiled sampler for (num_steps, batch_size) (`Sampler.compiled`)."""
+        return self.sampler.compiled(num_steps, batch_size, keyed=keyed)
 
     def warmup(self, num_steps: int = 10, batch_size: int = 1, *, keyed: bool = False) -> None:
         """Compile and run the sampler once on zero inputs (the first execution is slower than the rest)."""
@@ -197,24 +147,13 @@ class Policy:
         return rng
 
     def sample(self, obs: _batch.Observation, *, num_steps: int = 10, rng: jax.Array | None = None) -> np.ndarray:
-        """Raw model outputs `[b t 20]` for a preprocessed batch (what `XVLA.sample_actions` returns)."""
-        if rng is None:
-            rng = self.next_rng()
-        fn = self.compiled(num_steps, obs.batch_size)
-        obs = jax.device_put(obs, self._in_sharding)
-        return np.asarray(fn(self._params, jax.device_put(rng, self._in_sharding), obs))
+        """Raw model outputs `[b t 20]` for a preprocessed batch; without `rng`, the next key of the stream."""
+        return self.sampler.sample(obs, self.next_rng() if rng is None else rng, num_steps=num_steps)
 
     def sample_keyed(self, obs: _batch.Observation, keys: jax.Array, *, num_steps: int = 10) -> np.ndarray:
         """Like `sample`, with sample i's noise drawn from `keys[i]` exactly as a batch-1 `sample(rng=keys[i])`
         draws it, so a request's actions do not depend on the other requests of a batch (the batching server)."""
-        if keys.shape != (obs.batch_size,) or not jax.dtypes.issubdtype(keys.dtype, jax.dtypes.prng_key):
-            raise PolicyInputError(
-                f"sample_keyed: expected {obs.batch_size} PRNG keys (jax.random.key), got "
-                f"{keys.dtype} {list(keys.shape)}"
-            )
-        fn = self.compiled(num_steps, obs.batch_size, keyed=True)
-        obs = jax.device_put(obs, self._in_sharding)
-        return np.asarray(fn(self._params, jax.device_put(keys, self._in_sharding), obs))
+        return self.sampler.sample_keyed(obs, keys, num_steps=num_steps)
 
     def predict_batch(
         self,
@@ -271,7 +210,7 @@ class Policy:
             "image_size": self.cfg.image_size,
             "text_len": self.cfg.text_len,
             "dtype": self.cfg.dtype,
-            "num_params": int(sum(np.prod(x.shape) for x in jax.tree.leaves(self._params))),
+            "num_params": int(sum(np.prod(x.shape) for x in jax.tree.leaves(self.sampler.params))),
             "step": self.meta.get("step"),
             "source": self.meta.get("source"),
         }
