@@ -171,10 +171,6 @@ def _public_meta(meta: dict) -> dict:
     return {k: v for k, v in meta.items() if k not in ("params_checksums", "train_state_checksums")}
 
 
-def _flat_shapes(tree) -> dict[str, Any]:
-    return _sharding.tree_paths(tree)
-
-
 class Manager:
     """Thin wrapper over `ocp.CheckpointManager` with the four items; keep last `keep` + every `keep_period`."""
 
@@ -247,7 +243,7 @@ class Manager:
             tree = md["params"] if isinstance(md, Mapping) or hasattr(md, "__getitem__") else md.params
             if tree is None:
                 raise ValueError("no params metadata")
-            return _flat_shapes(getattr(tree, "tree", tree))
+            return _sharding.tree_paths(getattr(tree, "tree", tree))
 
         return self._reading(step, ("params",), read)
 
@@ -277,7 +273,7 @@ class Manager:
     # -- restore --
     def check_params(self, step: int, abstract_params: Any) -> None:
         """Raises `ShapeMismatchError` listing every parameter whose saved shape differs from the target."""
-        check_shapes(self.param_metadata(step), _flat_shapes(abstract_params), "params", step, self.directory)
+        check_shapes(self.param_metadata(step), _sharding.tree_paths(abstract_params), "params", step, self.directory)
 
     def restore(
         self, step: int, *, abstract_params: Any, abstract_train_state: Any | None = None, data_iter: Any | None = None
