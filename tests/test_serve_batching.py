@@ -14,7 +14,7 @@ from xvla_jax.serving import batching as _batching
 from xvla_jax.serving import client as _client
 from xvla_jax.serving import server as _server
 
-STEPS = 2
+STEPS = 10  # the default: the unbatched (10, 1) sampler test_serve.py compiled is reused by the predict checks
 # A long window: concurrent test requests meet.
 CONFIG = _batching.BatchConfig(window_ms=300.0, max_batch=2, hold_ms=300.0)
 

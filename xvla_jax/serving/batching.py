@@ -7,8 +7,9 @@
 Each request is preprocessed in its caller's thread (the server's worker threads, so image resizing and
 tokenization run in parallel), then queued. One worker thread takes the first queued request, waits up to
 `window_ms` for more (or until `max_batch`), and samples the batch in one call, padded to the next power of two
-so at most log2(max_batch) + 1 executables exist per step count. The window opens only under traffic (another
-request arriving or queued, or the previous batch held several), so a lone client waits for nobody. Past the
+so at most log2(max_batch) + 1 executables exist per step count (batch 1 is the lock path's plain sampler, which
+draws what the keyed one draws). The window opens only under traffic (another request arriving or queued, or the
+previous batch held several), so a lone client waits for nobody. Past the
 window it keeps waiting, up to `hold_ms` after the first request, while requests that already arrived are still
 being read, decoded or preprocessed (`arrival()`): closed-loop clients all come back right after a batch, and
 without the hold the batch would close on whichever got through preprocessing first. Requests asking for
@@ -32,7 +33,6 @@ from collections.abc import Mapping
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from xvla_jax import policy as _policy
@@ -72,7 +72,7 @@ class _Request:
     obs: Any  # a batch-1 host `Observation`
     domain: _policy.Domain
     steps: int
-    key: jax.Array
+    key_data: np.ndarray  # the request's PRNG key as host data (`jax.random.key_data`): a batch wraps them at once
     future: concurrent.futures.Future
     preprocess_ms: float
     t_queued: float = 0.0
@@ -104,6 +104,7 @@ class Batcher:
         self._closed = False
         self.batch_sizes: list[int] = []  # requests per sampler call (the benchmark reads it)
         self._last_batch = 0  # size of the previous batch (the worker's only state across batches)
+        self._key_impl = None  # the PRNG implementation of the request keys (the policy's)
         self._thread.start()
 
     def warmup(self, steps: tuple[int, ...] = (10,)) -> None:
@@ -111,7 +112,7 @@ class Batcher:
         for n in steps:
             for b in self.config.buckets:
                 t = time.perf_counter()
-                self.policy.warmup(n, b, keyed=True)
+                self.policy.warmup(n, b, keyed=b > 1)  # batch 1 runs the plain sampler (see `_run`)
                 log.info("batcher: warmed steps=%d batch=%d in %.1fs", n, b, time.perf_counter() - t)
 
     def arrival(self) -> Arrival:
@@ -148,8 +149,10 @@ class Batcher:
             else:
                 with self._stream_lock:
                     key = self.policy.next_rng()
+            self._key_impl = jax.random.key_impl(key)
+            data = np.asarray(jax.random.key_data(key))
             ms = 1e3 * (time.perf_counter() - t0)
-            req = _Request(obs, doms[0], int(steps), key, concurrent.futures.Future(), ms, time.perf_counter())
+            req = _Request(obs, doms[0], int(steps), data, concurrent.futures.Future(), ms, time.perf_counter())
             self._queue.put(req)
         return req.future
 
@@ -199,8 +202,13 @@ class Batcher:
                 lambda *xs: np.concatenate(xs + (np.zeros((b - n,) + xs[0].shape[1:], xs[0].dtype),)),
                 *[r.obs for r in reqs],
             )  # padded rows: zero inputs, sliced off below
-            keys = jnp.stack([r.key for r in reqs] + [jax.random.key(0)] * (b - n))
-            raw = self.policy.sample_keyed(obs, keys, num_steps=steps)[:n]
+            # One host→device wrap per batch (stacking n key arrays with jnp costs ~30x more on CPU).
+            data = np.stack([r.key_data for r in reqs] + [np.zeros_like(reqs[0].key_data)] * (b - n))
+            keys = jax.random.wrap_key_data(data, impl=self._key_impl)
+            if b == 1:  # the plain batch-1 sampler draws exactly what the keyed one draws: one executable less
+                raw = self.policy.sample(obs, num_steps=steps, rng=keys[0])
+            else:
+                raw = self.policy.sample_keyed(obs, keys, num_steps=steps)[:n]
             actions = self.policy.postprocess(raw, [r.domain for r in reqs])
         except Exception as e:
             for r in reqs:
