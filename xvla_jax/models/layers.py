@@ -221,31 +221,37 @@ def stacked(make_module, depth: int, rngs: nnx.Rngs):
 
 
 class StackedBlocks(nnx.Module):
-    """`depth` identical blocks with parameters stacked on a leading "layers" axis, applied with `lax.scan`.
+    """`depth` identical blocks with parameters stacked on a leading "layers" axis, applied by `scan_layers`.
 
-    One block is compiled regardless of depth; `remat` recomputes each block's activations in the backward pass.
+    The one implementation of repeated layers (action transformer blocks, BART layers, DaViT units). `layer_args`
+    are per-layer constants passed as the block's second argument (DaViT's drop-path rates); `remat` recomputes
+    each block's activations in the backward pass.
     """
 
-    def __init__(self, make_block, depth: int, *, remat: bool = False, rngs: nnx.Rngs):
+    def __init__(self, make_block, depth: int, *, remat: bool = False, layer_args=None, rngs: nnx.Rngs):
         self.blocks = stacked(make_block, depth, rngs)
         self.depth = depth
         self.remat = remat
+        if layer_args is not None and len(layer_args) != depth:
+            raise ValueError(f"StackedBlocks: {len(layer_args)} layer_args for depth {depth}")
+        self.layer_args = None if layer_args is None else tuple(tuple(float(v) for v in a) for a in layer_args)
 
     def __call__(self, x: jax.Array, *, train: bool = False, rng=None, constrain=None) -> jax.Array:
         graphdef, state = nnx.split(self.blocks)
         keys = jax.random.split(rng, self.depth) if (train and rng is not None) else None
+        args = None if self.layer_args is None else jnp.asarray(self.layer_args, jnp.float32)
 
         def body(h, xs):
-            layer_state, key = xs
+            layer_state, arg, key = xs
             block = nnx.merge(graphdef, layer_state)
-            h = block(h, train=train, rng=key)
+            h = block(h, train=train, rng=key) if arg is None else block(h, arg, train=train, rng=key)
             if constrain is not None:
                 h = constrain(h)
             return h, None
 
         if self.remat:
             body = jax.checkpoint(body, prevent_cse=False)
-        return scan_layers(body, x, (state, keys), self.depth)
+        return scan_layers(body, x, (state, args, keys), self.depth)
 
 
 UNROLL_MAX_DEPTH = 4

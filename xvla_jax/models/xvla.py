@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from xvla_jax import batch as _batch
@@ -33,6 +34,16 @@ def normalize_images(images: jax.Array, dtype=jnp.float32) -> jax.Array:
     x = images.astype(jnp.float32) / 255.0
     x = (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
     return x.astype(dtype)
+
+
+def pose_mask(action_mode: str, real_action_dim: int, dim: int) -> np.ndarray:
+    """1 on the pose dims (ee6d: xyz + Rotate6D of both arms, not the grippers; auto: the real dims), else 0."""
+    m = np.zeros(dim, np.float32)
+    if action_mode == "ee6d":
+        m[action_space.POS_IDX] = m[action_space.ROT_IDX] = 1.0
+    else:
+        m[:real_action_dim] = 1.0
+    return m
 
 
 class XVLA(nnx.Module):
@@ -88,7 +99,7 @@ class XVLA(nnx.Module):
     def denoise(self, obs: _batch.Observation, vl, aux, x_t, t, *, train: bool = False, rng=None) -> jax.Array:
         """One network evaluation: Â = f(x_t, t | observation)."""
         noisy, proprio = action_space.preprocess(self.cfg.action_mode, x_t, obs.proprio.astype(jnp.float32))
-        return self.transformer(
+        out = self.transformer(
             domain_id=obs.domain_id,
             vlm_features=vl,
             aux_visual_inputs=aux,
@@ -98,6 +109,10 @@ class XVLA(nnx.Module):
             train=train,
             rng=rng,
         )
+        if self.cfg.residual_proprio:  # Â = current pose + predicted offset on the pose dims
+            mask = pose_mask(self.cfg.action_mode, self.cfg.real_action_dim, out.shape[-1])
+            out = out + obs.proprio.astype(jnp.float32)[:, None, :] * mask
+        return out
 
     # -- public API --
     def compute_loss(self, rng: jax.Array, batch: _batch.Batch, *, train: bool = True):
@@ -147,7 +162,7 @@ def param_counts(model: nnx.Module, depth: int = 2) -> dict[str, int]:
     counts: dict[str, int] = {}
     total = 0
     for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.Param)):
-        keys = [str(getattr(k, "key", getattr(k, "name", k))) for k in path]
+        keys = [str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path]
         keys = [k for k in keys if k not in ("value",)]
         n = int(np.prod(leaf.shape))
         total += n

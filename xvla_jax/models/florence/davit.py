@@ -1,11 +1,11 @@
-"""DaViT, the Florence-2 vision tower (REFERENCE §1.3), on NHWC activations.
+"""DaViT, the Florence-2 vision tower (as `transformers`' Florence-2 `vision_tower`), on NHWC activations.
 
 Per stage: a conv embedding (stage 0: conv then LayerNorm; later stages: LayerNorm then conv), then `depth` units
 of (spatial block, channel block). Each block is
     x += dwconv3x3(x); x += drop_path(attn(LN x)); x += dwconv3x3(x); x += drop_path(mlp(LN x))
 with window attention (zero-padded `window_size`² windows, pad tokens NOT masked, scale head_dim^-0.5) in the
 spatial block and grouped channel attention (q scaled by N^-0.5, N = spatial tokens) in the channel block.
-Exact (erf) GELU. The units of one stage are stacked on a "layers" axis and applied with `lax.scan`.
+Exact (erf) GELU. The units of one stage are stacked on a "layers" axis (`layers.StackedBlocks`).
 
 Kernel layouts (for the converter): convs `[kh, kw, in, out]`, depthwise `[3, 3, 1, C]` with
 feature_group_count=C, attention qkv `[C, 3, n, h]` (torch `[3C, C]` split `(3, n, h)`), output `[n, h, C]`.
@@ -216,29 +216,6 @@ class Unit(nnx.Module):
         return self.channel(x, rates[1], train=train, rng=r2)
 
 
-class Stage(nnx.Module):
-    """`depth` units with parameters stacked on a leading "layers" axis, applied with `lax.scan`."""
-
-    def __init__(self, make_unit, depth: int, rates: list[tuple[float, float]], *, remat: bool = False, rngs: nnx.Rngs):
-        self.units = layers.stacked(make_unit, depth, rngs)
-        self.depth = depth
-        self.remat = remat
-        self.rates = tuple(tuple(float(x) for x in r) for r in rates)
-
-    def __call__(self, x: jax.Array, *, train: bool, rng) -> jax.Array:
-        graphdef, state = nnx.split(self.units)
-        keys = jax.random.split(rng, self.depth) if (train and rng is not None) else None
-        rates = jnp.asarray(self.rates, jnp.float32)
-
-        def body(h, xs):
-            unit_state, rate, key = xs
-            return nnx.merge(graphdef, unit_state)(h, rate, train=train, rng=key), None
-
-        if self.remat:  # recompute each unit's activations in the backward pass (high-resolution stages dominate)
-            body = jax.checkpoint(body, prevent_cse=False)
-        return layers.scan_layers(body, x, (state, rates, keys), self.depth)
-
-
 class DaViT(nnx.Module):
     """Image `[b h w 3]` → final-stage feature map `[b h' w' C]` (no head, no final norm: X-VLA deletes them)."""
 
@@ -246,10 +223,9 @@ class DaViT(nnx.Module):
         self.num_stages = len(cfg.embed_dim)
         rates = _config.drop_path_rates(cfg)
         cin = 3
+        embeds, stages = [], []
         for i, c in enumerate(cfg.embed_dim):
-            setattr(
-                self,
-                f"embed{i}",
+            embeds.append(
                 ConvEmbed(
                     cin,
                     c,
@@ -259,13 +235,16 @@ class DaViT(nnx.Module):
                     cfg.patch_prenorm[i],
                     dtype=dtype,
                     rngs=rngs,
-                ),
+                )
             )
             make = lambda r, c=c, i=i: Unit(
                 c, cfg.num_heads[i], cfg.num_groups[i], cfg.window_size, cfg.mlp_ratio, dtype=dtype, rngs=r
             )
-            setattr(self, f"stage{i}", Stage(make, cfg.depths[i], rates[i], remat=remat, rngs=rngs))
+            # The units of a stage are stacked; remat matters most here (the high-resolution stages dominate).
+            stages.append(layers.StackedBlocks(make, cfg.depths[i], remat=remat, layer_args=rates[i], rngs=rngs))
             cin = c
+        self.embeds = nnx.List(embeds)
+        self.stages = nnx.List(stages)
         self.drop_path_rate = cfg.drop_path_rate
 
     def __call__(self, x: jax.Array, *, train: bool = False, rng=None, return_stages: bool = False):
@@ -275,7 +254,7 @@ class DaViT(nnx.Module):
         keys = layers.split_rng(rng if train else None, self.num_stages)
         stages = []
         for i in range(self.num_stages):
-            x = getattr(self, f"embed{i}")(x)
-            x = getattr(self, f"stage{i}")(x, train=train, rng=keys[i])
+            x = self.embeds[i](x)
+            x = self.stages[i](x, train=train, rng=keys[i])
             stages.append(x)
         return (x, stages) if return_stages else x
