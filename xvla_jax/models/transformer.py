@@ -1,4 +1,4 @@
-"""SoftPromptedTransformer: the X-VLA action transformer (REFERENCE §1.2).
+"""SoftPromptedTransformer: the X-VLA action transformer (github.com/2toINF/X-VLA, `models/transformer.py`).
 
 Token sequence: `[action (t) | VL tokens (main image + text) | aux image tokens] + pos_emb`, then the domain's
 soft prompts appended without positional embedding; pre-LN blocks without any mask; final LayerNorm on the

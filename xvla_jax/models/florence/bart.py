@@ -1,4 +1,4 @@
-"""The BART encoder of Florence-2 (the decoder is dropped by X-VLA), REFERENCE §1.3.
+"""The BART encoder of Florence-2 (X-VLA drops the decoder), as `transformers`' Florence-2 language encoder.
 
     x = inputs_embeds + embed_positions[2 : 2 + s]      # learned positions, BART's offset of 2
     x = dropout(layernorm_embedding(x))

@@ -15,7 +15,7 @@ from xvla_jax import config_keys
 
 @dataclasses.dataclass(frozen=True)
 class FlorenceConfig:
-    # -- DaViT vision tower (REFERENCE §1.3) --
+    # -- DaViT vision tower (transformers Florence2VisionConfig names) --
     embed_dim: tuple[int, ...] = (256, 512, 1024, 2048)  # channels per stage
     depths: tuple[int, ...] = (1, 1, 9, 1)  # (spatial, channel) block pairs per stage
     num_heads: tuple[int, ...] = (8, 16, 32, 64)  # window-attention heads per stage

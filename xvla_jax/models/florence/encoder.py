@@ -1,6 +1,6 @@
 """The Florence-2 VL encoder (registry kind "florence2"): DaViT + image projection + BART encoder.
 
-Implements the interface of models/encoders.py, following X-VLA's `forward_vlm` (REFERENCE §1.1, §1.3):
+Implements the interface of models/encoders.py, following X-VLA's `forward_vlm` (github.com/2toINF/X-VLA, `models/modeling_xvla.py`):
 - every view: DaViT → `[b h' w' C]` + 2-D learned position (concat column_emb[w], row_emb[h]) + the temporal
   cosine embedding at T=1 (sin 0 / cos 0 interleaved: +1 on odd channels) → tokens `[mean-pooled | h'·w' cells]`
   → `x @ image_projection` → LayerNorm;
