@@ -104,3 +104,17 @@ def test_sim_fetch_config_builds_typed():
     mcfg = exp.model
     assert (mcfg.transformer.num_actions, mcfg.action_mode, mcfg.real_action_dim, mcfg.image_size) == (4, "auto", 4, 32)
     assert c.data.tokenizer_path == "" and exp.optimizer.schedule.use_cosine_decay
+
+
+@pytest.mark.slow
+def test_cli_help_lists_the_configs_and_print_config_prints_keys():
+    run = lambda *args: subprocess.run(
+        [sys.executable, "-m", "xvla_jax.train", *args], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    helped = run("--help")
+    assert "demo.py" in helped.stdout and "pretrain.py" in helped.stdout and "--print_config" in helped.stdout
+    assert "§" not in helped.stdout
+    printed = run("--config", "configs/demo.py:fake", "--config.batch_size=4", "--print_config")
+    assert printed.returncode == 0 and "batch_size: 4" in printed.stdout, printed.stderr[-2000:]
+    missing = run("--config", "configs/demo.py:fake")
+    assert missing.returncode == 2 and "--workdir is required" in missing.stderr

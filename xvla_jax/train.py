@@ -7,7 +7,8 @@
 Re-running the same command with the same workdir resumes from the latest checkpoint (params, optimizer,
 step, rng and each process's data iterator), so a resumed run reproduces the uninterrupted one exactly.
 `main(config, workdir)` is importable (tests, notebooks). The config becomes one typed experiment at start-up
-(`training/experiment.py`); the run itself is `training/loop.py`.
+(`training/experiment.py`); the run itself is `training/loop.py`. Every key, with its default, is in
+`configs/common.py`; `--print_config` prints a config's keys and values (overrides applied) and exits.
 """
 
 from __future__ import annotations
@@ -59,7 +60,13 @@ def _cli(argv):
     del argv
     absl_logging.set_verbosity(absl_logging.WARNING)  # Orbax logs every save step at INFO
     cfg = flags.FLAGS.config
+    if flags.FLAGS.print_config:
+        print(cfg, flush=True)
+        return
     workdir = flags.FLAGS.workdir
+    if not workdir:
+        print(user_errors.report(ValueError("--workdir is required"), "xvla_jax.train"), file=sys.stderr, flush=True)
+        sys.exit(user_errors.EXIT_USER_ERROR)
     user_errors.run(lambda: main(cfg, workdir), prog="xvla_jax.train", debug=flags.FLAGS.debug)
 
 
@@ -90,12 +97,22 @@ if __name__ == "__main__":
     if os.path.isdir(os.path.join(_root, "configs")) and _root not in sys.path:
         sys.path.insert(0, _root)
 
+    _configs = os.path.join(_root, "configs")
+    _names = sorted(
+        f for f in (os.listdir(_configs) if os.path.isdir(_configs) else ()) if f.endswith(".py") and f[0] != "_"
+    )
+    _known = f" (in {_configs}: {', '.join(n for n in _names if n != 'common.py')})" if _names else ""
     config_flags.DEFINE_config_file(
-        "config", None, "experiment config file (configs/<name>.py[:<arg>])", lock_config=True
+        "config",
+        None,
+        f"experiment config file, configs/<name>.py[:<arg>]{_known}; --config.a.b=value overrides a key "
+        "(every key: configs/common.py, or --print_config)",
+        lock_config=True,
     )
     flags.DEFINE_string("workdir", None, "run directory: checkpoints, TensorBoard, assets")
+    flags.DEFINE_bool("print_config", False, "print the config's keys and values (overrides applied) and exit")
     flags.DEFINE_bool(
         "debug", False, "show the full traceback of configuration / data / checkpoint errors (also XVLA_DEBUG=1)"
     )
-    flags.mark_flags_as_required(["config", "workdir"])
+    flags.mark_flags_as_required(["config"])
     app.run(_cli, flags_parser=_parse_flags)
