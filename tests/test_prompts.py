@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -119,7 +120,7 @@ def test_retrieve_end_to_end_on_lerobot_shots(tmp_path, monkeypatch):
     from flax import nnx
     from training_fixtures import micro_config
 
-    from xvla_jax import plot
+    from xvla_jax import loading
     from xvla_jax.data import lerobot_writer, tokenizer
     from xvla_jax.models import xvla
 
@@ -158,7 +159,8 @@ def test_retrieve_end_to_end_on_lerobot_shots(tmp_path, monkeypatch):
         "data": {"chunk_len": 30},
         "domains": {"a": {"domain_id": 0}, "b": {"domain_id": 1}, "c": {"domain_id": 2}},
     }
-    monkeypatch.setattr(plot, "restore", lambda workdir, step: (model, meta))
+    restored = types.SimpleNamespace(model=lambda: model, meta=meta)
+    monkeypatch.setattr(loading, "load", lambda workdir, step: restored)
     res = prompts.retrieve(
         str(tmp_path / "pre"), str(tmp_path), shots=2, frames=4, seeds=2, out=str(tmp_path / "r.json")
     )
