@@ -15,7 +15,7 @@ from configs import common
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    arg = common.parse_arg(arg, steps=600, fake=False, variant="tiny")
+    arg = common.parse_arg(arg, steps=600, fake=False, variant="tiny", residual=False, ema=0.0)
     c = common.base_config()
     c.model = common.model_dict(
         arg.variant,
@@ -23,8 +23,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         image_size=32,
         text_len=16,
         action_mode="ee6d",
+        residual_proprio=arg.residual,  # predict the chunk relative to the current pose
         transformer=dict(dropout=0.0, num_domains=4, len_soft_prompts=4),
     )
+    c.ema.decay = arg.ema
     c.batch_size = 16
     c.num_steps = arg.steps
     c.optimizer.lr = 1e-3

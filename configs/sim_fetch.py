@@ -8,7 +8,10 @@
 hand xyz + gripper = `state[0:4]`, normalized). No tokenizer is named, so the trainer builds a word-level one
 from the instructions. Arguments (`configs/sim_fetch.py:data=DIR,steps=3000,chunk=8`): `steps`, `chunk` (actions
 predicted = `model.transformer.num_actions`), `image` (model input size), `hidden`/`depth` (action transformer),
-`patch` (ViT patch size), `lr`, `batch`, `jitter`. Sized for 2 CPU cores: about 5 minutes of training.
+`lr`, `batch`, `jitter` (color jitter), `shift` (random-shift pixels, DrQ; 0 = off), `encoder`: `conv` (default:
+`conv_text`, a conv stem with `convs` channels / `strides`, `keypoints` spatial-softmax keypoint tokens and
+`grid`² pooled feature-map tokens) or `patch` (the patch ViT, `patch` / `width`; it does not localize when
+trained from scratch here). EMA: `--config.ema.decay=0.995`.
 """
 
 from __future__ import annotations

@@ -71,6 +71,11 @@ class XVLAConfig:
     image_size: int = 224
     text_len: int = 50
     dtype: str = "float32"  # compute dtype; parameters stay float32
+    # Predict the chunk relative to the current pose: Â = proprio + f(...) on the pose dims (ee6d: xyz + Rotate6D
+    # of both arms; auto: the first real_action_dim dims) — the model-side form of the reference data code's
+    # `idx_for_delta` subtraction. Only for absolute actions whose proprio is the pose in the action's layout
+    # and scale (unnormalized, or proprio/action sharing stats); off = the reference.
+    residual_proprio: bool = False
 
     def __post_init__(self):
         if self.action_mode not in ACTION_MODES:

@@ -63,6 +63,9 @@ class XVLA(nnx.Module):
                 f"encoder emits {self.encoder.output_dim}-d tokens but transformer.vl_dim={cfg.transformer.vl_dim}"
             )
         self.transformer = _transformer.SoftPromptedTransformer(cfg.transformer, dtype=dtype, rngs=rngs)
+        if cfg.residual_proprio:  # zero-init the offset head: the untrained model holds the current pose
+            dec = self.transformer.action_decoder
+            dec.kernel[...] = jnp.zeros(dec.kernel.shape, jnp.float32)
         self.dtype = dtype
 
     # -- shared pieces --
