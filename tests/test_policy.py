@@ -201,7 +201,7 @@ def test_bfloat16_and_mesh(tiny_ckpt, tiny_policy):
     ob = observation(0)
     ref = tiny_policy.predict(ob, seed=0)
     bf = _policy.Policy.from_checkpoint(workdir, dtype="bfloat16")
-    assert all(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(bf._params))
+    assert all(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(bf.sampler.params))
     a = bf.predict(ob, seed=0)
     assert a.shape == (30, 20) and np.all(np.isfinite(a))
     np.testing.assert_allclose(a, ref, atol=0.1)  # bf16 rounding only
