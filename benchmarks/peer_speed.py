@@ -19,7 +19,9 @@ import argparse
 import gc
 import json
 import os
+import shutil
 import sys
+import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -183,17 +185,28 @@ def compare(
     model, params = torch_xvla.build(ref_cfg)
     params = jax.tree.map(np.asarray, params)
     n_params = int(sum(x.size for x in jax.tree.leaves(params)))
+    weights_file = None
+    if not alternate:  # 0.9B: the torch weights wait on disk while our train state is in memory
+        weights_file = os.path.join(tempfile.mkdtemp(prefix="peer_speed_"), "torch_xvla.pt")
+        torch.save(model.state_dict(), weights_file)
+        del model
+        gc.collect()
     ours = Ours(cfg, params, batch)
+    del params
     ours_flops, ours_compile = ours.flops, ours.compile_s
     sides = {"ours": ours}
     if alternate:
         sides["torch"] = Torch(ref_cfg, model, batch)
     times = {k: [] for k in ("ours", "torch")}
+    cpu = {k: [0.0, 0.0] for k in ("ours", "torch")}  # process CPU seconds, wall seconds over the timed steps
     samp = {}
 
     def measure(name, side):
         for _ in range(steps):
+            c0 = time.process_time()
             times[name].append(_timed(side.step))
+            cpu[name][0] += time.process_time() - c0
+            cpu[name][1] += times[name][-1]
 
     def measure_sampling(name, side):
         for b in sample_batches:
@@ -209,6 +222,9 @@ def compare(
     if not alternate:  # free our state before building the torch optimizer state (0.9B: memory)
         del sides, ours.state, ours
         gc.collect()
+        model = torch_xvla.XVLA(ref_cfg)
+        model.load_state_dict(torch.load(weights_file))
+        shutil.rmtree(os.path.dirname(weights_file), ignore_errors=True)
         tside = Torch(ref_cfg, model, batch)
         for _ in range(rounds):
             measure("torch", tside)
@@ -233,6 +249,10 @@ def compare(
             "mfu": round(ours_flops / o / peak, 3),
             "peak_gflops": round(peak / 1e9, 1),
             "alternating": alternate,
+            # cores kept busy during the steps (CPU seconds / wall seconds); os.cpu_count() is the ceiling
+            "ours_cores_busy": round(cpu["ours"][0] / max(cpu["ours"][1], 1e-9), 2),
+            "torch_cores_busy": round(cpu["torch"][0] / max(cpu["torch"][1], 1e-9), 2),
+            "cpu_count": os.cpu_count(),
             "device": jax.devices()[0].device_kind,
             "torch_threads": torch.get_num_threads(),
         }
