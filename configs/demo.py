@@ -15,7 +15,9 @@ from configs import common
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    arg = common.parse_arg(arg, steps=600, fake=False, variant="tiny", residual=False, ema=0.0)
+    # residual + EMA: predicting the offset from the current pose (zero-init head) and scoring the EMA weights is
+    # what beats holding the pose within 600 steps (README: "The demo and its baselines").
+    arg = common.parse_arg(arg, steps=600, fake=False, variant="tiny", residual=True, ema=0.99)
     c = common.base_config()
     c.model = common.model_dict(
         arg.variant,
