@@ -15,9 +15,9 @@ from configs import common
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    # residual + EMA: predicting the offset from the current pose (zero-init head) and scoring the EMA weights is
-    # what beats holding the pose within 600 steps (README: "The demo and its baselines").
-    arg = common.parse_arg(arg, steps=600, fake=False, variant="tiny", residual=True, ema=0.99)
+    # residual: predicting the offset from the current pose (zero-initialized head) is what beats holding the pose
+    # within 600 steps (l1 0.0396 vs hold 0.0501; plain 0.0746). An EMA (ema=0.99) measured the same (0.0397).
+    arg = common.parse_arg(arg, steps=600, fake=False, variant="tiny", residual=True, ema=0.0)
     c = common.base_config()
     c.model = common.model_dict(
         arg.variant,
