@@ -12,11 +12,13 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from xvla_jax import pytree
 from xvla_jax.models import config as _config
 from xvla_jax.models import encoders, xvla
 from xvla_jax.models.florence import config as fconfig
 from xvla_jax.models.florence import davit
 from xvla_jax.models.florence import encoder as fenc
+from xvla_jax.training import fake_data
 
 
 def _filled(make, seed=0):
@@ -32,7 +34,7 @@ def _filled(make, seed=0):
         return jnp.asarray(base + std * rng.standard_normal(s.shape), jnp.float32)
 
     pure = nnx.to_pure_dict(state)
-    pure = jax.tree_util.tree_map_with_path(lambda p, s: fill([getattr(k, "key", k) for k in p], s), pure)
+    pure = jax.tree_util.tree_map_with_path(lambda p, s: fill(pytree.path_keys(p), s), pure)
     nnx.replace_by_pure_dict(state, pure)
     return nnx.merge(graphdef, state)
 
@@ -316,12 +318,10 @@ def test_bfloat16_compute(inputs):
 
 def test_xvla_with_florence_encoder_traces():
     """The policy with the Florence-2 encoder: loss and sampling trace with the right shapes (no compile)."""
-    import model_fixtures
-
     cfg = _config.variant("tiny", encoder={"kind": "florence2", "size": "tiny"})
     model = xvla.abstract(cfg)
     assert model.encoder.tokens_per_image == 2 and cfg.transformer.vl_dim == 32
-    batch = model_fixtures.fake_batch(cfg, 2)
+    batch = fake_data.make_batch(cfg, 2)
     loss, _ = jax.eval_shape(lambda m: m.compute_loss(jax.random.key(0), batch, train=True), model)
     assert loss.shape == (2,)
     acts = jax.eval_shape(lambda m: m.sample_actions(jax.random.key(0), batch.observation, num_steps=2), model)

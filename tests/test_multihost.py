@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+from flax import traverse_util
 
 from xvla_jax import checkpoint
 
@@ -75,17 +76,7 @@ def _losses(workdir):
 def _params(workdir, step=STEPS):
     params, meta = checkpoint.restore_params(str(workdir), step)
     assert meta["step"] == step
-    return {k: np.asarray(v) for k, v in _flat(params).items()}
-
-
-def _flat(tree, prefix=""):
-    out = {}
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
+    return {k: np.asarray(v) for k, v in traverse_util.flatten_dict(params, sep=".").items()}
 
 
 def _assert_same(a, b):

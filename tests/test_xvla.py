@@ -4,10 +4,10 @@ import numpy as np
 import optax
 import pytest
 from flax import nnx
-from model_fixtures import fake_batch
 
 from xvla_jax import batch as _batch
 from xvla_jax.models import action_space, config, flow, xvla
+from xvla_jax.training import fake_data
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +18,7 @@ def tiny():
 
 def test_compute_loss_returns_per_sample_loss_and_parts(tiny):
     cfg, model = tiny
-    b = fake_batch(cfg, 3)
+    b = fake_data.make_batch(cfg, 3)
     loss, parts = model.compute_loss(jax.random.key(0), b, train=True)
     assert loss.shape == (3,)
     assert set(parts) == {"position_loss", "rotate6d_loss", "gripper_loss"}
@@ -30,7 +30,7 @@ def test_compute_loss_returns_per_sample_loss_and_parts(tiny):
 
 def test_gripper_state_in_proprio_and_noisy_action_is_not_seen(tiny):
     cfg, model = tiny
-    b = fake_batch(cfg, 2)
+    b = fake_data.make_batch(cfg, 2)
     obs = b.observation
     vl, aux = model.encode_observation(obs)
     x = jax.random.normal(jax.random.key(0), (2, 30, 20))
@@ -46,7 +46,7 @@ def test_gripper_state_in_proprio_and_noisy_action_is_not_seen(tiny):
 
 def test_missing_views_are_zero_features_whatever_their_pixels(tiny):
     cfg, model = tiny
-    b = fake_batch(cfg, 2)
+    b = fake_data.make_batch(cfg, 2)
     obs = b.observation.replace(image_mask=np.array([[True, True, False], [True, False, False]]))
     vl, aux = model.encode_observation(obs)
     n = model.encoder.tokens_per_image
@@ -60,7 +60,7 @@ def test_missing_views_are_zero_features_whatever_their_pixels(tiny):
 
 def test_bad_observation_shapes_name_the_field(tiny):
     cfg, model = tiny
-    b = fake_batch(cfg, 2)
+    b = fake_data.make_batch(cfg, 2)
     with pytest.raises(ValueError, match="text_len"):
         model.encode_observation(b.observation.replace(text_ids=np.zeros((2, 3), np.int32)))
     with pytest.raises(ValueError, match="images"):
@@ -69,7 +69,7 @@ def test_bad_observation_shapes_name_the_field(tiny):
 
 def test_sample_actions_is_the_reference_recursion_and_deterministic(tiny):
     cfg, model = tiny
-    obs = fake_batch(cfg, 2).observation
+    obs = fake_data.make_batch(cfg, 2).observation
     noise = jax.random.normal(jax.random.key(3), (2, 30, 20))
     a = np.asarray(model.sample_actions(jax.random.key(0), obs, num_steps=4, noise=noise))
     b = np.asarray(model.sample_actions(jax.random.key(99), obs, num_steps=4, noise=noise))
@@ -89,7 +89,7 @@ def test_sample_actions_is_the_reference_recursion_and_deterministic(tiny):
 
 def test_vl_encoder_runs_once_per_sampling_call(tiny, monkeypatch):
     cfg, model = tiny
-    obs = fake_batch(cfg, 1).observation
+    obs = fake_data.make_batch(cfg, 1).observation
     calls = {"encode": 0, "transformer": 0}
     enc, tf = type(model.encoder).encode, type(model.transformer).__call__
 
@@ -117,7 +117,7 @@ def test_vl_encoder_runs_once_per_sampling_call(tiny, monkeypatch):
 def test_sample_actions_jits_with_a_static_step_count(tiny):
     cfg, model = tiny
     graphdef, state = nnx.split(model)
-    obs = fake_batch(cfg, 2).observation
+    obs = fake_data.make_batch(cfg, 2).observation
 
     @jax.jit
     def run(state, obs, key):
@@ -200,7 +200,7 @@ def test_bfloat16_compute_keeps_float32_params_and_close_losses():
     cfg16 = cfg32.replace(dtype="bfloat16")
     m32, m16 = xvla.create(cfg32, seed=0), xvla.create(cfg16, seed=0)
     assert all(v.dtype == jnp.float32 for v in jax.tree.leaves(nnx.state(m16, nnx.Param)))
-    b = fake_batch(cfg32, 4)
+    b = fake_data.make_batch(cfg32, 4)
     l32, _ = m32.compute_loss(jax.random.key(0), b, train=False)
     l16, _ = m16.compute_loss(jax.random.key(0), b, train=False)
     assert l16.dtype == jnp.float32

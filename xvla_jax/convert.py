@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from xvla_jax import domains
 from xvla_jax.models import config as _config
 from xvla_jax.models import hf_config, weights
 
@@ -37,31 +38,6 @@ TOKENIZER_FILES = (
     "preprocessor_config.json",
     "config.json",
 )
-
-# Domain ids of the released checkpoints (REFERENCE §5, `domain_config.py`), with control rate and horizon
-# (REFERENCE §3.5) where known. Ids 19-29 are unused rows.
-XVLA_DOMAINS: dict[str, dict[str, Any]] = {
-    "Bridge": dict(domain_id=0, control_hz=5, qdur=5.0),
-    "RT1": dict(domain_id=1, control_hz=3, qdur=10.0),
-    "Calvin": dict(domain_id=2, control_hz=30, qdur=1.0),
-    "libero": dict(domain_id=3, control_hz=30, qdur=1.0),
-    "widowx-air": dict(domain_id=4, control_hz=5, qdur=5.0),
-    "AIR-AGILEX-HQ": dict(domain_id=5, control_hz=30, qdur=2.0),
-    "robotwin2_abs_ee": dict(domain_id=6, control_hz=30, qdur=1.0),
-    "robocasa-human": dict(domain_id=7, control_hz=30, qdur=1.0),
-    "VLABench": dict(domain_id=8, control_hz=30, qdur=1.0),
-    "AGIBOT-challenge": dict(domain_id=9),
-    "AIR-AGILEX": dict(domain_id=10, control_hz=30, qdur=2.0),
-    "robomind-franka": dict(domain_id=11, control_hz=30, qdur=4.0),
-    "robomind-ur": dict(domain_id=12, control_hz=30, qdur=4.0),
-    "Droid-Left": dict(domain_id=13, control_hz=15, qdur=4.0),
-    "Droid-Right": dict(domain_id=14, control_hz=15, qdur=4.0),
-    "AGIBOT": dict(domain_id=15, control_hz=30, qdur=4.0),
-    "robomind-agilex": dict(domain_id=16, control_hz=30, qdur=4.0),
-    "robomind-franka-dual": dict(domain_id=17, control_hz=30, qdur=4.0),
-    "AIRBOT": dict(domain_id=18, control_hz=10, qdur=3.0),
-}
-
 
 class SafetensorsReader(Mapping[str, np.ndarray]):
     """Lazy read-only view of one or more safetensors files (numpy API; BF16 via ml_dtypes)."""
@@ -184,20 +160,18 @@ def convert_tensors(
 
 
 def domains_meta(cfg: _config.XVLAConfig) -> dict[str, dict[str, Any]]:
-    """The released domain table, for a model whose domain table is large enough."""
-    k = cfg.transformer.num_domains
-    out = {}
-    for name, d in XVLA_DOMAINS.items():
-        if d["domain_id"] < k:
-            out[name] = dict(
-                d,
-                action_mode=cfg.action_mode,
-                real_action_dim=cfg.real_action_dim if cfg.action_mode == "auto" else 20,
-                normalize=None,
-                stats=None,
-                standardize=None,
-            )
-    return out
+    """The released domain table (`xvla_jax.domains`), for a model whose domain table is large enough."""
+    return {
+        name: dict(
+            d,
+            action_mode=cfg.action_mode,
+            real_action_dim=cfg.real_action_dim if cfg.action_mode == "auto" else 20,
+            normalize=None,
+            stats=None,
+            standardize=None,
+        )
+        for name, d in domains.table(cfg.transformer.num_domains).items()
+    }
 
 
 def write(out: str, step: int, params: Mapping[str, Any], meta: Mapping[str, Any]) -> None:

@@ -22,10 +22,14 @@ from flax import nnx
 from jax.sharding import AxisType, Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from xvla_jax import pytree
+from xvla_jax.models import domain as _domain
+
 MESH_AXES = ("data", "fsdp", "tensor")
 # Logical name → mesh axes. Batch over (data, fsdp) (FSDP shards the batch like data parallelism); weights'
 # model dim over fsdp, their wide dims over tensor; per-domain tables and prompts replicated along "domain"
-# (small, gathered per sample: ANCHORS §8 DuplicateSpecError trap).
+# (small, gathered per sample: a table whose embed dim is on fsdp, gathered by a batch sharded over fsdp too,
+# raises DuplicateSpecError).
 DEFAULT_RULES: tuple[tuple[str, Any], ...] = (
     ("batch", ("data", "fsdp")),
     ("embed", "fsdp"),
@@ -52,14 +56,16 @@ DEFAULT_MIN_BYTES = 1 << 18  # 256 KiB: smaller tensors are replicated (norms, b
 REPORT_MIN_BYTES = 1 << 20
 # Per-domain tables are gathered per sample (`table[domain_id]` with a batch-sharded id): sharding their model
 # dim makes GSPMD replicate them at every step ("involuntary full rematerialization"); they are small (0.9B: 8.8 MB
-# action encoder), so they are replicated by path (ANCHORS §11.1).
-DEFAULT_REPLICATE: tuple[str, ...] = (r"^transformer\.(soft_prompts|action_encoder|action_decoder)\.",)
+# action encoder), so they are replicated by path (docs/sharding.md).
+DEFAULT_REPLICATE: tuple[str, ...] = tuple("^" + re.escape(m) + r"\." for m in _domain.DOMAIN_MODULES)
 
 
 def make_mesh(axes: Sequence[Sequence[Any]] | Mapping[str, int], devices: Sequence[jax.Device] | None = None) -> Mesh:
     """Mesh from `[(name, size), ...]` (one size may be -1 = the remaining devices), always Auto axis types.
 
-    jax 0.10's `jax.make_mesh` defaults to Explicit axes, which breaks FSDP-style GSPMD code (ANCHORS §8.1).
+    jax 0.10's `jax.make_mesh` defaults to Explicit axes, under which FSDP-sharded weights times a batch sharded
+    over the same axis fail in `dot_general` and per-domain gathers need explicit out-shardings; on Auto axes
+    GSPMD inserts the all-gathers (docs/sharding.md).
     """
     items = list(axes.items()) if isinstance(axes, Mapping) else [tuple(a) for a in axes]
     names = [str(n) for n, _ in items]
@@ -175,7 +181,7 @@ def param_shardings(
     pats = [re.compile(r) for r in replicate]
 
     def one(path, spec, x):
-        if any(p.search(path_str(path)) for p in pats):
+        if any(p.search(pytree.path_str(path)) for p in pats):
             return NamedSharding(mesh, P())
         itemsize = np.dtype(getattr(x, "dtype", np.float32)).itemsize
         return NamedSharding(
@@ -195,11 +201,6 @@ def batch_sharding(mesh: Mesh, rules) -> NamedSharding:
     return NamedSharding(mesh, P(axes if len(axes) != 1 else axes[0]) if axes else P())
 
 
-def batch_shardings(batch_tree: Any, mesh: Mesh, rules) -> Any:
-    s = batch_sharding(mesh, rules)
-    return jax.tree.map(lambda _: s, batch_tree)
-
-
 def check_batch_size(batch_size: int, mesh: Mesh, rules, *, what: str = "batch_size") -> None:
     """The global batch must split evenly over the batch mesh axes."""
     spec = batch_sharding(mesh, rules).spec
@@ -213,17 +214,12 @@ def check_batch_size(batch_size: int, mesh: Mesh, rules, *, what: str = "batch_s
         )
 
 
-def path_str(path) -> str:
-    keys = []
-    for k in path:
-        k = getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))
-        keys.append(str(k))
-    return ".".join(keys)
-
-
 def tree_paths(tree: Any) -> dict[str, Any]:
-    """`{"a.b.c": leaf}` for a pytree (used for reports and path matching)."""
-    return {path_str(p): x for p, x in jax.tree_util.tree_flatten_with_path(tree, is_leaf=_is_sharding)[0]}
+    """`{"a.b.c": leaf}` for a pytree whose leaves may be shardings (`pytree.tree_paths`)."""
+    return pytree.tree_paths(tree, is_leaf=_is_sharding)
+
+
+path_str = pytree.path_str  # kept for callers that spell it `sharding.path_str`
 
 
 def _is_sharding(x) -> bool:
@@ -234,15 +230,15 @@ def derived_shardings(tree_abstract: Any, params_shardings: Any, mesh: Mesh) -> 
     """Shardings for a tree derived from the params (optimizer moments, LoRA factors): a leaf whose path ends
     with a param's path and has the param's shape gets that param's sharding; other leaves are replicated.
 
-    This avoids `jax.jit(tx.init)` on an Auto mesh, which replicates the moments (ANCHORS §8.4).
+    This avoids `jax.jit(tx.init)` on an Auto mesh, which would give replicated Adam moments.
     """
     by_path = {}
     for p, s in jax.tree_util.tree_flatten_with_path(params_shardings, is_leaf=_is_sharding)[0]:
-        by_path[tuple(path_str([k]) for k in p)] = s
+        by_path[pytree.path_keys(p)] = s
     rep = replicated(mesh)
 
     def one(path, x):
-        keys = tuple(path_str([k]) for k in path)
+        keys = pytree.path_keys(path)
         for i in range(len(keys)):
             s = by_path.get(keys[i:])
             if s is not None:

@@ -8,30 +8,21 @@ Observation keys are paths inside an RLDS step's `observation` dict ("image", "w
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
-from xvla_jax import config_keys
+from xvla_jax import config_keys, domains
+from xvla_jax.actions import modes as _modes
 
-ACTION_MODES = ("ee6d", "auto")
 ACTION_KINDS = ("absolute", "delta")  # absolute targets (poses) | commands at step t (deltas, velocities)
 FORMATS = ("rlds", "lerobot")
 ON_BAD_VALUES = ("skip", "error")
-MAX_ACTION_DIM = 20
 
 # Named mixtures: {mixture name: {domain name: weight}}; `DataConfig.mixture` picks one and overrides the
 # per-domain weights (domains absent from the mixture get weight 0). Register new mixes here or at runtime.
 MIXTURES: dict[str, dict[str, float]] = {
-    # REFERENCE §5 pretraining mixture (paper App. I) for when those datasets are converted to RLDS.
-    "xvla_pretrain": {
-        "agibot": 0.40,
-        "droid_left": 0.15,
-        "droid_right": 0.15,
-        "robomind_franka": 0.10,
-        "robomind_ur": 0.10,
-        "robomind_agilex": 0.07,
-        "robomind_franka_dual": 0.03,
-    },
+    # The paper's pretraining mixture (App. I), for when those datasets are converted to RLDS.
+    "xvla_pretrain": dict(domains.PRETRAIN_MIXTURE),
 }
 
 
@@ -52,7 +43,7 @@ class DomainSpec:
     eval_fraction: float = 0.05
     weight: float = 1.0  # sampling weight (normalized over domains)
     control_hz: float = 30.0  # step rate: t = step_index / control_hz
-    qdur: float = 1.0  # action horizon in seconds (REFERENCE §3.5 table)
+    qdur: float = 1.0  # action horizon in seconds (per-robot values: xvla_jax.domains, docs/data.md)
     action_mode: str = "ee6d"  # "ee6d" (20-d aligned) or "auto" (raw dims zero-padded to 20)
     real_action_dim: int = 20  # auto mode: raw action width (<= 20); ee6d: 20
     main_camera: str = "image"
@@ -92,17 +83,17 @@ class DomainSpec:
             raise ValueError(f"{where}: proprio_dims / proprio_standardize select from proprio_key, which is None")
         if any(i < 0 for i in self.proprio_dims) or len(set(self.proprio_dims)) != len(self.proprio_dims):
             raise ValueError(f"{where}: proprio_dims={list(self.proprio_dims)} must be distinct indices >= 0")
-        if self.action_mode not in ACTION_MODES:
-            raise ValueError(f"{where}: action_mode={self.action_mode!r}; expected one of {ACTION_MODES}")
+        if self.action_mode not in _modes.ACTION_MODES:
+            raise ValueError(f"{where}: action_mode={self.action_mode!r}; expected one of {_modes.ACTION_MODES}")
         if self.normalize not in (False, True, "mean_std", "bounds"):
             raise ValueError(f"{where}: normalize={self.normalize!r}; expected False, True, 'mean_std' or 'bounds'")
         if self.format not in FORMATS:
             raise ValueError(f"{where}: format={self.format!r}; expected one of {FORMATS}")
         if self.on_bad_values not in ON_BAD_VALUES:
             raise ValueError(f"{where}: on_bad_values={self.on_bad_values!r}; expected one of {ON_BAD_VALUES}")
-        if not 1 <= self.real_action_dim <= MAX_ACTION_DIM:
-            raise ValueError(f"{where}: real_action_dim={self.real_action_dim}; expected 1..{MAX_ACTION_DIM}")
-        if self.action_mode == "ee6d" and self.real_action_dim != MAX_ACTION_DIM:
+        if not 1 <= self.real_action_dim <= _modes.MAX_ACTION_DIM:
+            raise ValueError(f"{where}: real_action_dim={self.real_action_dim}; expected 1..{_modes.MAX_ACTION_DIM}")
+        if self.action_mode == "ee6d" and self.real_action_dim != _modes.MAX_ACTION_DIM:
             raise ValueError(f"{where}: ee6d domains have real_action_dim 20, got {self.real_action_dim}")
         if not (self.weight >= 0 and self.weight < float("inf")):
             raise ValueError(f"{where}: weight={self.weight}; expected a finite non-negative number")
@@ -241,6 +232,3 @@ def normalized_weights(weights: Mapping[str, float], transitions: Mapping[str, i
         raise ValueError(f"mixture weights are all zero ({w}); at least one domain needs weight > 0")
     return {k: v / total for k, v in w.items()}
 
-
-def domains_from_dicts(ds: Sequence[Mapping[str, Any]]) -> tuple[DomainSpec, ...]:
-    return tuple(DomainSpec.from_dict(d) for d in ds)

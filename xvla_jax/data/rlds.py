@@ -252,7 +252,7 @@ class DomainReader:
             rows = [steps[j] for j in range(len(steps))]
             flat = {}
             if rows:
-                keys = [k for k in _flat_keys(rows[0])]
+                keys = list(_flatten(rows[0]))
                 for k in keys:
                     vals = [_lookup(r, k) for r in rows]
                     flat[k] = vals if isinstance(vals[0], (bytes, str)) else np.asarray(vals)
@@ -387,7 +387,8 @@ class DomainReader:
 
 
 def _flatten(tree, pre=""):
-    """Nested feature-spec dict -> {"steps/observation/image": spec, ...} (tfds' flat Example keys)."""
+    """Nested dict -> {"steps/observation/image": leaf, ...} (tfds' flat Example keys; no jax/flax here: the
+    data tools run without them)."""
     out = {}
     for k, v in tree.items():
         if isinstance(v, dict):
@@ -395,14 +396,6 @@ def _flatten(tree, pre=""):
         else:
             out[pre + k] = v
     return out
-
-
-def _flat_keys(d, pre=""):
-    for k, v in d.items():
-        if isinstance(v, dict):
-            yield from _flat_keys(v, pre + k + "/")
-        else:
-            yield pre + k
 
 
 def _own_proprio(spec: _config.DomainSpec) -> bool:

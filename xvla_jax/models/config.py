@@ -6,18 +6,58 @@ typo in a config file fails at start-up, not as a silently ignored field.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
 from xvla_jax import batch as _batch
 from xvla_jax import config_keys
+from xvla_jax.actions import modes as _modes
 
-ACTION_MODES = ("ee6d", "auto")
 DTYPES = ("float32", "bfloat16")
 
 
 _check_keys = config_keys.check_keys
+
+
+def _hashable(x: Any) -> Any:
+    """A hashable snapshot of nested JSON-like values (mappings by sorted items, sequences as tuples)."""
+    if isinstance(x, Mapping):
+        return tuple(sorted((str(k), _hashable(v)) for k, v in x.items()))
+    if isinstance(x, (list, tuple)):
+        return tuple(_hashable(v) for v in x)
+    return x
+
+
+class FrozenMapping(Mapping):
+    """A read-only dict that hashes by value, so configs holding one can be hashed (jit static args, caches).
+
+    It compares equal to a plain dict with the same items; `dict(m)` gives a mutable copy.
+    """
+
+    __slots__ = ("_d",)
+
+    def __init__(self, d: Mapping[str, Any] = ()):
+        self._d = dict(d)
+
+    def __getitem__(self, key: str) -> Any:
+        return self._d[key]
+
+    def __iter__(self):
+        return iter(self._d)
+
+    def __len__(self) -> int:
+        return len(self._d)
+
+    def __hash__(self) -> int:
+        return hash(_hashable(self._d))
+
+    def __repr__(self) -> str:
+        return f"FrozenMapping({self._d!r})"
+
+    def __deepcopy__(self, memo) -> FrozenMapping:  # `dataclasses.asdict` deep-copies non-dict fields
+        return FrozenMapping(copy.deepcopy(self._d, memo))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +104,9 @@ class XVLAConfig:
 
     transformer: TransformerConfig = TransformerConfig()
     # VL encoder: {"kind": <registry name>, **fields of that encoder's config}; see models/encoders.py.
-    encoder: Mapping[str, Any] = dataclasses.field(default_factory=lambda: {"kind": "patch_text", "size": "tiny"})
+    encoder: Mapping[str, Any] = dataclasses.field(
+        default_factory=lambda: FrozenMapping({"kind": "patch_text", "size": "tiny"})
+    )
     action_mode: str = "ee6d"  # "ee6d" (20-d, two arms) or "auto" (MSE on the first real_action_dim dims)
     real_action_dim: int = 20  # auto mode only: the real dims before zero padding to dim_action
     num_views: int = 3  # view 0 = main camera; 1.. = auxiliary (wrist) cameras
@@ -73,8 +115,11 @@ class XVLAConfig:
     dtype: str = "float32"  # compute dtype; parameters stay float32
 
     def __post_init__(self):
-        if self.action_mode not in ACTION_MODES:
-            raise ValueError(f"action_mode={self.action_mode!r}; expected one of {ACTION_MODES}")
+        if not isinstance(self.encoder, Mapping):
+            raise TypeError(f"model.encoder must be a mapping, got {type(self.encoder).__name__}")
+        object.__setattr__(self, "encoder", FrozenMapping(self.encoder))  # hashable, read-only
+        if self.action_mode not in _modes.ACTION_MODES:
+            raise ValueError(f"action_mode={self.action_mode!r}; expected one of {_modes.ACTION_MODES}")
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype={self.dtype!r}; expected one of {DTYPES}")
         if self.action_mode == "ee6d" and self.transformer.dim_action != 20:
@@ -89,7 +134,7 @@ class XVLAConfig:
     # -- (de)serialization: the resolved config is stored in checkpoint metadata --
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
-        d["encoder"] = dict(self.encoder)
+        d["encoder"] = copy.deepcopy(dict(self.encoder))
         return d
 
     @classmethod

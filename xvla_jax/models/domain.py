@@ -1,6 +1,9 @@
 """Per-domain parameters: DomainAwareLinear tables and the soft-prompt hub.
 
-Each sample picks its domain's row, so one batch can mix embodiments (REFERENCE §1.2).
+Each sample picks its domain's row, so one batch can mix embodiments (X-VLA `models/transformer.py`:
+`DomainAwareLinear`, `soft_prompt_hub`). The module paths below are the one list of per-domain parameters:
+fine-tuning resizes and copies their rows, sharding replicates them, the optimizer gives the prompts and the
+action heads their own LR groups, and LoRA trains them in full.
 """
 
 from __future__ import annotations
@@ -12,6 +15,20 @@ import jax.numpy as jnp
 from flax import nnx
 
 from xvla_jax.models import layers
+
+# Parameter-path prefixes (`XVLA.transformer.<attribute>`) of the per-domain modules; every leaf under them has
+# a leading "domain" axis of `num_domains` rows.
+SOFT_PROMPTS = "transformer.soft_prompts"
+ACTION_HEADS = ("transformer.action_encoder", "transformer.action_decoder")
+DOMAIN_MODULES = (SOFT_PROMPTS, *ACTION_HEADS)
+
+
+def domain_module(path: str) -> str | None:
+    """The per-domain module a dotted parameter path lies in (after any prefix, e.g. "lora."), else None."""
+    for m in DOMAIN_MODULES:
+        if f".{m}." in f".{path}.":
+            return m
+    return None
 
 
 class DomainAwareLinear(nnx.Module):

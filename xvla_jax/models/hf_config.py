@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from xvla_jax.actions import modes as _modes
 from xvla_jax.models import config as _config
 from xvla_jax.models.florence import config as _fconfig
 
@@ -38,7 +39,7 @@ def config_from_hf(hf: Mapping[str, Any], **overrides) -> _config.XVLAConfig:
     else:
         raise ValueError(
             f"config.json: action_mode={mode!r} is not implemented here (supported: "
-            f"{list(_config.ACTION_MODES)}); pass action_mode= to override if the dims agree"
+            f"{list(_modes.ACTION_MODES)}); pass action_mode= to override if the dims agree"
         )
     if lerobot:
         dim_proprio = int(hf.get("max_state_dim", 32)) if hf.get("use_proprio", True) else 0

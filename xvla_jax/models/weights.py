@@ -19,6 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from flax import traverse_util
 
 from xvla_jax.models import config as _config
 from xvla_jax.models.florence import config as _fconfig
@@ -283,24 +284,13 @@ def _slot_shape(shape: Sequence[int], index: tuple) -> tuple[int, ...]:
     return np.broadcast_to(np.zeros((), np.int8), tuple(shape))[index].shape
 
 
-def flatten(tree: Mapping[str, Any], prefix: Path = ()) -> dict[Path, Any]:
-    out: dict[Path, Any] = {}
-    for k, v in tree.items():
-        if isinstance(v, Mapping):
-            out.update(flatten(v, prefix + (str(k),)))
-        else:
-            out[prefix + (str(k),)] = v
-    return out
+def flatten(tree: Mapping[str, Any]) -> dict[Path, Any]:
+    """Nested params dict → `{("transformer", "norm", "scale"): leaf}` (keys as strings)."""
+    return {tuple(str(k) for k in path): v for path, v in traverse_util.flatten_dict(tree).items()}
 
 
 def unflatten(flat: Mapping[Path, Any]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for path, v in flat.items():
-        node = out
-        for k in path[:-1]:
-            node = node.setdefault(k, {})
-        node[path[-1]] = v
-    return out
+    return traverse_util.unflatten_dict(dict(flat))
 
 
 def check_rules(rules: Iterable[Rule], shapes: Mapping[Path, Sequence[int]]) -> None:

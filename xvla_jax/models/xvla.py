@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from xvla_jax import batch as _batch
+from xvla_jax import pytree
 from xvla_jax.models import action_space, encoders, flow, layers
 from xvla_jax.models import config as _config
 from xvla_jax.models import transformer as _transformer
@@ -147,8 +148,7 @@ def param_counts(model: nnx.Module, depth: int = 2) -> dict[str, int]:
     counts: dict[str, int] = {}
     total = 0
     for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.Param)):
-        keys = [str(getattr(k, "key", getattr(k, "name", k))) for k in path]
-        keys = [k for k in keys if k not in ("value",)]
+        keys = [k for k in pytree.path_keys(path) if k != "value"]
         n = int(np.prod(leaf.shape))
         total += n
         for d in range(1, min(depth, len(keys)) + 1):

@@ -1,6 +1,6 @@
 """A deterministic, checkpointable iterator of random batches shaped by `XVLAConfig.inputs_spec`.
 
-For tests, benchmarks and `fake_data=True` runs: global batch i depends only on (seed, i); each process yields its
+The one fake-batch generator, for tests, benchmarks and `fake_data=True` runs: global batch i depends only on (seed, i); each process yields its
 rows `[p·b, (p+1)·b)` of it, so 2 processes × 4 devices see the same global batches as 1 × 8. The iterator
 state is `{"next_index": i}` (the same on every process), saved in the checkpoint's data item
 (`data.sharded.checkpoint_state`) like a Grain iterator's. Targets are a fixed function of the observation, so a model can learn them.
@@ -34,7 +34,13 @@ def vocab_size(cfg: _config.XVLAConfig) -> int | None:
 
 
 def make_batch(
-    cfg: _config.XVLAConfig, batch_size: int, seed: int, index: int, *, num_domains: int | None = None, vocab: int = 100
+    cfg: _config.XVLAConfig,
+    batch_size: int,
+    seed: int = 0,
+    index: int = 0,
+    *,
+    num_domains: int | None = None,
+    vocab: int = 100,
 ) -> _batch.Batch:
     """Global batch `index` of size `batch_size`; text ids are drawn from [0, vocab) (keep it <= the model's)."""
     rng = np.random.default_rng([seed, index])

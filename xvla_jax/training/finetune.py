@@ -1,7 +1,7 @@
-"""Initialising a run from a pretrained checkpoint (two-step adaptation, REFERENCE §4.1).
+"""Initialising a run from a pretrained checkpoint (X-VLA's two-step adaptation; docs/xvla.md).
 
-Parameters are taken from the checkpoint by path. The per-domain tables (soft prompts, action encoder/decoder)
-may differ in their number of rows (the fine-tuning config adds domains): overlapping rows come from the
+Parameters are taken from the checkpoint by path. The per-domain tables (soft prompts, action encoder/decoder:
+`models.domain.DOMAIN_MODULES`) may differ in their number of rows (the fine-tuning config adds domains): overlapping rows come from the
 checkpoint and the others from the fresh init. Then, per config, some domains' rows are reset to the fresh init
 (`fresh_domains`) or copied from another domain's pretrained rows (`copy_domains`, e.g. a new robot starting
 from a similar one). Any other shape difference is an error listing the parameters.
@@ -16,19 +16,12 @@ import jax
 import numpy as np
 
 from xvla_jax import checkpoint as _checkpoint
-from xvla_jax import sharding as _sharding
-
-DOMAIN_TABLES = (
-    "transformer.soft_prompts.table",
-    "transformer.action_encoder.kernel",
-    "transformer.action_encoder.bias",
-    "transformer.action_decoder.kernel",
-    "transformer.action_decoder.bias",
-)
+from xvla_jax import pytree
+from xvla_jax.models import domain as _domain
 
 
 def _unflatten_like(flat: Mapping[str, Any], like: Any) -> Any:
-    return jax.tree_util.tree_map_with_path(lambda p, _: flat[_sharding.path_str(p)], like)
+    return jax.tree_util.tree_map_with_path(lambda p, _: flat[pytree.path_str(p)], like)
 
 
 def adapt(
@@ -40,8 +33,9 @@ def adapt(
     where: str = "init checkpoint",
 ) -> Any:
     """Host numpy pure dict: `pretrained` values mapped onto the structure/shapes of `fresh`."""
-    f = {k: np.asarray(v) for k, v in _sharding.tree_paths(fresh).items()}
-    p = {k: np.asarray(v) for k, v in _sharding.tree_paths(pretrained).items()}
+    f = {k: np.asarray(v) for k, v in pytree.tree_paths(fresh).items()}
+    p = {k: np.asarray(v) for k, v in pytree.tree_paths(pretrained).items()}
+    tables = [k for k in f if _domain.domain_module(k) is not None]
     bad, missing = [], sorted(set(f) - set(p))
     out = {}
     for k, fv in f.items():
@@ -50,7 +44,7 @@ def adapt(
         pv = p[k]
         if pv.shape == fv.shape:
             out[k] = pv.copy()
-        elif k in DOMAIN_TABLES and pv.shape[1:] == fv.shape[1:]:
+        elif k in tables and pv.shape[1:] == fv.shape[1:]:
             v = fv.copy()
             n = min(pv.shape[0], fv.shape[0])
             v[:n] = pv[:n]
@@ -64,18 +58,18 @@ def adapt(
         if missing:
             msg += [f"{len(missing)} parameter(s) missing from the checkpoint: {missing[:20]}"]
         raise _checkpoint.ShapeMismatchError("\n".join(msg))
-    num_rows = f[DOMAIN_TABLES[0]].shape[0] if DOMAIN_TABLES[0] in f else 0
+    num_rows = f[tables[0]].shape[0] if tables else 0
     for d in fresh_domains:
         if not 0 <= int(d) < num_rows:
             raise ValueError(f"init.fresh_domains: domain id {d} is outside 0..{num_rows - 1}")
-        for k in DOMAIN_TABLES:
+        for k in tables:
             if k in out:
                 out[k][int(d)] = f[k][int(d)]
     for dst, src in (copy_domains or {}).items():
         dst, src = int(dst), int(src)
         if not (0 <= dst < num_rows and 0 <= src < num_rows):
             raise ValueError(f"init.copy_domains: {dst} <- {src} is outside 0..{num_rows - 1}")
-        for k in DOMAIN_TABLES:
+        for k in tables:
             if k in out:
                 src_rows = p[k]
                 if src >= src_rows.shape[0]:

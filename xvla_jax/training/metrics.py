@@ -6,7 +6,6 @@ so there is no per-step host sync; the guard then names the step range in which 
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Mapping
 
@@ -48,12 +47,6 @@ class Accumulator:
         return {k: float(np.mean([np.asarray(m[k], np.float64) for m in host])) for k in keys}
 
 
-def check_finite(values: Mapping[str, float], where: str) -> None:
-    bad = {k: v for k, v in values.items() if not math.isfinite(v)}
-    if bad:
-        raise NonFiniteError(f"non-finite {bad} {where}")
-
-
 class Writer:
     """TensorBoard scalars under `<workdir>/tb` and, if `jsonl` is given, one JSON line per call (process 0 only).
 
@@ -80,10 +73,6 @@ class Writer:
             return
         for k, v in values.items():
             self._w.add_scalar(f"{prefix}{k}", v, step)
-
-    def flush(self) -> None:
-        if self._w is not None:
-            self._w.flush()
 
     def close(self) -> None:
         if self._w is not None:

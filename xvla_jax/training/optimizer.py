@@ -1,9 +1,11 @@
 """X-VLA's optimizer: global-norm clip → Adam(0.9, 0.95, eps 1e-8) → decoupled weight decay → per-group LR.
 
-Equivalent to torch `AdamW(param_groups, betas=(0.9, 0.95))` with `clip_grad_norm_(all params, 1.0)`
-(REFERENCE §4.1). Groups are assigned by parameter path (see `group_of`); the LR of each group comes from
-`schedule.group_lrs`. The optimizer state mirrors the params tree (Adam mu/nu), so sharding it is a path match
-(`sharding.derived_shardings`); no `multi_transform`, whose masked slots break that (ANCHORS §3 trap B).
+Equivalent to torch `AdamW(param_groups, betas=(0.9, 0.95))` with `clip_grad_norm_(all params, 1.0)`, as X-VLA's
+`train.py` builds it (docs/xvla.md, "Optimizer"). Groups are assigned by parameter path (see `group_of`); the LR
+of each group comes from `schedule.group_lrs`. The optimizer state mirrors the params tree (Adam mu/nu), so
+sharding it is a path match (`sharding.derived_shardings`). We do not use `optax.multi_transform`: its state
+holds masked placeholder nodes for the other groups' slots, so it no longer mirrors the params (even
+`optax.tree_utils.tree_map_params` gets its structure wrong) and a path match cannot shard it.
 
 Weight decay: the reference code's default is 0.0, the paper says 0.01; applied to every parameter (the
 reference puts no exclusions in its groups) and scaled by the group LR, as torch AdamW does.
@@ -19,7 +21,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from xvla_jax import sharding as _sharding
+from xvla_jax import pytree
+from xvla_jax.models import domain as _domain
 from xvla_jax.training import schedule as _schedule
 
 
@@ -35,23 +38,23 @@ class OptimizerConfig:
 
 def group_of(path: str) -> str:
     """Parameter path ("transformer.blocks....", "lora.encoder....") → LR group name."""
+    module = _domain.domain_module(path)
+    if module == _domain.SOFT_PROMPTS:
+        return "soft_prompts"
+    if module in _domain.ACTION_HEADS:
+        return "action_heads"
     keys = path.split(".")
-    for i, k in enumerate(keys):
+    for k in keys:
         if k == "encoder":
             return "vlm"
         if k == "transformer":
-            nxt = keys[i + 1] if i + 1 < len(keys) else ""
-            if nxt == "soft_prompts":
-                return "soft_prompts"
-            if nxt in ("action_encoder", "action_decoder"):
-                return "action_heads"
             return "core"
     raise ValueError(f"parameter {path!r} is neither under 'encoder' nor 'transformer'; cannot assign an LR group")
 
 
 def group_labels(params: Any) -> Any:
     """Tree of group names with the structure of `params`."""
-    return jax.tree_util.tree_map_with_path(lambda p, _: group_of(_sharding.path_str(p)), params)
+    return jax.tree_util.tree_map_with_path(lambda p, _: group_of(pytree.path_str(p)), params)
 
 
 class GroupLRState(NamedTuple):
