@@ -11,38 +11,26 @@ from __future__ import annotations
 
 import ml_collections
 
-from configs import common
+from xvla_jax import config_defaults
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    arg = common.parse_arg(arg, steps=600, fake=False, variant="tiny")
-    c = common.base_config()
-    c.model = common.model_dict(
-        arg.variant,
-        num_views=3,
-        image_size=32,
-        text_len=16,
-        action_mode="ee6d",
-        transformer=dict(dropout=0.0, num_domains=4, len_soft_prompts=4),
-    )
+    arg = config_defaults.parse_arg(arg, steps=600, fake=False, variant="tiny")
+    c = config_defaults.base_config()
+    c.model = config_defaults.demo_model(arg.variant)
     c.batch_size = 16
     c.num_steps = arg.steps
     c.optimizer.lr = 1e-3
     c.optimizer.learning_coef = 1.0
     c.optimizer.warmup_steps = 20
     c.optimizer.use_cosine_decay = True
-    c.synthetic.dir = "synthetic"  # relative: <workdir>/synthetic
-    c.synthetic.episodes = 36
-    c.synthetic.image_size = 32
+    c.synthetic = config_defaults.demo_synthetic()  # relative dir: <workdir>/synthetic
     c.data.frames_per_episode = 8
     c.data.shuffle_window = 256
     c.data.color_jitter = False
     c.fake_data = arg.fake
     c.log_every = 10
     c.checkpoint.every = 150
-    c.eval.every = 150
-    c.eval.batch_size = 16
-    c.eval.num_batches = 3
-    c.eval.frames_per_episode = 4
+    c.eval = config_defaults.demo_eval()
     c.lock()
     return c

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import ml_collections
 
-from configs import finetune
+from xvla_jax import config_defaults
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    c = finetune.get_config(arg)
+    c = config_defaults.finetune_config(arg)
     c.unlock()
     c.lora.enabled = True
     c.lora.rank = 8

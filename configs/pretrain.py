@@ -7,7 +7,7 @@
 β=(0.9, 0.95), lr 1e-4, VLM and prompts at ×0.1, no freeze phase (presumably; not stated in the public code),
 bf16 compute with fp32 params. The mixture is the paper's pretraining mixture (App. I; `MIXTURES
 ["xvla_pretrain"]`) over the domains below, which expect those datasets converted to RLDS/ArrayRecord under
-`data_dir/<name>`; replace `domains` with your own mixture (ids: the released domain table, xvla_jax/convert.py XVLA_DOMAINS). Variant `fsdp=N`
+`data_dir/<name>`; replace `domains` with your own mixture (ids: the released domain table, `xvla_jax.domains`). Variant `fsdp=N`
 shards parameters over N devices per data-parallel replica.
 """
 
@@ -15,25 +15,28 @@ from __future__ import annotations
 
 import ml_collections
 
-from configs import common
+from xvla_jax import config_defaults, domains
 
-# name: (released domain id, control Hz, qdur s, aux cameras)
-PRETRAIN_DOMAINS = {
-    "agibot": (15, 30.0, 4.0, ("wrist_left", "wrist_right")),
-    "droid_left": (13, 15.0, 4.0, ("wrist",)),
-    "droid_right": (14, 15.0, 4.0, ("wrist",)),
-    "robomind_franka": (11, 30.0, 4.0, ()),
-    "robomind_ur": (12, 30.0, 4.0, ()),
-    "robomind_agilex": (16, 30.0, 4.0, ("wrist_left", "wrist_right")),
-    "robomind_franka_dual": (17, 30.0, 4.0, ("wrist_left", "wrist_right")),
+# Camera keys we expect in each converted pretraining dataset besides the main "image"; ids, control rates,
+# horizons and mixture weights come from the released domain table (`xvla_jax.domains`).
+AUX_CAMERAS = {
+    "agibot": ("wrist_left", "wrist_right"),
+    "droid_left": ("wrist",),
+    "droid_right": ("wrist",),
+    "robomind_franka": (),
+    "robomind_ur": (),
+    "robomind_agilex": ("wrist_left", "wrist_right"),
+    "robomind_franka_dual": ("wrist_left", "wrist_right"),
 }
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    arg = common.parse_arg(arg, data_dir="/data/rlds", tokenizer="/data/tokenizer/bart-large", fsdp=8, variant="0.9b")
-    c = common.base_config()
+    arg = config_defaults.parse_arg(
+        arg, data_dir="/data/rlds", tokenizer="/data/tokenizer/bart-large", fsdp=8, variant="0.9b"
+    )
+    c = config_defaults.base_config()
     # remat (transformer, BART and DaViT): AOT plan at 8 samples/device, fsdp 4: 98 GB → 14 GB of temporaries.
-    c.model = common.model_dict(arg.variant, dtype="bfloat16", transformer=dict(remat=True))
+    c.model = config_defaults.model_dict(arg.variant, dtype="bfloat16", transformer=dict(remat=True))
     c.batch_size = 1024
     c.num_steps = 200_000
     c.optimizer.lr = 1e-4
@@ -43,17 +46,17 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.mesh = [("data", -1), ("fsdp", arg.fsdp), ("tensor", 1)]
     c.data.domains = [
         dict(
-            name=name,
-            tfds_name=name,
+            name=d.dataset_name,
+            tfds_name=d.dataset_name,
             data_dir=arg.data_dir,
-            domain_id=i,
-            control_hz=hz,
-            qdur=qdur,
+            domain_id=d.domain_id,
+            control_hz=float(d.control_hz),
+            qdur=d.qdur,
             main_camera="image",
-            aux_cameras=list(aux),
+            aux_cameras=list(AUX_CAMERAS[d.dataset_name]),
             standardize="ee6d",
         )
-        for name, (i, hz, qdur, aux) in PRETRAIN_DOMAINS.items()
+        for d in domains.PRETRAINING
     ]
     c.data.mixture = "xvla_pretrain"
     c.data.tokenizer_path = arg.tokenizer

@@ -18,13 +18,13 @@ import os
 
 import ml_collections
 
-from configs import common
+from xvla_jax import config_defaults
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Sized by measured throughput on 2 shared CPU cores: 64 px with 16-px patches (16 image tokens) and a
     # 64-wide, 2-block transformer trains at ~300 samples/s; 8-px patches or 128-wide x 4 blocks are 5-20x slower.
-    arg = common.parse_arg(
+    arg = config_defaults.parse_arg(
         arg,
         data="",
         steps=1200,
@@ -40,8 +40,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         jitter=False,
         warmup=100,
     )
-    c = common.base_config()
-    c.model = common.model_dict(
+    c = config_defaults.base_config()
+    c.model = config_defaults.model_dict(
         "tiny",
         num_views=1,
         image_size=arg.image,

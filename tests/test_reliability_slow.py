@@ -28,16 +28,14 @@ if HERE not in sys.path:  # loaded by ml_collections as a config file too
 from test_reliability import DAMAGE, _quat, damage
 from training_fixtures import train_config
 
-from xvla_jax import checkpoint, train
+from xvla_jax import checkpoint, config_defaults, train
 
 pytestmark = pytest.mark.slow
 
 
 def get_config(arg: str | None = None):
     """The micro model on fake data (CLI runs of these tests): `:steps=N,every=K`."""
-    from configs import common
-
-    a = common.parse_arg(arg, steps=8, every=2)
+    a = config_defaults.parse_arg(arg, steps=8, every=2)
     return train_config(num_steps=a.steps, **{"checkpoint.every": a.every})
 
 

@@ -65,11 +65,11 @@ def test_schedule_notice_on_resume():
 
 
 @pytest.mark.slow
-def test_config_file_outside_the_repo_imports_configs_common(tmp_path):
+def test_config_file_outside_the_repo_runs_from_its_own_directory(tmp_path):
     cfg = tmp_path / "my_config.py"
     cfg.write_text(
-        "from configs import common\n\n\ndef get_config(arg=None):\n"
-        "    print('CONFIG-OK', common.base_config().batch_size, flush=True)\n    raise SystemExit(0)\n"
+        "from xvla_jax import config_defaults\n\n\ndef get_config(arg=None):\n"
+        "    print('CONFIG-OK', config_defaults.base_config().batch_size, flush=True)\n    raise SystemExit(0)\n"
     )
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     out = subprocess.run(

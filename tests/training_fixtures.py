@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax
 
-from xvla_jax import sharding
+from xvla_jax import config_defaults, sharding
 from xvla_jax.models import config as _config
 from xvla_jax.training import optimizer, state
 
@@ -32,9 +32,7 @@ def make_setup(cfg, shape=(1, 1, 1), *, min_bytes: int = 0, split=None, **opt):
 
 def train_config(workdir_unused=None, **over):
     """A locked demo-style ConfigDict on the micro model with fake data (no dataset), tiny intervals."""
-    from configs import common
-
-    c = common.base_config()
+    c = config_defaults.base_config()
     c.model = micro_config().to_dict()
     c.fake_data = True
     c.mesh_devices = 1  # 1-device compiles are the cheapest on 2 cores

@@ -39,6 +39,7 @@ TOKENIZER_FILES = (
     "config.json",
 )
 
+
 class SafetensorsReader(Mapping[str, np.ndarray]):
     """Lazy read-only view of one or more safetensors files (numpy API; BF16 via ml_dtypes)."""
 

@@ -231,4 +231,3 @@ def normalized_weights(weights: Mapping[str, float], transitions: Mapping[str, i
     if total <= 0:
         raise ValueError(f"mixture weights are all zero ({w}); at least one domain needs weight > 0")
     return {k: v / total for k, v in w.items()}
-

@@ -1,11 +1,25 @@
-"""Shared pieces of the experiment configs: big_vision's `parse_arg` and the base training config.
+"""What experiment config files build on: variant parsing, every trainer key with its default, shared recipes.
 
-Every config file is `get_config(arg) -> ml_collections.ConfigDict`; `train.py` locks it, applies
-`--config.a.b=value` overrides (unknown keys are rejected by ml_collections) and validates values when it
-builds the typed configs (`XVLAConfig`, `DataConfig`, `OptimizerConfig`).
+A config file is any `.py` with `get_config(arg) -> ml_collections.ConfigDict` (the ones in `configs/` or a
+user's own, anywhere on disk); it imports only from `xvla_jax`, so it loads wherever it lives. `train.py`
+locks it, applies `--config.a.b=value` overrides (unknown keys are rejected by ml_collections) and validates
+values when it builds the typed configs (`XVLAConfig`, `DataConfig`, `OptimizerConfig`).
+
+    from xvla_jax import config_defaults
+
+    def get_config(arg=None):
+        arg = config_defaults.parse_arg(arg, steps=600, variant="tiny")
+        c = config_defaults.base_config()
+        c.model = config_defaults.model_dict(arg.variant)
+        c.num_steps = arg.steps
+        c.lock()
+        return c
 """
 
 from __future__ import annotations
+
+import json
+import os
 
 import ml_collections
 
@@ -14,7 +28,7 @@ from xvla_jax.models import config as _model_config
 
 
 def parse_arg(arg: str | None, *, lazy: bool = False, **spec) -> ml_collections.ConfigDict:
-    """`"variant=tiny,runlocal"` → ConfigDict typed by the defaults in `spec` (big_vision `configs/common.py`).
+    """`"variant=tiny,runlocal"` → ConfigDict typed by the defaults in `spec` (as big_vision's config arguments).
 
     A bare name sets a bool default to True; `lazy=True` keeps unknown keys as strings.
     """
@@ -137,4 +151,101 @@ def base_config() -> ml_collections.ConfigDict:
         num_steps=10,  # sampler steps
         frames_per_episode=4,
     )
+    return c
+
+
+# -- the demo's model and data settings (configs/demo.py; `configs/finetune.py:demo` continues that run) --
+
+
+def demo_model(variant: str = "tiny") -> dict:
+    """The demo's model: 3 views of 32 px, 16 text tokens, 4 domain rows, no dropout."""
+    return model_dict(
+        variant,
+        num_views=3,
+        image_size=32,
+        text_len=16,
+        action_mode="ee6d",
+        transformer=dict(dropout=0.0, num_domains=4, len_soft_prompts=4),
+    )
+
+
+def demo_synthetic() -> dict:
+    """The demo's generated dataset: 36 episodes per embodiment, 32 px, in `<workdir>/synthetic`."""
+    return dict(dir="synthetic", episodes=36, image_size=32)
+
+
+def demo_eval() -> dict:
+    """The demo's validation: 3 batches of 16 sampled chunks every 150 steps."""
+    return dict(every=150, batch_size=16, num_batches=3, num_steps=10, frames_per_episode=4)
+
+
+# -- two-step adaptation (configs/finetune.py, and configs/peft.py on top of it) --
+
+RETRIEVAL_KEYS = ("init_workdir", "init_step", "new_domain", "ranking", "best", "copy_domains")
+
+
+def read_retrieval(path: str) -> dict:
+    """The JSON `python -m xvla_jax.prompts retrieve` writes (the fine-tuning initialisation), checked."""
+    if not path:
+        raise ValueError(
+            "init_from=retrieved needs retrieval=PATH (the JSON `python -m xvla_jax.prompts retrieve` wrote)"
+        )
+    with open(path) as f:
+        r = json.load(f)
+    missing = [k for k in RETRIEVAL_KEYS if k not in r]
+    if missing:
+        raise ValueError(f"retrieval={path!r} lacks {missing}; not a `python -m xvla_jax.prompts retrieve` result")
+    return r
+
+
+def finetune_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    """X-VLA's two-step adaptation from a pretrained checkpoint; `configs/finetune.py` documents the arguments."""
+    arg = parse_arg(
+        arg, init="", data="", variant="0.9b", demo=False, copy_from=-1, new_domain=-1, init_from="", retrieval=""
+    )
+    c = base_config()
+    if arg.demo:
+        c.model = demo_model()
+        c.synthetic = demo_synthetic()
+        c.eval = demo_eval()
+        c.data.color_jitter = False
+        c.batch_size, c.num_steps = 16, 300
+        c.optimizer.lr = 1e-3
+        c.optimizer.freeze_steps, c.optimizer.warmup_steps = 100, 50
+        c.init.workdir = arg.init or "workdir/demo"  # the README quick-start run
+    else:
+        c.model = model_dict(arg.variant, dtype="bfloat16", transformer={"remat": True})
+        c.batch_size = 128
+        c.num_steps = 60_000
+        c.optimizer.lr = 1e-4
+        c.optimizer.freeze_steps = 1000
+        c.optimizer.warmup_steps = 1000
+        c.init.workdir = arg.init
+    c.optimizer.learning_coef = 0.1
+    c.optimizer.use_cosine_decay = True
+    c.optimizer.min_lr_ratio = 0.1
+    if arg.data:
+        with open(arg.data) as f:
+            d = json.load(f)
+        c.data.domains = d["domains"]
+        c.data.tokenizer_path = d["tokenizer_path"]
+    if arg.new_domain >= 0:
+        if arg.copy_from >= 0:
+            c.init.copy_domains = {str(arg.new_domain): arg.copy_from}
+        else:
+            c.init.fresh_domains = [arg.new_domain]
+    if arg.init_from == "retrieved":
+        r = read_retrieval(arg.retrieval)
+        if arg.init and os.path.abspath(arg.init) != r["init_workdir"]:
+            raise ValueError(f"init={arg.init!r} but the retrieval {arg.retrieval!r} ranked {r['init_workdir']!r}")
+        c.init.workdir, c.init.step = r["init_workdir"], int(r["init_step"])
+        c.init.copy_domains = {str(k): int(v) for k, v in r["copy_domains"].items()}
+        c.init.fresh_domains = []
+    elif arg.init_from not in ("", "fresh"):
+        raise ValueError(f"init_from={arg.init_from!r}; expected 'retrieved' (with retrieval=PATH) or 'fresh'")
+    c.checkpoint.every = 100 if arg.demo else 5000
+    c.eval.every = 100 if arg.demo else 5000
+    if not arg.demo:
+        c.eval.batch_size, c.eval.num_batches = 128, 8
+    c.lock()
     return c
