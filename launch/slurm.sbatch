@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Multi-node GPU training under SLURM: one process per node driving all of that node's GPUs.
-#   sbatch --nodes=8 launch/slurm.sbatch --config configs/pretrain.py --workdir /shared/runs/pt1
+#   sbatch --nodes=8 launch/slurm.sbatch --config configs/pretrain.py --workdir /runs/pt1
 # The coordinator is the first node of the allocation; every process gets the same command. Resubmitting the
 # same job resumes from the latest checkpoint in the workdir (a path every node sees). SIGTERM (preemption,
 # scancel, time limit via --signal) makes each process save a final checkpoint before exiting.

@@ -57,7 +57,7 @@ def test_rules_cover_every_parameter_exactly_once():
             rules = weights.xvla_rules(c, layout)
             weights.check_rules(rules, shapes)  # raises on gaps, overlaps or size mismatches
             assert len({r.src for r in rules}) == len(rules)
-    # REFERENCE §6 key names and torch shapes at 0.9b
+    # the released checkpoints' key names and torch shapes at 0.9b
     by_src = {r.src: r for r in weights.xvla_rules(_config.variant("0.9b"), "official")}
     assert by_src["transformer.blocks.23.attn.qkv.weight"].torch_shape == (3072, 1024)
     assert by_src["transformer.action_encoder.fc.weight"].torch_shape == (30, 72 * 1024)
@@ -253,7 +253,7 @@ def test_detect_layout_and_bad_temporal_buffer(cfg, params):
 
 
 def test_config_from_hf_released_values():
-    """The X-VLA-0.9B config.json (vendored Florence format, REFERENCE §1.2-1.3) → our 0.9b variant."""
+    """The X-VLA-0.9B config.json (vendored Florence format) → our 0.9b variant."""
     hf = {
         "model_type": "xvla",
         "hidden_size": 1024,

@@ -1,4 +1,4 @@
-"""Pure per-element transforms: resampling (REFERENCE §3.5), standardizations, normalization, images, text."""
+"""Pure per-element transforms: resampling (docs/data.md), standardizations, normalization, images, text."""
 
 import collections
 import json

@@ -140,7 +140,7 @@ def test_too_small_position_tables_are_refused():
 
 
 def test_param_counts_large_match_reference():
-    """REFERENCE §1.4 per block, from abstract shapes (no memory)."""
+    """Florence-2-large parameter counts per block (from its layer shapes), from abstract shapes (no memory)."""
     cfg = _config.variant("0.9b")
     model = xvla.abstract(cfg)
     c = xvla.param_counts(model, depth=3)

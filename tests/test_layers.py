@@ -41,7 +41,7 @@ def test_domain_aware_linear_init_bound_is_xavier_on_the_flat_table():
         lin = domain.DomainAwareLinear(72, 1024, 30, rngs=nnx.Rngs(0))
     bound = math.sqrt(6 / (30 + 72 * 1024))
     k = np.asarray(lin.kernel[...])
-    assert abs(bound - 0.00902) < 1e-4  # REFERENCE §1.2
+    assert abs(bound - 0.00902) < 1e-4  # the bound of the released action encoder (30 rows of 72 x 1024)
     assert k.max() <= bound and k.min() >= -bound and k.max() > 0.95 * bound
     assert np.all(np.asarray(lin.bias[...]) == 0)
 

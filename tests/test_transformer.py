@@ -109,7 +109,7 @@ def test_param_count_at_0_9b_is_the_reference_308_78m():
             lambda: transformer.SoftPromptedTransformer(config.TransformerConfig(), rngs=nnx.Rngs(0))
         )
     counts = xvla.param_counts(abstract, depth=1)
-    assert counts["total"] == 308_775_512  # REFERENCE §1.4: 308.78M
+    assert counts["total"] == 308_775_512  # the released policy transformer: 308.78M
     assert counts["blocks"] == 24 * 12_596_224
     assert counts["action_encoder"] == 30 * 72 * 1024 + 30 * 1024
     assert counts["action_decoder"] == 30 * 1024 * 20 + 30 * 20

@@ -1,4 +1,4 @@
-"""The aligned 20-dim ee6d layout (REFERENCE §3.1) and gripper binarization helpers (§3.3).
+"""The aligned 20-dim ee6d layout (X-VLA `models/action_hub.py`) and gripper binarization helpers.
 
 Per arm `[xyz(3), rot6d(6), gripper(1)]`; left arm 0-9, right arm 10-19; single-arm data leaves the right arm
 zero. Gripper: 1 = closed.

@@ -1,4 +1,4 @@
-"""Rotations: quaternion / Euler / rotation matrix <-> Rotate6D, both layouts (REFERENCE §3.1).
+"""Rotations: quaternion / Euler / rotation matrix <-> Rotate6D, both layouts (docs/xvla.md).
 
 Layouts of the 6 numbers taken from the first two columns of R:
   "row" (interleaved, X-VLA datasets/utils.py): `R[..., :, :2].reshape(6)` = [r00, r01, r10, r11, r20, r21]

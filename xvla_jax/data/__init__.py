@@ -3,7 +3,7 @@
 Modules (import them, not names):
   config       DomainSpec / DataConfig (frozen, `from_dict` rejects unknown keys), named MIXTURES
   standardize  registry: raw pose/action fields -> aligned 20-d ee6d (or zero-padded `auto`)
-  resample     REFERENCE §3.5 temporal resampling (31 points over qdur), static-frame skip
+  resample     X-VLA's temporal resampling (31 points over qdur; docs/data.md), static-frame skip
   rlds         TFDS array_record reader with validation and clear errors
   samples      per-element transforms: frame sample, decode/resize/jitter, collate -> Batch; serving inputs
   images       bicubic resize + ColorJitter (PIL);  tokenizer  fixed-length ids from a local tokenizer

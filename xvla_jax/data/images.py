@@ -1,4 +1,4 @@
-"""Image preprocessing shared by the pipeline and serving (REFERENCE §4.3), with PIL.
+"""Image preprocessing shared by the pipeline and serving (X-VLA `datasets/dataset.py`; docs/xvla.md), with PIL.
 
 Resize to `size x size` bicubic (aspect not kept), then in training ColorJitter(brightness=0.2,
 contrast=0.2, saturation=0.2, hue=0) per view with torchvision's semantics (factors ~ U[0.8, 1.2], the three

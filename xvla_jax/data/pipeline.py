@@ -1,6 +1,6 @@
 """The Grain input pipeline: per-domain episode branches -> named weighted mix -> window shuffle -> Batch.
 
-Per domain (REFERENCE §5, ANCHORS §11.3):
+Per domain (docs/data.md):
   episode indices [process_index::process_count]  (host shard: disjoint episodes per process)
   -> seeded global shuffle, reshuffled every epoch, repeated forever
   -> read each episode once, emit K = frames_per_episode random moving frames (cross-trajectory sampling)

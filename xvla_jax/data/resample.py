@@ -1,4 +1,5 @@
-"""Temporal resampling of an aligned trajectory into (proprio, action chunk) (REFERENCE §3.5).
+"""Temporal resampling of an aligned trajectory into (proprio, action chunk), as X-VLA's
+`datasets/domain_handler/base.py` does it (docs/data.md).
 
 For a frame at time `cur = t[idx]`: `q = linspace(cur, min(cur + qdur, t_end), num_points)`, linear
 interpolation of every dim (gripper included, giving soft targets at transitions), clamped at the ends;

@@ -1,4 +1,4 @@
-"""Instruction tokenizer loaded from a local path (no hub), fixed-length ids (REFERENCE §4.3: pad to 50).
+"""Instruction tokenizer loaded from a local path (no hub), fixed-length ids (X-VLA pads to 50).
 
 `path` is a `tokenizer.json` file, a directory holding one, or a directory with BART's `vocab.json` +
 `merges.txt` (byte-level BPE). Ids are padded with the pad id (`<pad>`, else `[PAD]`, else 0 unless given)

@@ -62,7 +62,7 @@ class FrozenMapping(Mapping):
 
 @dataclasses.dataclass(frozen=True)
 class TransformerConfig:
-    """SoftPromptedTransformer sizes (REFERENCE §1.2; defaults = the released 0.9B policy)."""
+    """SoftPromptedTransformer sizes (X-VLA `models/configuration_xvla.py`; defaults = the released 0.9B policy)."""
 
     hidden_size: int = 1024
     depth: int = 24
@@ -165,7 +165,7 @@ class XVLAConfig:
         )
 
 
-# Size table. Only 0.9b is released (REFERENCE §1.4); the smaller ones are ours, for tests, demos and scaling.
+# Size table. Only 0.9b is released (docs/xvla.md, "Sizes"); the smaller ones are ours, for tests, demos and scaling.
 _TRANSFORMER_SIZES = {
     "tiny": dict(hidden_size=32, depth=2, num_heads=2, num_domains=4, len_soft_prompts=4, max_len_seq=128),
     "small": dict(hidden_size=256, depth=6, num_heads=4, num_domains=30, len_soft_prompts=32, max_len_seq=512),

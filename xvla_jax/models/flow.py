@@ -1,4 +1,4 @@
-"""Flow matching as the X-VLA code does it (REFERENCE §2), which differs from the paper's equations.
+"""Flow matching as the X-VLA code does it (`models/modeling_xvla.py` of github.com/2toINF/X-VLA; docs/xvla.md), which differs from the paper's equations.
 
 - Interpolation `x_t = t·ε + (1−t)·A`: t = 1 is noise, t = 0 data (paper: `(1−t)A⁰ + tA`, t = 1 data).
 - The network predicts the clean chunk Â (x0-prediction) and is trained against A (paper: velocity A − A⁰).

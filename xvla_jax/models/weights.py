@@ -1,4 +1,4 @@
-"""Hugging Face X-VLA state dicts ↔ our parameter tree (REFERENCE §6), for the whole XVLA model.
+"""Hugging Face X-VLA state dicts ↔ our parameter tree (key layout: docs/xvla.md, `convert.py`), for the whole XVLA model.
 
 Two source layouts:
 - "official" (`2toINF/X-VLA-*`): `vlm.*` in the vendored (remote-code) Florence-2 layout + `transformer.*`;

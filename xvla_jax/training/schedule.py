@@ -1,4 +1,4 @@
-"""Per-group learning rates of X-VLA's two-step adaptation (REFERENCE §4.1).
+"""Per-group learning rates of X-VLA's two-step adaptation (X-VLA `train.py`; docs/xvla.md).
 
 Groups: `vlm` (the VL encoder) and `soft_prompts` at `lr · learning_coef`; `core` (blocks, projections,
 pos_emb, norm) and `action_heads` (action encoder/decoder) at `lr`.
