@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from xvla_jax import plot, prompts
+from xvla_jax import config_defaults, plot, prompts, train
 from xvla_jax.data import images, lerobot_writer, synthetic
 
 NEW_ID = 3
@@ -67,10 +67,7 @@ def write_new_domain(out: str, tokenizer: str, *, episodes: int = 24, size: int 
 
 
 def finetune(pretrained: str, data: str, workdir: str, steps: int, extra: str) -> list[dict]:
-    from configs import finetune as ft_config
-    from xvla_jax import train
-
-    c = ft_config.get_config(f"demo,init={pretrained},data={data},{extra}")
+    c = config_defaults.finetune_config(f"demo,init={pretrained},data={data},{extra}")
     c.synthetic.dir = ""  # the new domain's data only
     c.num_steps, c.log_every, c.progress_bar = steps, 10, False
     c.eval.every, c.checkpoint.every = 50, steps

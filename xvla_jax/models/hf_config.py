@@ -11,14 +11,8 @@ from typing import Any
 
 from xvla_jax.actions import modes as _modes
 from xvla_jax.models import config as _config
+from xvla_jax.models import weights
 from xvla_jax.models.florence import config as _fconfig
-
-
-def _florence(cfg: _config.XVLAConfig) -> _fconfig.FlorenceConfig:
-    kind = cfg.encoder.get("kind")
-    if kind != "florence2":
-        raise ValueError(f"released X-VLA checkpoints use the florence2 encoder; model.encoder.kind is {kind!r}")
-    return _fconfig.config_from_dict({k: v for k, v in cfg.encoder.items() if k != "kind"})
 
 
 def config_from_hf(hf: Mapping[str, Any], **overrides) -> _config.XVLAConfig:
@@ -82,7 +76,7 @@ def config_to_hf(cfg: _config.XVLAConfig, layout: str = "official") -> dict[str,
     image_size / num_views (official) / text_len (official) are not stored by the official format: pass them to
     `config_from_hf` as overrides.
     """
-    f, t = _florence(cfg), cfg.transformer
+    f, t = weights.florence_config(cfg), cfg.transformer
     vision: dict[str, Any] = dict(
         depths=list(f.depths),
         num_heads=list(f.num_heads),
