@@ -6,11 +6,11 @@ import numpy as np
 import optax
 import pytest
 from flax import nnx
-from model_fixtures import fake_batch
 
 from xvla_jax import sharding
 from xvla_jax.models import config as _config
 from xvla_jax.models import conv_encoder, encoders, xvla
+from xvla_jax.training import fake_data
 
 ENC = {"kind": "conv_text", "channels": (8, 16), "strides": (2, 2), "keypoints": 4, "map_grid": 2, "output_dim": 32}
 
@@ -30,7 +30,7 @@ def test_tokens_masks_and_logical_axes():
     cfg = _model_cfg()
     assert encoders.tokens_per_image(cfg.encoder, 16) == 1 + 4 + 4
     model = xvla.create(cfg)
-    b = fake_batch(cfg, 2)
+    b = fake_data.make_batch(cfg, 2)
     mask = b.observation.image_mask.copy()
     mask[0, 1] = False  # a missing aux view gives zero tokens, as the other encoders
     both = jax.tree.map(lambda x, y: np.concatenate([x, y]), b.observation, b.observation.replace(image_mask=mask))
@@ -55,7 +55,7 @@ def test_tokens_masks_and_logical_axes():
 def test_gradients_reach_every_encoder_parameter():
     cfg = _model_cfg()
     model = xvla.create(cfg)
-    b = fake_batch(cfg, 2)
+    b = fake_data.make_batch(cfg, 2)
     graphdef, params = nnx.split(model, nnx.Param)
 
     def loss(p):
