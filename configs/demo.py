@@ -15,9 +15,11 @@ from xvla_jax import config_defaults
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    arg = config_defaults.parse_arg(arg, steps=600, fake=False, variant="tiny")
+    arg = config_defaults.parse_arg(arg, steps=600, fake=False, variant="tiny", residual=False, ema=0.0)
     c = config_defaults.base_config()
-    c.model = config_defaults.demo_model(arg.variant)
+    # residual: predict the chunk relative to the current pose
+    c.model = config_defaults.demo_model(arg.variant, residual_proprio=arg.residual)
+    c.ema.decay = arg.ema
     c.batch_size = 16
     c.num_steps = arg.steps
     c.optimizer.lr = 1e-3

@@ -160,16 +160,17 @@ def base_config() -> ml_collections.ConfigDict:
 # -- the demo's model and data settings (configs/demo.py; `configs/finetune.py:demo` continues that run) --
 
 
-def demo_model(variant: str = "tiny") -> dict:
-    """The demo's model: 3 views of 32 px, 16 text tokens, 4 domain rows, no dropout."""
-    return model_dict(
-        variant,
+def demo_model(variant: str = "tiny", **overrides) -> dict:
+    """The demo's model: 3 views of 32 px, 16 text tokens, 4 domain rows, no dropout; `overrides` are
+    further `XVLAConfig` fields."""
+    fields = dict(
         num_views=3,
         image_size=32,
         text_len=16,
         action_mode="ee6d",
         transformer=dict(dropout=0.0, num_domains=4, len_soft_prompts=4),
     )
+    return model_dict(variant, **(fields | overrides))
 
 
 def demo_synthetic() -> dict:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from xvla_jax import batch as _batch
@@ -36,6 +37,16 @@ def normalize_images(images: jax.Array, dtype=jnp.float32) -> jax.Array:
     return x.astype(dtype)
 
 
+def pose_mask(action_mode: str, real_action_dim: int, dim: int) -> np.ndarray:
+    """1 on the pose dims (ee6d: xyz + Rotate6D of both arms, not the grippers; auto: the real dims), else 0."""
+    m = np.zeros(dim, np.float32)
+    if action_mode == "ee6d":
+        m[action_space.POS_IDX] = m[action_space.ROT_IDX] = 1.0
+    else:
+        m[:real_action_dim] = 1.0
+    return m
+
+
 class XVLA(nnx.Module):
     def __init__(self, cfg: _config.XVLAConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
@@ -53,6 +64,9 @@ class XVLA(nnx.Module):
                 f"encoder emits {self.encoder.output_dim}-d tokens but transformer.vl_dim={cfg.transformer.vl_dim}"
             )
         self.transformer = _transformer.SoftPromptedTransformer(cfg.transformer, dtype=dtype, rngs=rngs)
+        if cfg.residual_proprio:  # zero-init the offset head: the untrained model holds the current pose
+            dec = self.transformer.action_decoder
+            dec.kernel[...] = jnp.zeros(dec.kernel.shape, jnp.float32)
         self.dtype = dtype
 
     # -- shared pieces --
@@ -89,7 +103,7 @@ class XVLA(nnx.Module):
     def denoise(self, obs: _batch.Observation, vl, aux, x_t, t, *, train: bool = False, rng=None) -> jax.Array:
         """One network evaluation: Â = f(x_t, t | observation)."""
         noisy, proprio = action_space.preprocess(self.cfg.action_mode, x_t, obs.proprio.astype(jnp.float32))
-        return self.transformer(
+        out = self.transformer(
             domain_id=obs.domain_id,
             vlm_features=vl,
             aux_visual_inputs=aux,
@@ -99,6 +113,10 @@ class XVLA(nnx.Module):
             train=train,
             rng=rng,
         )
+        if self.cfg.residual_proprio:  # Â = current pose + predicted offset on the pose dims
+            mask = pose_mask(self.cfg.action_mode, self.cfg.real_action_dim, out.shape[-1])
+            out = out + obs.proprio.astype(jnp.float32)[:, None, :] * mask
+        return out
 
     # -- public API --
     def compute_loss(self, rng: jax.Array, batch: _batch.Batch, *, train: bool = True):
