@@ -11,7 +11,7 @@ from data_fixtures import IMAGE, make_cfg, many_episodes_dict, synthetic_dict
 from xvla_jax import batch as _batch
 from xvla_jax import normalization
 from xvla_jax.data import pipeline, resample, rlds, samples
-from xvla_jax.domains import Domain
+from xvla_jax.registry import Domain
 
 
 @pytest.fixture
@@ -261,8 +261,8 @@ def test_serving_observation_matches_training(synth_cfg):
     """The policy's input transform, fed the registry a training run records, sees a training frame's inputs."""
     from xvla_jax import transforms
     from xvla_jax.data import tokenizer
-    from xvla_jax.domains import Registry
     from xvla_jax.models import config as model_config
+    from xvla_jax.registry import Registry
 
     spec = synth_cfg.domain("synth_euler")
     ep = rlds.DomainReader(spec).read(0)

@@ -5,8 +5,8 @@ import numpy as np
 from xvla_jax import policy as _policy
 from xvla_jax import transforms
 from xvla_jax.data import config, normalize, rlds, samples, stats, tokenizer
-from xvla_jax.domains import Registry
 from xvla_jax.models import config as model_config
+from xvla_jax.registry import Registry
 
 SPEC = dict(
     name="fetch",

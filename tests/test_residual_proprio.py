@@ -4,16 +4,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
-from model_fixtures import fake_batch
 from training_fixtures import micro_config
 
 from xvla_jax.models import action_space, xvla
+from xvla_jax.training import fake_data
 
 
 @pytest.mark.slow  # one model compile: ~8 s quiet, ~35 s on the loaded machine
 def test_untrained_residual_model_holds_the_current_pose():
     cfg = micro_config(residual_proprio=True)
-    b = fake_batch(cfg, 2)
+    b = fake_data.make_batch(cfg, 2)
     m = xvla.create(cfg, seed=0)
     t = jnp.full((2,), 0.5)
     out = nnx.jit(lambda m: m.denoise(b.observation, *m.encode_observation(b.observation), jnp.asarray(b.actions), t))(

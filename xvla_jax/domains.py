@@ -1,164 +1,76 @@
-"""The domain registry of a checkpoint: which embodiments a model serves and how each one's values are laid out.
+"""The released X-VLA domain table: which row of the per-domain parameters belongs to which embodiment.
 
-`meta["domains"]` (written by training from the data config, or by the converter) maps a name to its row of the
-model's per-domain tables (`domain_id`), action space, standardization and normalization statistics;
-`Registry.from_meta` reads it and `Registry.lookup` finds a domain by name or id. A checkpoint without a registry
-serves any id of the model's table in the model's own action mode.
+The released checkpoints (github.com/2toINF/X-VLA, `datasets/domain_config.py`) index their soft prompts and
+action encoder/decoder rows by these ids; a fine-tune of a released model must feed a known robot its id. Each
+entry also records the robot's control rate and the action horizon (seconds covered by one 30-point chunk) of
+the upstream data handler, where the code states them, and its weight in the paper's pretraining mixture
+(arXiv 2510.10274, App. I). Ids 19-29 are free rows for new embodiments. See docs/xvla.md.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator, Mapping
 from typing import Any
-
-import numpy as np
-
-from xvla_jax.data import config as _data_config
-from xvla_jax.data import standardize as _standardize
-from xvla_jax.input_errors import UnknownDomainError
-from xvla_jax.models import config as _config
 
 
 @dataclasses.dataclass(frozen=True)
-class Domain:
-    """One entry of the checkpoint's domain registry (meta["domains"])."""
-
-    name: str
+class ReleasedDomain:
+    name: str  # the upstream dataset / robot name
     domain_id: int
-    action_mode: str = "ee6d"
-    real_action_dim: int = 20
-    normalize: str | None = None  # normalization mode ("mean_std", "bounds") or None (raw values, the reference)
-    stats: Mapping[str, Any] | None = None  # {"actions": {...}, "proprio": {...}}
-    standardize: str | None = None  # data.standardize name used in training (raw robot state → aligned)
-    standardize_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
-    # The training DomainSpec when its proprio is its own (proprio_dims / proprio_standardize): a raw state is
-    # selected + standardized by `rlds.standardize_proprio`, as the reader did, not with the action's rule.
-    proprio_spec: _data_config.DomainSpec | None = None
+    control_hz: float | None = None  # None: not stated in the public code
+    qdur: float | None = None  # action horizon in seconds
+    pretrain_weight: float = 0.0  # share of the pretraining mixture (0: fine-tuning domain)
 
-    @classmethod
-    def from_meta(cls, name: str, d: Mapping[str, Any], spec: Mapping[str, Any] | None = None) -> Domain:
-        """From `meta["domains"][name]`; `spec` (that domain's entry of `meta["data"]["domains"]`) fills in
-        fields the registry entry lacks (standardize_kwargs)."""
-        spec = spec or {}
-        norm = d.get("normalize")
-        norm = ("mean_std" if norm is True else None) if isinstance(norm, bool) or norm is None else str(norm)
-        if norm is not None and not d.get("stats"):
-            raise ValueError(f"checkpoint meta: domain {name!r} is normalized ({norm}) but has no stats")
-        st = d.get("standardize", spec.get("standardize"))
-        st_kw = d.get("standardize_kwargs", spec.get("standardize_kwargs")) or {}
-        if isinstance(st, Mapping):  # {"name": ..., "kwargs": {...}}
-            st, st_kw = st.get("name"), st.get("kwargs") or {}
-        if st is not None and st not in _standardize.REGISTRY:
-            raise ValueError(
-                f"checkpoint meta: domain {name!r} uses standardize={st!r}, which this version does not "
-                f"have; registered: {sorted(_standardize.REGISTRY)}"
-            )
-        return cls(
-            name=name,
-            domain_id=int(d["domain_id"]),
-            action_mode=d.get("action_mode", "ee6d"),
-            real_action_dim=int(d.get("real_action_dim", 20)),
-            normalize=norm,
-            stats=d.get("stats"),
-            standardize=st,
-            standardize_kwargs=dict(st_kw),
-            proprio_spec=_data_config.DomainSpec.from_dict(spec)
-            if spec.get("proprio_dims") or spec.get("proprio_standardize")
-            else None,
-        )
+    @property
+    def dataset_name(self) -> str:
+        """The snake-case name our configs and mixtures use ("Droid-Left" -> "droid_left")."""
+        return self.name.lower().replace("-", "_")
 
-    @classmethod
-    def from_spec(cls, spec: _data_config.DomainSpec, stats: Mapping[str, Any] | None = None) -> Domain:
-        """The entry training records for a data `DomainSpec` (`stats`: its statistics, needed when normalized)."""
-        return cls.from_meta(
-            spec.name,
-            {
-                "domain_id": spec.domain_id,
-                "action_mode": spec.action_mode,
-                "real_action_dim": spec.real_action_dim,
-                "normalize": spec.normalize_mode,
-                "stats": stats,
-                "standardize": spec.standardize,
-                "standardize_kwargs": dict(spec.standardize_kwargs),
-            },
-            spec.to_dict(),
-        )
-
-    def action_dim(self, model_dim: int) -> int:
-        return self.real_action_dim if self.action_mode == "auto" else model_dim
+    def meta(self) -> dict[str, Any]:
+        """`{"domain_id", "control_hz", "qdur"}`, leaving out what is unknown (checkpoint `meta["domains"]`)."""
+        d: dict[str, Any] = {"domain_id": self.domain_id}
+        if self.control_hz is not None:
+            d["control_hz"] = self.control_hz
+        if self.qdur is not None:
+            d["qdur"] = self.qdur
+        return d
 
 
-def _as_id(domain: Any) -> int | None:
-    """An integer id (an int, a numpy integer, or a string of digits), else None; bools are not ids."""
-    if isinstance(domain, str) and domain.strip().lstrip("-").isdigit():
-        return int(domain)
-    if isinstance(domain, (int, np.integer)) and not isinstance(domain, bool):
-        return int(domain)
-    return None
+RELEASED: tuple[ReleasedDomain, ...] = (
+    ReleasedDomain("Bridge", 0, 5, 5.0),
+    ReleasedDomain("RT1", 1, 3, 10.0),
+    ReleasedDomain("Calvin", 2, 30, 1.0),
+    ReleasedDomain("libero", 3, 30, 1.0),
+    ReleasedDomain("widowx-air", 4, 5, 5.0),
+    ReleasedDomain("AIR-AGILEX-HQ", 5, 30, 2.0),
+    ReleasedDomain("robotwin2_abs_ee", 6, 30, 1.0),
+    ReleasedDomain("robocasa-human", 7, 30, 1.0),
+    ReleasedDomain("VLABench", 8, 30, 1.0),
+    ReleasedDomain("AGIBOT-challenge", 9),
+    ReleasedDomain("AIR-AGILEX", 10, 30, 2.0),
+    ReleasedDomain("robomind-franka", 11, 30, 4.0, pretrain_weight=0.10),
+    ReleasedDomain("robomind-ur", 12, 30, 4.0, pretrain_weight=0.10),
+    ReleasedDomain("Droid-Left", 13, 15, 4.0, pretrain_weight=0.15),
+    ReleasedDomain("Droid-Right", 14, 15, 4.0, pretrain_weight=0.15),
+    ReleasedDomain("AGIBOT", 15, 30, 4.0, pretrain_weight=0.40),
+    ReleasedDomain("robomind-agilex", 16, 30, 4.0, pretrain_weight=0.07),
+    ReleasedDomain("robomind-franka-dual", 17, 30, 4.0, pretrain_weight=0.03),
+    ReleasedDomain("AIRBOT", 18, 10, 3.0),
+)
+
+PRETRAINING: tuple[ReleasedDomain, ...] = tuple(d for d in RELEASED if d.pretrain_weight > 0)
+# The paper's pretraining mixture by our dataset names (`data.config.MIXTURES["xvla_pretrain"]`).
+PRETRAIN_MIXTURE: dict[str, float] = {d.dataset_name: d.pretrain_weight for d in PRETRAINING}
 
 
-class Registry(Mapping[str, Domain]):
-    """Name → `Domain` of a checkpoint, with lookup by name or id (`get`)."""
+def by_name(name: str) -> ReleasedDomain:
+    """The entry named `name` (upstream spelling or our snake-case dataset name)."""
+    for d in RELEASED:
+        if name in (d.name, d.dataset_name):
+            return d
+    raise KeyError(f"no released domain named {name!r}; known: {[d.name for d in RELEASED]}")
 
-    def __init__(self, domains: Mapping[str, Domain], cfg: _config.XVLAConfig):
-        self._by_name = dict(domains)
-        self._by_id = {d.domain_id: d for d in self._by_name.values()}
-        self._cfg = cfg
 
-    @classmethod
-    def from_meta(cls, meta: Mapping[str, Any], cfg: _config.XVLAConfig) -> Registry:
-        data_domains = (meta.get("data") or {}).get("domains") or ()
-        specs = {x.get("name"): x for x in data_domains if isinstance(x, Mapping)}
-        doms = {n: Domain.from_meta(n, d, specs.get(n)) for n, d in (meta.get("domains") or {}).items()}
-        return cls(doms, cfg)
-
-    def __getitem__(self, name: str) -> Domain:
-        return self._by_name[name]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._by_name)
-
-    def __len__(self) -> int:
-        return len(self._by_name)
-
-    def lookup(self, domain: str | int) -> Domain:
-        """Registry entry by name or id; `UnknownDomainError` lists the known ones."""
-        if not self._by_name:  # a registry-less checkpoint: any id of the model's table, model's action mode
-            k = self._cfg.transformer.num_domains
-            i = _as_id(domain) if not isinstance(domain, str) else None
-            if i is not None and 0 <= i < k:
-                return Domain(
-                    name=str(i),
-                    domain_id=i,
-                    action_mode=self._cfg.action_mode,
-                    real_action_dim=self._cfg.real_action_dim,
-                )
-            raise UnknownDomainError(
-                f"unknown domain {domain!r}: this checkpoint has no domain registry, so domain "
-                f"must be an integer id in 0..{k - 1}"
-            )
-        if isinstance(domain, str) and domain in self._by_name:
-            return self._by_name[domain]
-        i = _as_id(domain)
-        if i is not None and i in self._by_id:
-            return self._by_id[i]
-        known = {d.name: d.domain_id for d in self.by_id()}
-        raise UnknownDomainError(f"unknown domain {domain!r}; this checkpoint knows (name: id) {known}")
-
-    def by_id(self) -> list[Domain]:
-        """The domains in id order."""
-        return sorted(self._by_name.values(), key=lambda d: d.domain_id)
-
-    def describe(self) -> dict[str, dict[str, Any]]:
-        """Per domain: id, action mode and width, whether normalized (the server's GET /metadata)."""
-        dim = self._cfg.transformer.dim_action
-        return {
-            d.name: {
-                "domain_id": d.domain_id,
-                "action_mode": d.action_mode,
-                "action_dim": d.action_dim(dim),
-                "normalized": d.normalize is not None,
-            }
-            for d in self.by_id()
-        }
+def table(num_domains: int) -> dict[str, dict[str, Any]]:
+    """`{name: meta}` of the released domains whose id fits a model with `num_domains` rows."""
+    return {d.name: d.meta() for d in RELEASED if d.domain_id < num_domains}

@@ -3,7 +3,7 @@
 Training standardizes each dataset's raw state into the aligned 20-d layout (`data.standardize`) and, for domains
 trained with `normalize`, z-scores (or bounds-scales) proprio and actions with the domain's statistics
 (`data.normalize`); the model predicts in that space. These functions apply the same steps to one observation at
-serving time and undo the normalization on the predicted chunk, for a `domains.Domain` of the checkpoint.
+serving time and undo the normalization on the predicted chunk, for a `registry.Domain` of the checkpoint.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import numpy as np
 from xvla_jax.data import normalize as _normalize
 from xvla_jax.data import rlds as _rlds
 from xvla_jax.data import standardize as _standardize
-from xvla_jax.domains import Domain
 from xvla_jax.input_errors import PolicyInputError
+from xvla_jax.registry import Domain
 
 
 def _mask(domain: Domain) -> np.ndarray:

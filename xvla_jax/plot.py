@@ -33,7 +33,7 @@ from xvla_jax import loading as _loading
 from xvla_jax import normalization as _normalization
 from xvla_jax.data import config as _dconfig
 from xvla_jax.data import pipeline
-from xvla_jax.domains import Domain
+from xvla_jax.registry import Domain
 
 LINKS_FILE = "plot_links.json"
 MAX_GIFS = 24

@@ -11,7 +11,7 @@
 Loading is `loading.load` (one open of the checkpoint, one shape check); the preprocessing is the training
 pipeline's (`transforms`: views resized as in training, instruction tokenized, proprio standardized and
 normalized per domain; outputs un-normalized and cut to the domain's real dims); the domain registry is
-`domains.Registry`; the sampler is `sampler.Sampler` (AOT-compiled per steps and batch size, cached, so
+`registry.Registry`; the sampler is `sampler.Sampler` (AOT-compiled per steps and batch size, cached, so
 repeated calls never retrace). Not thread-safe: callers (the server) serialize calls.
 """
 
@@ -31,10 +31,10 @@ from xvla_jax import loading as _loading
 from xvla_jax import transforms as _transforms
 from xvla_jax.checkpoint import resolve_workdir
 from xvla_jax.data import tokenizer as _tokenizer
-from xvla_jax.domains import Domain, Registry
 from xvla_jax.input_errors import PolicyInputError, UnknownDomainError
 from xvla_jax.models import config as _config
 from xvla_jax.models import xvla as _xvla
+from xvla_jax.registry import Domain, Registry
 from xvla_jax.sampler import Sampler
 from xvla_jax.serving import views as _views
 

@@ -8,7 +8,7 @@ Re-running the same command with the same workdir resumes from the latest checkp
 step, rng and each process's data iterator), so a resumed run reproduces the uninterrupted one exactly.
 `main(config, workdir)` is importable (tests, notebooks). The config becomes one typed experiment at start-up
 (`training/experiment.py`); the run itself is `training/loop.py`. Every key, with its default, is in
-`configs/common.py`; `--print_config` prints a config's keys and values (overrides applied) and exits.
+`xvla_jax/config_defaults.py`; `--print_config` prints a config's keys and values (overrides applied) and exits.
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ def _parse_flags(argv):
             if isinstance(e, flags.Error)
             else (
                 f"a --config.* override does not fit the config ({type(e).__name__}: {user_errors.message(e)}); every "
-                f"key is listed in configs/common.py; "
+                f"key is listed in xvla_jax/config_defaults.py; "
             )
         )
         print(
@@ -106,7 +106,7 @@ if __name__ == "__main__":
         "config",
         None,
         f"experiment config file, configs/<name>.py[:<arg>]{_known}; --config.a.b=value overrides a key "
-        "(every key: configs/common.py, or --print_config)",
+        "(every key: xvla_jax/config_defaults.py, or --print_config)",
         lock_config=True,
     )
     flags.DEFINE_string("workdir", None, "run directory: checkpoints, TensorBoard, assets")

@@ -25,9 +25,9 @@ from xvla_jax import normalization as _normalization
 from xvla_jax import sharding as _sharding
 from xvla_jax.data import images as _images
 from xvla_jax.data import tokenizer as _tokenizer
-from xvla_jax.domains import Domain, Registry
 from xvla_jax.input_errors import PolicyInputError
 from xvla_jax.models import config as _config
+from xvla_jax.registry import Domain, Registry
 
 FIELDS = ("images", "instruction", "proprio", "domain")
 ViewList = Callable[[Any, int, str], list]  # (images as sent, num_views, where) -> [image or None per view]
