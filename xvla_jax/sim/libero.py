@@ -18,7 +18,7 @@ forks that carry it unchanged: robot1lyj/x-vla-test@d61f832 and Mlrac1e/X-VLA@1f
   image as rendered. Videos store the flipped agentview, as theirs do.
 - proprio (20-d): `[controller.ee_pos (3), Rotate6D of controller.ee_ori_mat (6), 0]` + 10 zeros for the absent
   right arm, measured before every request. Rotate6D is column-major here, `[R[:, 0], R[:, 1]]`
-  (`Mat_to_Rotate6D`), not the interleaved layout of X-VLA's `datasets/utils.py` (REFERENCE §3.1).
+  (`Mat_to_Rotate6D`), not the interleaved layout of X-VLA's `datasets/utils.py` (github.com/2toINF/X-VLA).
 - request: `domain_id` 3 (the `libero` row of the soft-prompt table), `steps` 10, instruction `task.language`.
 - actions: absolute end-effector targets. xyz = `action[:, :3]`; rotation = Gram-Schmidt of `action[:, 3:9]`
   (columns from halves 0:3 and 3:6) → quaternion → axis-angle (`Rotate6D_to_AxisAngle`; our quaternion has
