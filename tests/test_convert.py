@@ -100,10 +100,10 @@ def test_transforms_follow_reference_conventions(cfg):
         tensors["transformer.blocks.0.mlp.fc1.weight"].T,
     )
     conv = tensors["vlm.vision_tower.convs.0.proj.weight"]  # [16, 3, 7, 7]
-    np.testing.assert_array_equal(p[("encoder", "vision", "embeds", "0", "proj", "kernel")], conv.transpose(2, 3, 1, 0))
+    np.testing.assert_array_equal(p[("encoder", "vision", "embed0", "proj", "kernel")], conv.transpose(2, 3, 1, 0))
     dw = tensors["vlm.vision_tower.blocks.2.1.channel_block.conv2.fn.dw.weight"]  # [48, 1, 3, 3]
     np.testing.assert_array_equal(
-        p[("encoder", "vision", "stages", "2", "blocks", "channel", "conv2", "kernel")][1], dw.transpose(2, 3, 1, 0)
+        p[("encoder", "vision", "stage2", "blocks", "channel", "conv2", "kernel")][1], dw.transpose(2, 3, 1, 0)
     )
     k = cfg.transformer.num_domains
     fc = tensors["transformer.action_encoder.fc.weight"]

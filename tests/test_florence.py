@@ -143,10 +143,10 @@ def test_param_counts_large_match_reference():
     """Florence-2-large parameter counts per block (from its layer shapes), from abstract shapes (no memory)."""
     cfg = _config.variant("0.9b")
     model = xvla.abstract(cfg)
-    c = xvla.param_counts(model, depth=4)
+    c = xvla.param_counts(model, depth=3)
     m = lambda n: round(n / 1e6, 2)
-    convs = sum(c[f"encoder.vision.embeds.{i}"] for i in range(4))
-    blocks = sum(c[f"encoder.vision.stages.{i}"] for i in range(4))
+    convs = sum(c[f"encoder.vision.embed{i}"] for i in range(4))
+    blocks = sum(c[f"encoder.vision.stage{i}"] for i in range(4))
     assert (m(convs), m(blocks), m(c["encoder.vision"])) == (24.82, 335.81, 360.63)
     assert m(c["encoder.image_projection"] + c["encoder.image_proj_norm"]) == 2.10
     assert c["encoder.image_pos_row"] + c["encoder.image_pos_col"] == 2 * 50 * 1024
@@ -171,11 +171,11 @@ def test_every_param_has_logical_axes_and_scans_are_stacked():
         assert set(axes) <= allowed, (path, axes)
         n += 1
     assert n > 30
-    qkv = enc.vision.stages[2].blocks.spatial.attn.attn.qkv_kernel
+    qkv = enc.vision.stage2.blocks.spatial.attn.attn.qkv_kernel
     assert qkv.shape == (9, 1024, 3, 32, 32)
     assert qkv.get_metadata()["out_sharding"] == ("layers", "embed", None, "heads", "kv")
     assert enc.text.layers.blocks.fc1.kernel.shape == (12, 1024, 4096)
-    assert enc.vision.stages[2].blocks.channel.conv1.kernel.shape == (9, 3, 3, 1, 1024)
+    assert enc.vision.stage2.blocks.channel.conv1.kernel.shape == (9, 3, 3, 1, 1024)
 
 
 # -- forward semantics ---------------------------------------------------------------------------------------------
@@ -347,7 +347,7 @@ def test_remat_gives_the_same_values_and_gradients(inputs):
     np.testing.assert_allclose(float(grads[0][0]), float(grads[1][0]), rtol=1e-5)
     for a, b in zip(jax.tree.leaves(grads[0][1]), jax.tree.leaves(grads[1][1])):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4)  # recompute reorders sums
-    assert remat.vision.stages[1].remat and not plain.vision.stages[1].remat
+    assert remat.vision.stage1.remat and not plain.vision.stage1.remat
 
 
 @pytest.mark.parametrize("padding", [0, 1])

@@ -105,16 +105,16 @@ def florence_rules(fcfg: _fconfig.FlorenceConfig, layout: str, prefix: str, dst:
     cin = 3
     for i, c in enumerate(fcfg.embed_dim):
         conv = f"{p}vision_tower.convs.{i}." + ("proj" if off else "conv")
-        rules += _conv(conv, dst + ("vision", "embeds", str(i), "proj"), cin, c, fcfg.patch_size[i])
+        rules += _conv(conv, dst + ("vision", f"embed{i}", "proj"), cin, c, fcfg.patch_size[i])
         rules += _norm(
             f"{p}vision_tower.convs.{i}.norm",
-            dst + ("vision", "embeds", str(i), "norm"),
+            dst + ("vision", f"embed{i}", "norm"),
             cin if fcfg.patch_prenorm[i] else c,
         )
         for j in range(fcfg.depths[i]):
             for kind, ours, attn in (("spatial", "spatial", "window_attn"), ("channel", "channel", "channel_attn")):
                 b = f"{p}vision_tower.blocks.{i}.{j}.{kind}_block."
-                d = dst + ("vision", "stages", str(i), "blocks", ours)
+                d = dst + ("vision", f"stage{i}", "blocks", ours)
                 idx = (j,)
                 names = (
                     dict(

@@ -223,9 +223,12 @@ class DaViT(nnx.Module):
         self.num_stages = len(cfg.embed_dim)
         rates = _config.drop_path_rates(cfg)
         cin = 3
-        embeds, stages = [], []
         for i, c in enumerate(cfg.embed_dim):
-            embeds.append(
+            # Named attributes, not an nnx.List: checkpoints and the converter key parameters by strings, and a
+            # list's integer keys come back from Orbax as strings ("0"), which no longer match the model's tree.
+            setattr(
+                self,
+                f"embed{i}",
                 ConvEmbed(
                     cin,
                     c,
@@ -235,16 +238,15 @@ class DaViT(nnx.Module):
                     cfg.patch_prenorm[i],
                     dtype=dtype,
                     rngs=rngs,
-                )
+                ),
             )
             make = lambda r, c=c, i=i: Unit(
                 c, cfg.num_heads[i], cfg.num_groups[i], cfg.window_size, cfg.mlp_ratio, dtype=dtype, rngs=r
             )
             # The units of a stage are stacked; remat matters most here (the high-resolution stages dominate).
-            stages.append(layers.StackedBlocks(make, cfg.depths[i], remat=remat, layer_args=rates[i], rngs=rngs))
+            stage = layers.StackedBlocks(make, cfg.depths[i], remat=remat, layer_args=rates[i], rngs=rngs)
+            setattr(self, f"stage{i}", stage)
             cin = c
-        self.embeds = nnx.List(embeds)
-        self.stages = nnx.List(stages)
         self.drop_path_rate = cfg.drop_path_rate
 
     def __call__(self, x: jax.Array, *, train: bool = False, rng=None, return_stages: bool = False):
@@ -254,7 +256,7 @@ class DaViT(nnx.Module):
         keys = layers.split_rng(rng if train else None, self.num_stages)
         stages = []
         for i in range(self.num_stages):
-            x = self.embeds[i](x)
-            x = self.stages[i](x, train=train, rng=keys[i])
+            x = getattr(self, f"embed{i}")(x)
+            x = getattr(self, f"stage{i}")(x, train=train, rng=keys[i])
             stages.append(x)
         return (x, stages) if return_stages else x
