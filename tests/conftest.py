@@ -26,6 +26,10 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
 import pytest
 
+# Session fixtures shared by many modules live in plugins registered once here (importing a fixture into a test
+# module would make it a separate per-module definition); helper functions are imported from these modules as usual.
+pytest_plugins = ["policy_fixtures"]
+
 
 @pytest.fixture(scope="session", autouse=True)
 def _absl_flags_parsed():

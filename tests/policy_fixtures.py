@@ -86,31 +86,22 @@ def save_checkpoint(workdir: str, model, step: int = 1, *, tokenizer: bool = Tru
     return meta
 
 
-# Fixtures imported into several test modules are separate fixture definitions to pytest, so each module would
-# build its own; this cache makes the session share one model, checkpoint and policy (one compile).
-_SESSION: dict = {}
-
-
 @pytest.fixture(scope="session")
 def tiny_ckpt(tmp_path_factory):
     """(workdir, model): the tiny model saved once per session; shared by the policy and server tests."""
     from xvla_jax.models import config, xvla
 
-    if "ckpt" not in _SESSION:
-        model = xvla.create(config.variant("tiny"), seed=0)
-        workdir = str(tmp_path_factory.mktemp("policy_ckpt"))
-        save_checkpoint(workdir, model)
-        _SESSION["ckpt"] = (workdir, model)
-    return _SESSION["ckpt"]
+    model = xvla.create(config.variant("tiny"), seed=0)
+    workdir = str(tmp_path_factory.mktemp("policy_ckpt"))
+    save_checkpoint(workdir, model)
+    return workdir, model
 
 
 @pytest.fixture(scope="session")
 def tiny_policy(tiny_ckpt):
     from xvla_jax import policy as _policy
 
-    if "policy" not in _SESSION:
-        _SESSION["policy"] = _policy.Policy.from_checkpoint(tiny_ckpt[0])
-    return _SESSION["policy"]
+    return _policy.Policy.from_checkpoint(tiny_ckpt[0])
 
 
 def observation(seed: int = 0, *, views: int = 2, domain="libero", size=(48, 64)) -> dict:

@@ -10,7 +10,7 @@ from data_fixtures import IMAGE, make_cfg, many_episodes_dict, synthetic_dict
 
 from xvla_jax import batch as _batch
 from xvla_jax import normalization
-from xvla_jax.data import pipeline, resample, rlds, samples
+from xvla_jax.data import malloc, pipeline, resample, rlds, samples
 from xvla_jax.registry import Domain
 
 
@@ -340,9 +340,9 @@ def test_record_parser_routes_ragged_records_to_tfds(synth_cfg, monkeypatch):
 def test_tune_malloc(monkeypatch):
     import sys
 
-    monkeypatch.setattr(rlds, "_MALLOC_TUNED", False)
+    monkeypatch.setattr(malloc, "_MALLOC_TUNED", False)
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "1000000")
-    assert rlds.tune_malloc() is False  # the user's own malloc settings win
+    assert malloc.tune() is False  # the user's own malloc settings win
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_")
     if sys.platform.startswith("linux"):
-        assert rlds.tune_malloc() is True and rlds.tune_malloc() is True
+        assert malloc.tune() is True and malloc.tune() is True

@@ -9,7 +9,6 @@ import sys
 
 import numpy as np
 import pytest
-from policy_fixtures import tiny_ckpt  # noqa: F401
 
 from xvla_jax.actions import rot6d as _rot6d
 from xvla_jax.sim import libero as _libero

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from policy_fixtures import fake_stats, observation, save_checkpoint, tiny_ckpt, tiny_policy  # noqa: F401
+from policy_fixtures import fake_stats, observation, save_checkpoint
 
 from xvla_jax import policy as _policy
 from xvla_jax import sampler as _sampler

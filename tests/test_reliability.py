@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from policy_fixtures import save_checkpoint, tiny_ckpt, tiny_policy  # noqa: F401 - the session-shared fixtures
+from policy_fixtures import save_checkpoint
 from training_fixtures import micro_config, train_config
 
 from xvla_jax import checkpoint, train, user_errors

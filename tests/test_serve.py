@@ -10,7 +10,6 @@ import urllib.request
 import numpy as np
 import pytest
 from PIL import Image
-from policy_fixtures import tiny_ckpt, tiny_policy  # noqa: F401
 
 from xvla_jax.serving import batching as _batching
 from xvla_jax.serving import client as _client
@@ -256,13 +255,32 @@ def test_body_limit_and_client_errors(tiny_policy):
         assert c.health() == {"status": "ok"}
 
 
-def test_concurrent_requests_are_serialized(server):
+def test_concurrent_requests_are_serialized(server, tiny_policy, monkeypatch):
+    """Without batching, concurrent requests never overlap inside the policy (one compiled model, one rng stream)."""
     import concurrent.futures
+    import threading
+    import time
 
+    active, most, guard = [0], [0], threading.Lock()
+    predict = tiny_policy.predict
+
+    def counting_predict(*args, **kwargs):
+        with guard:
+            active[0] += 1
+            most[0] = max(most[0], active[0])
+        try:
+            time.sleep(0.02)  # widen the window in which an unserialized second request would enter
+            return predict(*args, **kwargs)
+        finally:
+            with guard:
+                active[0] -= 1
+
+    monkeypatch.setattr(tiny_policy, "predict", counting_predict)
     c = _client.Client(server.host, server.port)
     with concurrent.futures.ThreadPoolExecutor(4) as ex:
         outs = list(ex.map(lambda i: c.post_act(libero_query(libero_obs(i), "open the top drawer"))[0], range(6)))
     assert all(o.shape == (30, 20) and np.all(np.isfinite(o)) for o in outs)
+    assert most[0] == 1, f"{most[0]} requests ran inside the policy at once"
 
 
 def test_cli_entry_point(tiny_ckpt, tmp_path, monkeypatch, capsys):
@@ -318,3 +336,15 @@ def test_cli_batching_flags(capsys):
         with pytest.raises(SystemExit):
             config(*bad)
         assert msg in capsys.readouterr().err
+
+
+def test_server_without_the_serve_extra_names_the_extra():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['fastapi'] = None\n"
+        "try:\n    import xvla_jax.serving.server\nexcept ModuleNotFoundError as e:\n    print(e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120).stdout
+    assert "needs the 'serve' extra" in out and "pip install -e '.[serve]'" in out

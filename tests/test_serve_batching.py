@@ -8,7 +8,7 @@ import urllib.request
 
 import numpy as np
 import pytest
-from policy_fixtures import observation, tiny_ckpt, tiny_policy  # noqa: F401
+from policy_fixtures import observation
 
 from xvla_jax.serving import batching as _batching
 from xvla_jax.serving import client as _client

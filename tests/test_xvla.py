@@ -1,3 +1,5 @@
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -6,7 +8,7 @@ import pytest
 from flax import nnx
 
 from xvla_jax import batch as _batch
-from xvla_jax.models import action_space, config, flow, xvla
+from xvla_jax.models import action_space, config, flow, patch_text_encoder, xvla
 from xvla_jax.training import fake_data
 
 
@@ -115,16 +117,23 @@ def test_vl_encoder_runs_once_per_sampling_call(tiny, monkeypatch):
 
 
 def test_sample_actions_jits_with_a_static_step_count(tiny):
+    """The step count is static: new observations and keys reuse the one trace; a new count traces once more."""
     cfg, model = tiny
     graphdef, state = nnx.split(model)
-    obs = fake_data.make_batch(cfg, 2).observation
+    traces = []
 
-    @jax.jit
-    def run(state, obs, key):
-        return nnx.merge(graphdef, state).sample_actions(key, obs, num_steps=10)
+    @functools.partial(jax.jit, static_argnames="num_steps")
+    def run(state, obs, key, num_steps):
+        traces.append(num_steps)
+        return nnx.merge(graphdef, state).sample_actions(key, obs, num_steps=num_steps)
 
-    out = run(state, jax.tree.map(jnp.asarray, obs), jax.random.key(0))
-    assert out.shape == (2, 30, 20) and np.all(np.isfinite(np.asarray(out)))
+    for seed in range(3):
+        obs = jax.tree.map(jnp.asarray, fake_data.make_batch(cfg, 2, seed).observation)
+        out = run(state, obs, jax.random.key(seed), num_steps=10)
+        assert out.shape == (2, 30, 20) and np.all(np.isfinite(np.asarray(out)))
+    assert traces == [10]
+    run(state, obs, jax.random.key(0), num_steps=3)
+    assert traces == [10, 3]
 
 
 def _synthetic_problem(rng: np.random.Generator, b: int, cfg):
@@ -205,3 +214,8 @@ def test_bfloat16_compute_keeps_float32_params_and_close_losses():
     l16, _ = m16.compute_loss(jax.random.key(0), b, train=False)
     assert l16.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(l16), np.asarray(l32), rtol=0.05)
+
+
+def test_patch_text_unknown_size_names_the_field_and_the_known_sizes():
+    with pytest.raises(ValueError, match=r"model.encoder \(patch_text\): unknown size 'huge'; known: \["):
+        patch_text_encoder.config_from_dict({"size": "huge"})

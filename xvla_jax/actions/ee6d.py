@@ -54,7 +54,7 @@ def pose_matrices(x: np.ndarray, layout: str = "row") -> tuple[np.ndarray, np.nd
     """ee6d [..., 20] -> (positions [..., 2, 3], rotation matrices [..., 2, 3, 3]) per arm (for controllers)."""
     x = np.asarray(x)
     if x.shape[-1] != DIM:
-        raise ValueError(f"ee6d.pose_matrices: expected last dim {DIM}, got shape {x.shape}")
+        raise _rot6d.LastDimError(f"ee6d.pose_matrices: expected last dim {DIM}, got shape {x.shape}")
     pos = np.stack([x[..., LEFT_POS], x[..., RIGHT_POS]], axis=-2)
     rot = np.stack(
         [_rot6d.rot6d_to_matrix(x[..., LEFT_ROT], layout), _rot6d.rot6d_to_matrix(x[..., RIGHT_ROT], layout)], axis=-3

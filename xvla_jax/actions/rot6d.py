@@ -21,10 +21,15 @@ def _check_layout(layout: str) -> None:
         raise ValueError(f"rot6d layout {layout!r}; expected one of {LAYOUTS}")
 
 
+class LastDimError(ValueError):
+    """An array whose last dimension does not fit the layout: a dataset/config mismatch, never a bad value that a
+    reader may skip (readers re-raise it even with `on_bad_values='skip'`)."""
+
+
 def _last_dim(x: np.ndarray, n: int, what: str) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     if x.shape[-1:] != (n,):
-        raise ValueError(f"{what}: expected last dim {n}, got shape {x.shape}")
+        raise LastDimError(f"{what}: expected last dim {n}, got shape {x.shape}")
     return x
 
 

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from xvla_jax.actions import rot6d as _rot6d
 from xvla_jax.data import config as _config
 from xvla_jax.data import resample as _resample
 from xvla_jax.data import rlds as _rlds
@@ -331,8 +332,10 @@ class DomainReader:
             prop = None
             if raw_prop is not None:
                 prop = _rlds.standardize_proprio(s, raw_prop, where=f"{where} {s.proprio_key!r}: ")
+        except _rot6d.LastDimError:
+            raise  # a layout mismatch: the config is wrong for this dataset, skipping episodes would hide it
         except ValueError as e:
-            if s.on_bad_values == "error" or "expected last dim" in str(e):
+            if s.on_bad_values == "error":
                 raise
             raise _rlds.BadEpisode("bad_values", str(e)) from e
         if not np.all(np.isfinite(traj)):

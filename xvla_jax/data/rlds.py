@@ -11,7 +11,6 @@ counts in `COUNTERS` (per process: each grain worker counts its own; `data.stats
 from __future__ import annotations
 
 import collections
-import ctypes
 import dataclasses
 import math
 import os
@@ -21,39 +20,13 @@ from typing import Any
 
 import numpy as np
 
+from xvla_jax.actions import rot6d as _rot6d
 from xvla_jax.data import config as _config
+from xvla_jax.data import malloc as _malloc
 from xvla_jax.data import resample as _resample
 from xvla_jax.data import standardize as _standardize
 
 COUNTERS: collections.Counter = collections.Counter()  # (domain, reason) -> count, this process only
-
-
-_MALLOC_TUNED = False
-
-
-def tune_malloc() -> bool:
-    """Keep glibc from handing every episode-sized buffer back to the kernel (once per process; idempotent).
-
-    One record is a whole episode (10+ MB with PNG cameras); reading and parsing it allocates a few buffers that
-    size. glibc serves such blocks with fresh mmap pages and unmaps them on free (or trims the heap), so every
-    read page-faults its way through zeroed memory: about as much kernel time as the decompression itself.
-    Serving them from the heap and trimming only above 256 MB removes that; the cost is up to that much freed
-    memory kept per process. Skipped when the user tunes malloc via MALLOC_MMAP_THRESHOLD_/MALLOC_TRIM_THRESHOLD_
-    or on a libc without `mallopt` (musl, macOS). Returns whether it applied the settings.
-    """
-    global _MALLOC_TUNED
-    if _MALLOC_TUNED:
-        return True
-    if os.environ.get("MALLOC_MMAP_THRESHOLD_") or os.environ.get("MALLOC_TRIM_THRESHOLD_"):
-        return False
-    try:
-        mallopt = ctypes.CDLL(None).mallopt
-    except (OSError, AttributeError):
-        return False
-    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
-    # 32 MiB is glibc's largest allowed mmap threshold on 64-bit hosts
-    _MALLOC_TUNED = bool(mallopt(m_mmap_threshold, 32 << 20)) & bool(mallopt(m_trim_threshold, 256 << 20))
-    return _MALLOC_TUNED
 
 
 class BadEpisode(Exception):
@@ -136,7 +109,7 @@ class DomainReader:
     def _open(self):
         import tensorflow_datasets as tfds
 
-        tune_malloc()  # here, not at import: runs in every grain worker process too
+        _malloc.tune()  # here, not at import: runs in every grain worker process too
 
         vdir = resolve_version_dir(self.spec)
         try:
@@ -348,8 +321,10 @@ class DomainReader:
                 if raw_prop is not None
                 else None
             )
+        except _rot6d.LastDimError:
+            raise  # a layout mismatch: the config is wrong for this dataset, skipping episodes would hide it
         except ValueError as e:
-            if s.on_bad_values == "error" or "expected last dim" in str(e):
+            if s.on_bad_values == "error":
                 raise
             raise BadEpisode("bad_values", str(e)) from e
         if not np.all(np.isfinite(traj)):

@@ -150,6 +150,8 @@ def apply(
     want = st.raw_dim if st.raw_dim is not None else raw_dim
     x = np.asarray(x)
     if x.ndim == 0 or (want is not None and x.shape[-1] != want):
-        raise ValueError(f"{where}expected last dim {want} for standardize={name!r} ({st.doc}), got shape {x.shape}")
+        raise _rot6d.LastDimError(
+            f"{where}expected last dim {want} for standardize={name!r} ({st.doc}), got shape {x.shape}"
+        )
     out = st.fn(x, **kwargs)
     return np.asarray(out, dtype=np.float32)

@@ -61,9 +61,9 @@ SIZES = {
 def config_from_dict(d: Mapping[str, Any]) -> PatchTextConfig:
     d = dict(d)
     size = d.pop("size", None)
-    base = dict(SIZES[size]) if size is not None else {}
     if size is not None and size not in SIZES:
-        raise ValueError(f"unknown patch_text size {size!r}; known: {list(SIZES)}")
+        raise ValueError(f"model.encoder (patch_text): unknown size {size!r}; known: {list(SIZES)}")
+    base = dict(SIZES[size]) if size is not None else {}
     config_keys.check_keys(PatchTextConfig, d, "model.encoder (patch_text)", extra=("size",))
     base.update(d)
     return PatchTextConfig(**base)

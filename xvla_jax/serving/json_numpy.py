@@ -47,6 +47,10 @@ class WireFormatError(ValueError):
     """A field could not be decoded as an array."""
 
 
+class ArrayTooLarge(WireFormatError):
+    """A field's array is over the byte limit (the server answers 413, not 400)."""
+
+
 def encode(a: np.ndarray | np.generic) -> dict[str, Any]:
     """Array → the json-numpy object (same bytes and keys as `json_numpy.default`)."""
     a = np.asarray(a) if not isinstance(a, np.generic) else a
@@ -132,7 +136,7 @@ def _from_object(d: dict, field: str, max_bytes: int | None = None) -> np.ndarra
         raise WireFormatError(f"{field}: '{KEY}' must be a base64 string, got {type(data).__name__}")
     n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     if max_bytes is not None and n > max_bytes:
-        raise WireFormatError(
+        raise ArrayTooLarge(
             f"{field}: array of shape {list(shape)} {dtype} is {n} bytes, over the limit of {max_bytes} bytes"
         )
     try:
@@ -167,7 +171,7 @@ def decode(value: Any, field: str, *, max_bytes: int | None = None) -> np.ndarra
         if a.dtype.kind not in _KINDS:
             raise WireFormatError(f"{field}: list is not a rectangular array of numbers (got dtype {a.dtype})")
         if max_bytes is not None and a.nbytes > max_bytes:
-            raise WireFormatError(f"{field}: array is {a.nbytes} bytes, over the limit of {max_bytes} bytes")
+            raise ArrayTooLarge(f"{field}: array is {a.nbytes} bytes, over the limit of {max_bytes} bytes")
         return a
     raise WireFormatError(
         f"{field}: expected a json-numpy string/object or a list of numbers, got {type(value).__name__}"

@@ -37,10 +37,16 @@ from collections.abc import Mapping
 from typing import Any, Self
 
 import numpy as np
-from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse, Response
-from starlette.concurrency import run_in_threadpool
-from starlette.requests import ClientDisconnect
+
+try:
+    from fastapi import FastAPI, Request
+    from fastapi.responses import JSONResponse, Response
+    from starlette.concurrency import run_in_threadpool
+    from starlette.requests import ClientDisconnect
+except ModuleNotFoundError as e:  # training installs stay lean: the server is the `serve` extra
+    raise ModuleNotFoundError(
+        f"the action server needs the 'serve' extra ({e.name} is not installed): pip install -e '.[serve]'"
+    ) from e
 
 from xvla_jax import policy as _policy
 from xvla_jax.data import images as _images
@@ -81,7 +87,7 @@ def _image(value: Any, key: str, limits: Limits, encoded_bgr: bool) -> np.ndarra
     try:
         a = _jn.decode(value, key, max_bytes=limits.max_image_bytes)
     except _jn.WireFormatError as e:
-        raise RequestError(str(e), 413 if "over the limit" in str(e) else 400) from None
+        raise RequestError(str(e), 413 if isinstance(e, _jn.ArrayTooLarge) else 400) from None
     if a.ndim == 1:  # encoded PNG/JPEG bytes
         if a.dtype != np.uint8:
             raise RequestError(f"{key}: a 1-D image must be uint8 encoded bytes, got {a.dtype}")
