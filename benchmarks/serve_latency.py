@@ -62,7 +62,7 @@ def main(argv=None) -> dict:
     import jax
     from flax import nnx
 
-    from xvla_jax import checkpoint, policy
+    from xvla_jax import checkpoint, domains, policy
     from xvla_jax.data import tokenizer
     from xvla_jax.models import config, xvla
     from xvla_jax.serving import client, server
@@ -81,15 +81,14 @@ def main(argv=None) -> dict:
         "tokenizer": "assets/tokenizer",
         "versions": checkpoint.versions(),
         "source": "convert",
+        # the released libero entry (id, control rate, horizon) plus its action layout, as a converted checkpoint has
         "domains": {
             "libero": {
-                "domain_id": 3,
+                **domains.by_name("libero").meta(),
                 "action_mode": "ee6d",
                 "real_action_dim": 20,
                 "normalize": False,
                 "stats": None,
-                "control_hz": 30.0,
-                "qdur": 1.0,
                 "standardize": "ee6d",
             }
         },
