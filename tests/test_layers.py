@@ -98,3 +98,34 @@ def test_keep_mask_rate_independence_and_sharding_invariance():
     )
     np.testing.assert_array_equal(np.asarray(sharded), m0)
     assert layers.keep_mask(jax.random.key(0), (0, 3), 0.5).shape == (0, 3)
+
+
+@pytest.mark.parametrize(
+    "x_shape, w_shape, n, spec",
+    [
+        ((4, 6, 5), (5, 7), 1, "bsd,de->bse"),  # Linear
+        ((2, 3, 4, 8), (8, 3, 2, 4), 1, "bxyd,dcnk->bxycnk"),  # fused qkv on a feature map
+        ((2, 5, 3, 4), (3, 4, 6), 2, "bsnh,nhd->bsd"),  # attention output projection
+    ],
+)
+def test_dense_matches_einsum_and_its_gradients(x_shape, w_shape, n, spec):
+    kx, kw, kg = jax.random.split(jax.random.key(0), 3)
+    x, w = jax.random.normal(kx, x_shape), jax.random.normal(kw, w_shape)
+    cot = jax.random.normal(kg, jnp.einsum(spec, x, w).shape)
+    ours = lambda x, w: jnp.sum(layers.dense(x, w, n) * cot)
+    ref = lambda x, w: jnp.sum(jnp.einsum(spec, x, w) * cot)
+    np.testing.assert_allclose(layers.dense(x, w, n), jnp.einsum(spec, x, w), rtol=1e-5, atol=1e-5)
+    for got, want in zip(jax.grad(ours, (0, 1))(x, w), jax.grad(ref, (0, 1))(x, w)):
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_exact_gelu_and_its_closed_form_gradient_match_autodiff_of_jax_gelu():
+    x = jnp.linspace(-9.0, 9.0, 2001)
+    ref = lambda v: jax.nn.gelu(v, approximate=False)
+    np.testing.assert_allclose(layers.gelu_exact(x), ref(x), atol=2e-6)
+    np.testing.assert_allclose(jax.vmap(jax.grad(layers.gelu_exact))(x), jax.vmap(jax.grad(ref))(x), atol=2e-6)
+    # bf16 inputs keep their dtype through forward and backward
+    xb = x.astype(jnp.bfloat16)
+    assert layers.gelu_exact(xb).dtype == jnp.bfloat16
+    assert jax.grad(lambda v: jnp.sum(layers.gelu_exact(v).astype(jnp.float32)))(xb).dtype == jnp.bfloat16

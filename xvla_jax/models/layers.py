@@ -12,6 +12,7 @@ Conventions every module follows:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -73,6 +74,77 @@ def split_rng(rng: jax.Array | None, n: int) -> list[jax.Array | None]:
     return list(jax.random.split(rng, n))
 
 
+def _contract_last(x: jax.Array, w: jax.Array, n: int) -> jax.Array:
+    """x's last `n` dims against w's first `n` dims."""
+    return jax.lax.dot_general(x, w, ((tuple(range(x.ndim - n, x.ndim)), tuple(range(n))), ((), ())))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def dense(x: jax.Array, w: jax.Array, n: int = 1) -> jax.Array:
+    """x `[..., k1..kn]` · w `[k1..kn, o1..om]` → `[..., o1..om]`: every weight contraction of the models.
+
+    Same numbers as `jnp.einsum`/`jnp.dot`; the backward differs in form only. Autodiff's weight gradient comes out
+    as `[out, in]` followed by a transpose, which XLA:CPU turns into a full-size transposed copy of the activation
+    gradient (e.g. `f32[128, 25088]` per DaViT MLP) and a dot its fast matmul library does not take. Here the weight
+    gradient contracts the token dims of x and of the cotangent directly into `[in, out]`. No reshapes of `w`, so
+    tensor-parallel shardings of its head dims pass through unchanged.
+    """
+    return _contract_last(x, w, n)
+
+
+def _dense_fwd(x, w, n):
+    return _contract_last(x, w, n), (x, w)
+
+
+def _dense_bwd(n, res, g):
+    x, w = res
+    lead = x.ndim - n
+    dx = jax.lax.dot_general(g, w, ((tuple(range(lead, g.ndim)), tuple(range(n, w.ndim))), ((), ())))
+    # Token dims flattened into one: XLA:CPU runs a dot contracting several dims as a slow generic loop.
+    tokens = math.prod(x.shape[:lead])
+    xf, gf = x.reshape(tokens, *x.shape[lead:]), g.reshape(tokens, *g.shape[lead:])
+    dw = jax.lax.dot_general(xf, gf, (((0,), (0,)), ((), ())))
+    return dx.astype(x.dtype), dw.astype(w.dtype)
+
+
+dense.defvjp(_dense_fwd, _dense_bwd)
+
+_SQRT_HALF = 1.0 / math.sqrt(2.0)
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+@jax.custom_vjp
+def gelu_exact(x: jax.Array) -> jax.Array:
+    """x Φ(x) (erf GELU, torch's default) with the closed-form derivative Φ(x) + x φ(x) as its backward.
+
+    `jax.nn.gelu(approximate=False)` goes through erfc (an exp plus two polynomials on XLA:CPU, ~2× the cost of
+    erf) and autodiff then differentiates that polynomial term by term (several full-size maps); Φ from erf differs
+    by < 1e-6 absolute, and the closed-form backward needs one erf and one exp of the saved input.
+    """
+    return _gelu_cdf(x) * x
+
+
+def _gelu_cdf(x: jax.Array) -> jax.Array:
+    return 0.5 * (1.0 + jax.lax.erf(x * jnp.asarray(_SQRT_HALF, x.dtype)))
+
+
+def _gelu_exact_fwd(x):
+    return gelu_exact(x), x
+
+
+def _gelu_exact_bwd(x, g):
+    pdf = jnp.exp(-0.5 * x * x) * jnp.asarray(_INV_SQRT_2PI, x.dtype)
+    cdf = _gelu_cdf(x)
+    return ((g * (cdf + x * pdf)).astype(x.dtype),)
+
+
+gelu_exact.defvjp(_gelu_exact_fwd, _gelu_exact_bwd)
+
+
+def gelu(x: jax.Array, approximate: bool) -> jax.Array:
+    return jax.nn.gelu(x, approximate=True) if approximate else gelu_exact(x)
+
+
 class Linear(nnx.Module):
     """y = x @ W + b with logical names on W `[in, out]`."""
 
@@ -92,7 +164,7 @@ class Linear(nnx.Module):
         self.dtype = dtype
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = jnp.dot(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
+        y = dense(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
         if self.bias is not None:
             y = y + self.bias[...].astype(self.dtype)
         return y
@@ -149,11 +221,11 @@ class Attention(nnx.Module):
 
     def __call__(self, x: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
         dt = self.dtype
-        qkv = jnp.einsum("bsd,dcnh->bscnh", x.astype(dt), self.qkv_kernel[...].astype(dt))
+        qkv = dense(x.astype(dt), self.qkv_kernel[...].astype(dt))  # [b s 3 n h]
         qkv = qkv + self.qkv_bias[...].astype(dt)
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         o = dot_product_attention(q, k, v, dropout_rate=self.attn_dropout, train=train, rng=rng)
-        return jnp.einsum("bsnh,nhd->bsd", o, self.out_kernel[...].astype(dt)) + self.out_bias[...].astype(dt)
+        return dense(o, self.out_kernel[...].astype(dt), 2) + self.out_bias[...].astype(dt)
 
 
 class Mlp(nnx.Module):
@@ -176,7 +248,7 @@ class Mlp(nnx.Module):
 
     def __call__(self, x: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
         r1, r2 = split_rng(rng, 2)
-        h = jax.nn.gelu(self.fc1(x), approximate=self.approximate_gelu)
+        h = gelu(self.fc1(x), self.approximate_gelu)
         h = dropout(h, self.dropout_rate, train=train, rng=r1)
         return dropout(self.fc2(h), self.dropout_rate, train=train, rng=r2)
 

@@ -41,7 +41,7 @@ class EncoderLayer(nnx.Module):
         r_attn, r1, r2, r3 = layers.split_rng(rng, 4)
         h = self.self_attn(x, train=train, rng=r_attn)
         x = self.self_attn_layer_norm(x + layers.dropout(h, self.dropout, train=train, rng=r1))
-        h = jax.nn.gelu(self.fc1(x), approximate=False)
+        h = layers.gelu_exact(self.fc1(x))
         h = self.fc2(layers.dropout(h, self.activation_dropout, train=train, rng=r2))
         return self.final_layer_norm(x + layers.dropout(h, self.dropout, train=train, rng=r3))
 

@@ -142,7 +142,7 @@ class WindowAttention(nnx.Module):
             win = x.astype(dt).reshape(b, h // ws, ws, w // ws, ws, c).transpose(0, 1, 3, 2, 4, 5)
             o = a(win.reshape(-1, ws * ws, c))  # [windows, ws*ws, C]
             return o.reshape(b, h // ws, w // ws, ws, ws, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, h, w, c)
-        qkv = jnp.einsum("bxyd,dcnk->bxycnk", x.astype(dt), a.qkv_kernel[...].astype(dt))
+        qkv = layers.dense(x.astype(dt), a.qkv_kernel[...].astype(dt))  # [b x y 3 n k]
         qkv = jnp.pad(qkv, ((0, 0), (0, -h % ws), (0, -w % ws), (0, 0), (0, 0), (0, 0)))
         qkv = qkv + a.qkv_bias[...].astype(dt)
         hp, wp, n, hd = qkv.shape[1], qkv.shape[2], qkv.shape[4], qkv.shape[5]
@@ -153,7 +153,7 @@ class WindowAttention(nnx.Module):
         )  # [windows, ws*ws, n, hd]
         o = o.reshape(b, hp // ws, wp // ws, ws, ws, n, hd).transpose(0, 1, 3, 2, 4, 5, 6).reshape(b, hp, wp, n, hd)
         o = o[:, :h, :w]
-        return jnp.einsum("bxynk,nkd->bxyd", o, a.out_kernel[...].astype(dt)) + a.out_bias[...].astype(dt)
+        return layers.dense(o, a.out_kernel[...].astype(dt), 2) + a.out_bias[...].astype(dt)
 
 
 class ChannelAttention(nnx.Module):
@@ -173,12 +173,12 @@ class ChannelAttention(nnx.Module):
         n = h * w
         dt = self.dtype
         x = x.reshape(b, n, c).astype(dt)
-        qkv = jnp.einsum("bsd,dcgk->bscgk", x, self.qkv_kernel[...].astype(dt)) + self.qkv_bias[...].astype(dt)
+        qkv = layers.dense(x, self.qkv_kernel[...].astype(dt)) + self.qkv_bias[...].astype(dt)  # [b s 3 g k]
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # [b n g k]
         logits = jnp.einsum("bsgi,bsgj->bgij", q * (float(n) ** -0.5), k).astype(jnp.float32)
         probs = jax.nn.softmax(logits, axis=-1).astype(dt)
         o = jnp.einsum("bgij,bsgj->bsgi", probs, v)
-        y = jnp.einsum("bsgi,gid->bsd", o, self.out_kernel[...].astype(dt)) + self.out_bias[...].astype(dt)
+        y = layers.dense(o, self.out_kernel[...].astype(dt), 2) + self.out_bias[...].astype(dt)
         return y.reshape(b, h, w, c)
 
 

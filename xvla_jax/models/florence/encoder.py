@@ -83,7 +83,7 @@ class Encoder(nnx.Module):
         )
         x = (feats + pos.astype(feats.dtype)).reshape(b, h * w, c) + temporal_embedding(c).astype(feats.dtype)
         x = jnp.concatenate([x.mean(axis=1, keepdims=True), x], axis=1)
-        x = jnp.einsum("bnc,cp->bnp", x, self.image_projection[...].astype(self.dtype))
+        x = layers.dense(x, self.image_projection[...].astype(self.dtype))
         return self.image_proj_norm(x)
 
     def image_features(self, images: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
