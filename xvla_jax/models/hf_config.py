@@ -77,51 +77,6 @@ def config_to_hf(cfg: _config.XVLAConfig, layout: str = "official") -> dict[str,
     `config_from_hf` as overrides.
     """
     f, t = weights.florence_config(cfg), cfg.transformer
-    vision: dict[str, Any] = dict(
-        depths=list(f.depths),
-        num_heads=list(f.num_heads),
-        num_groups=list(f.num_groups),
-        patch_size=list(f.patch_size),
-        patch_stride=list(f.patch_stride),
-        patch_padding=list(f.patch_padding),
-        patch_prenorm=list(f.patch_prenorm),
-        window_size=f.window_size,
-        mlp_ratio=f.mlp_ratio,
-        drop_path_rate=f.drop_path_rate,
-        projection_dim=f.projection_dim,
-    )
-    text = dict(
-        vocab_size=f.vocab_size,
-        d_model=f.d_model,
-        encoder_layers=f.encoder_layers,
-        encoder_attention_heads=f.encoder_attention_heads,
-        encoder_ffn_dim=f.encoder_ffn_dim,
-        max_position_embeddings=f.max_position_embeddings,
-        dropout=f.dropout,
-        attention_dropout=f.attention_dropout,
-        activation_dropout=f.activation_dropout,
-        activation_function="gelu",
-        scale_embedding=False,
-    )
-    if layout == "official":
-        vision.update(
-            model_type="davit",
-            dim_embed=list(f.embed_dim),
-            image_pos_embed={"type": "learned_abs_2d", "max_pos_embeddings": f.image_pos_max},
-            visual_temporal_embedding={"type": "COSINE", "max_temporal_embeddings": 100},
-            image_feature_source=["spatial_avg_pool", "temporal_avg_pool"],
-        )
-        text["model_type"] = "florence2_language"
-    elif layout == "lerobot":
-        vision.update(
-            model_type="florence_vision",
-            embed_dim=list(f.embed_dim),
-            max_position_embeddings=f.image_pos_max,
-            max_temporal_embeddings=100,
-        )
-        text["model_type"] = "bart"
-    else:
-        raise ValueError(f"unknown checkpoint layout {layout!r}; expected 'official' or 'lerobot'")
     out: dict[str, Any] = dict(
         hidden_size=t.hidden_size,
         depth=t.depth,
@@ -134,7 +89,7 @@ def config_to_hf(cfg: _config.XVLAConfig, layout: str = "official") -> dict[str,
         use_hetero_proj=False,
         action_mode=cfg.action_mode,
         max_action_dim=t.dim_action,
-        florence_config={"vision_config": vision, "text_config": text},
+        florence_config=_fconfig.to_hf_florence_config(f, layout),
     )
     if layout == "official":
         out.update(model_type="xvla", num_actions=t.num_actions, real_action_dim=cfg.real_action_dim)

@@ -31,39 +31,14 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 def hf_florence_config(fields: dict[str, Any]) -> transformers.Florence2Config:
     """Our florence2 encoder fields → a native `transformers.Florence2Config` (the text decoder kept minimal)."""
     f = _fconfig.config_from_dict({k: v for k, v in fields.items() if k != "kind"})
-    vision = dict(
-        embed_dim=list(f.embed_dim),
-        depths=list(f.depths),
-        num_heads=list(f.num_heads),
-        num_groups=list(f.num_groups),
-        patch_size=list(f.patch_size),
-        patch_stride=list(f.patch_stride),
-        patch_padding=list(f.patch_padding),
-        patch_prenorm=list(f.patch_prenorm),
-        window_size=f.window_size,
-        mlp_ratio=f.mlp_ratio,
-        drop_path_rate=f.drop_path_rate,
-        projection_dim=f.projection_dim,
-        max_position_embeddings=f.image_pos_max,
-    )
-    text = dict(
-        model_type="bart",
-        vocab_size=f.vocab_size,
-        d_model=f.d_model,
-        encoder_layers=f.encoder_layers,
+    hf = _fconfig.to_hf_florence_config(f, "lerobot")  # LeRobot stores the native transformers format
+    text = hf["text_config"]
+    text.update(
         decoder_layers=1,
-        encoder_attention_heads=f.encoder_attention_heads,
         decoder_attention_heads=f.encoder_attention_heads,
-        encoder_ffn_dim=f.encoder_ffn_dim,
         decoder_ffn_dim=f.encoder_ffn_dim,
-        max_position_embeddings=f.max_position_embeddings,
-        dropout=f.dropout,
-        attention_dropout=f.attention_dropout,
-        activation_dropout=f.activation_dropout,
-        activation_function="gelu",
-        scale_embedding=False,
     )
-    return transformers.Florence2Config(vision_config=vision, text_config=text)
+    return transformers.Florence2Config(vision_config=hf["vision_config"], text_config=text)
 
 
 class DomainLinear(torch.nn.Module):

@@ -1,7 +1,8 @@
 """Florence-2 encoder-side configuration: the size table, validation and the token-grid arithmetic.
 
 Field names follow the native `transformers` Florence-2 / BART configs where one exists (`embed_dim`,
-`window_size`, `d_model`, `encoder_layers`, ...), so `from_hf_florence_config` is a rename, not a translation.
+`window_size`, `d_model`, `encoder_layers`, ...), so `from_hf_florence_config` / `to_hf_florence_config` (the one
+mapping between this config and both Hugging Face formats) are mostly a rename, not a translation.
 """
 
 from __future__ import annotations
@@ -42,15 +43,7 @@ class FlorenceConfig:
 
     def __post_init__(self):
         n = len(self.embed_dim)
-        for name in (
-            "depths",
-            "num_heads",
-            "num_groups",
-            "patch_size",
-            "patch_stride",
-            "patch_padding",
-            "patch_prenorm",
-        ):
+        for name in _STAGE_FIELDS:
             if len(getattr(self, name)) != n:
                 raise ValueError(
                     f"florence2.{name} has {len(getattr(self, name))} entries, expected one per stage "
@@ -84,64 +77,79 @@ class FlorenceConfig:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
 
 
+# The per-stage fields besides `embed_dim` (one entry per DaViT stage).
+_STAGE_FIELDS = ("depths", "num_heads", "num_groups", "patch_size", "patch_stride", "patch_padding", "patch_prenorm")
+_TUPLE_FIELDS = ("embed_dim", *_STAGE_FIELDS)
+# Fields that both Hugging Face formats spell as we do, in `vision_config` / `text_config` (read and written as is).
+_HF_VISION_FIELDS = (*_STAGE_FIELDS, "window_size", "mlp_ratio", "drop_path_rate", "projection_dim")
+_HF_TEXT_FIELDS = (
+    "vocab_size",
+    "d_model",
+    "encoder_layers",
+    "encoder_attention_heads",
+    "encoder_ffn_dim",
+    "max_position_embeddings",
+    "dropout",
+    "attention_dropout",
+    "activation_dropout",
+)
+
+
+def _size(embed_dim, heads, d_model, encoder_layers, encoder_attention_heads, **fields) -> dict[str, Any]:
+    """A size row in Florence-2's proportions: groups = heads per stage, projection = d_model, FFN = 4 × d_model."""
+    return (
+        dict(
+            embed_dim=embed_dim,
+            num_heads=heads,
+            num_groups=heads,
+            projection_dim=d_model,
+            d_model=d_model,
+            encoder_layers=encoder_layers,
+            encoder_attention_heads=encoder_attention_heads,
+            encoder_ffn_dim=4 * d_model,
+        )
+        | fields
+    )
+
+
+_NO_DROPOUT = dict(dropout=0.0, attention_dropout=0.0, activation_dropout=0.0, drop_path_rate=0.0)
+
 SIZES: dict[str, dict[str, Any]] = {
     # Ours, for tests/demos: 4 stages, a 2-unit scanned stage and a window that forces zero padding.
-    "tiny": dict(
-        embed_dim=(16, 32, 48, 64),
-        depths=(1, 1, 2, 1),
-        num_heads=(2, 2, 4, 4),
-        num_groups=(2, 2, 4, 4),
-        window_size=3,
-        projection_dim=32,
+    "tiny": _size(
+        (16, 32, 48, 64),
+        (2, 2, 4, 4),
         d_model=32,
         encoder_layers=2,
         encoder_attention_heads=2,
+        depths=(1, 1, 2, 1),
+        window_size=3,
         encoder_ffn_dim=64,
         vocab_size=1024,
         max_position_embeddings=256,
-        dropout=0.0,
-        attention_dropout=0.0,
-        activation_dropout=0.0,
-        drop_path_rate=0.0,
+        **_NO_DROPOUT,
     ),
-    "small": dict(
-        embed_dim=(64, 128, 256, 512),
-        depths=(1, 1, 3, 1),
-        num_heads=(2, 4, 8, 16),
-        num_groups=(2, 4, 8, 16),
-        projection_dim=256,
+    "small": _size(
+        (64, 128, 256, 512),
+        (2, 4, 8, 16),
         d_model=256,
         encoder_layers=4,
         encoder_attention_heads=4,
-        encoder_ffn_dim=1024,
+        depths=(1, 1, 3, 1),
         max_position_embeddings=1024,
     ),
     # Florence-2-base (released by Microsoft; not used by X-VLA).
-    "base": dict(
-        embed_dim=(128, 256, 512, 1024),
-        num_heads=(4, 8, 16, 32),
-        num_groups=(4, 8, 16, 32),
-        projection_dim=768,
+    "base": _size(
+        (128, 256, 512, 1024),
+        (4, 8, 16, 32),
         d_model=768,
         encoder_layers=6,
         encoder_attention_heads=12,
-        encoder_ffn_dim=3072,
         max_position_embeddings=1024,
     ),
     # Florence-2-large as in X-VLA-0.9B (the dataclass defaults).
     "large": dict(),
 }
-
-_TUPLE_FIELDS = (
-    "embed_dim",
-    "depths",
-    "num_heads",
-    "num_groups",
-    "patch_size",
-    "patch_stride",
-    "patch_padding",
-    "patch_prenorm",
-)
 
 
 def config_from_dict(d: Mapping[str, Any]) -> FlorenceConfig:
@@ -205,25 +213,10 @@ def from_hf_florence_config(florence: Mapping[str, Any]) -> dict[str, Any]:
     mt = vision.get("model_type")
     if mt not in (None, "davit", "florence_vision"):
         raise ValueError(f"florence_config.vision_config.model_type={mt!r}: only the DaViT tower is supported")
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {k: vision[k] for k in _HF_VISION_FIELDS if k in vision}
     dims = vision.get("dim_embed", vision.get("embed_dim"))
     if dims is not None:
         out["embed_dim"] = list(dims)
-    for k in (
-        "depths",
-        "num_heads",
-        "num_groups",
-        "patch_size",
-        "patch_stride",
-        "patch_padding",
-        "patch_prenorm",
-        "window_size",
-        "mlp_ratio",
-        "drop_path_rate",
-        "projection_dim",
-    ):
-        if k in vision:
-            out[k] = vision[k]
     if "projection_dim" not in out and "projection_dim" in florence:  # vendored Florence2Config also has it on top
         out["projection_dim"] = florence["projection_dim"]
     pos = vision.get("image_pos_embed")
@@ -249,17 +242,40 @@ def from_hf_florence_config(florence: Mapping[str, Any]) -> dict[str, Any]:
     act = text.get("activation_function", "gelu")
     if act != "gelu":
         raise ValueError(f"florence_config.text_config.activation_function={act!r} is unsupported (expected 'gelu')")
-    for k in (
-        "d_model",
-        "encoder_layers",
-        "encoder_attention_heads",
-        "encoder_ffn_dim",
-        "vocab_size",
-        "max_position_embeddings",
-        "dropout",
-        "attention_dropout",
-        "activation_dropout",
-    ):
-        if k in text:
-            out[k] = text[k]
+    out.update({k: text[k] for k in _HF_TEXT_FIELDS if k in text})
     return out
+
+
+def to_hf_florence_config(cfg: FlorenceConfig, layout: str) -> dict[str, Any]:
+    """A Hugging Face `florence_config` dict that `from_hf_florence_config` maps back to `cfg`.
+
+    `layout`: "official" (the vendored remote-code Florence-2 of the released X-VLA checkpoints) or "lerobot"
+    (native `transformers` Florence-2, as LeRobot's `xvla` port stores it).
+    """
+    vision: dict[str, Any] = {k: _hf_value(getattr(cfg, k)) for k in _HF_VISION_FIELDS}
+    text: dict[str, Any] = {k: getattr(cfg, k) for k in _HF_TEXT_FIELDS}
+    text.update(activation_function="gelu", scale_embedding=False)
+    if layout == "official":
+        vision.update(
+            model_type="davit",
+            dim_embed=list(cfg.embed_dim),
+            image_pos_embed={"type": "learned_abs_2d", "max_pos_embeddings": cfg.image_pos_max},
+            visual_temporal_embedding={"type": "COSINE", "max_temporal_embeddings": 100},
+            image_feature_source=["spatial_avg_pool", "temporal_avg_pool"],
+        )
+        text["model_type"] = "florence2_language"
+    elif layout == "lerobot":
+        vision.update(
+            model_type="florence_vision",
+            embed_dim=list(cfg.embed_dim),
+            max_position_embeddings=cfg.image_pos_max,
+            max_temporal_embeddings=100,
+        )
+        text["model_type"] = "bart"
+    else:
+        raise ValueError(f"unknown checkpoint layout {layout!r}; expected 'official' or 'lerobot'")
+    return {"vision_config": vision, "text_config": text}
+
+
+def _hf_value(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
