@@ -95,21 +95,10 @@ _HF_TEXT_FIELDS = (
 )
 
 
-def _size(embed_dim, heads, d_model, encoder_layers, encoder_attention_heads, **fields) -> dict[str, Any]:
+def _size(embed_dim, heads, d_model, **fields) -> dict[str, Any]:
     """A size row in Florence-2's proportions: groups = heads per stage, projection = d_model, FFN = 4 × d_model."""
-    return (
-        dict(
-            embed_dim=embed_dim,
-            num_heads=heads,
-            num_groups=heads,
-            projection_dim=d_model,
-            d_model=d_model,
-            encoder_layers=encoder_layers,
-            encoder_attention_heads=encoder_attention_heads,
-            encoder_ffn_dim=4 * d_model,
-        )
-        | fields
-    )
+    shared = dict(num_heads=heads, num_groups=heads, projection_dim=d_model, encoder_ffn_dim=4 * d_model)
+    return dict(embed_dim=embed_dim, d_model=d_model, **shared) | fields
 
 
 _NO_DROPOUT = dict(dropout=0.0, attention_dropout=0.0, activation_dropout=0.0, drop_path_rate=0.0)
