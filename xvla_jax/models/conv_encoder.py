@@ -13,7 +13,7 @@ Per image the encoder emits (same interface as `patch_text_encoder`; see models/
 - map tokens: the feature map average-pooled to `map_grid x map_grid`, projected, plus a learned 2-D position
   embedding (row + column tables);
 then the main view's tokens are prepended to the instruction's token embeddings and both run through
-`text_depth` joint pre-LN blocks (like patch_text / BART over [image | text]).
+`text_depth` joint pre-LN blocks (`text_tower`, shared with patch_text; like BART over [image | text]).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from xvla_jax import config_keys
-from xvla_jax.models import layers
+from xvla_jax.models import layers, text_tower
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,7 +134,7 @@ class GroupNorm(nnx.Module):
         return (y * self.scale[...] + self.bias[...]).astype(self.dtype)
 
 
-class Encoder(nnx.Module):
+class Encoder(text_tower.JointTextEncoder):
     def __init__(self, cfg: ConvTextConfig, *, image_size: int, text_len: int, dtype=jnp.float32, rngs: nnx.Rngs):
         if cfg.map_grid and feature_size(cfg, image_size) % cfg.map_grid:
             raise ValueError(
@@ -163,14 +163,8 @@ class Encoder(nnx.Module):
             self.map_row = layers.param(rngs, normal, (cfg.map_grid, d), (None, "embed"))
             self.map_col = layers.param(rngs, normal, (cfg.map_grid, d), (None, "embed"))
         self.image_norm = layers.LayerNorm(d, axis_name=None, dtype=dtype, rngs=rngs)
-        self.token_embed = layers.param(rngs, normal, (cfg.vocab_size, d), ("vocab", "embed"))
-        self.text_pos = layers.param(rngs, normal, (self.tokens_per_image + text_len, d), (None, "embed"))
-        self.text = layers.StackedBlocks(
-            lambda r: layers.PreLNBlock(d, cfg.text_heads, 4 * d, dropout_rate=cfg.dropout, dtype=dtype, rngs=r),
-            cfg.text_depth,
-            rngs=rngs,
-        )
-        self.text_norm = layers.LayerNorm(d, dtype=dtype, rngs=rngs)
+        tower = dict(heads=cfg.text_heads, depth=cfg.text_depth, vocab_size=cfg.vocab_size, dropout=cfg.dropout)
+        self.init_text_tower(d, **tower, text_len=text_len, dtype=dtype, rngs=rngs)
         self.dtype = dtype
 
     def feature_map(self, images: jax.Array) -> jax.Array:
@@ -207,11 +201,4 @@ class Encoder(nnx.Module):
 
     def encode(self, main_image, text_ids, main_mask, *, train: bool = False, rng=None) -> jax.Array:
         img = self.encode_images(main_image[:, None], main_mask[:, None])[:, 0]
-        txt = jnp.take(self.token_embed[...], text_ids, axis=0).astype(self.dtype)
-        x = jnp.concatenate([img, txt], axis=1) + self.text_pos[...].astype(self.dtype)
-        return self.text_norm(self.text(x, train=train, rng=rng))
-
-    def encode_aux(self, aux_images, aux_mask, *, train: bool = False, rng=None) -> jax.Array:
-        b, v = aux_images.shape[:2]
-        x = self.encode_images(aux_images, aux_mask)
-        return x.reshape(b, v * self.tokens_per_image, self.output_dim)
+        return self.encode_joint(img, text_ids, train=train, rng=rng)

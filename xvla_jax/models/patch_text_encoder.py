@@ -2,7 +2,8 @@
 
 It implements the same interface as the Florence-2 encoder (see models/encoders.py) and mirrors its token
 layout: per image 1 mean-pooled token + one token per patch, projected and LayerNorm-ed; the main view's tokens
-are prepended to the text embeddings and both run through a joint encoder (like BART over [img0 | text]).
+are prepended to the text embeddings and both run through a joint encoder (`text_tower`; like BART over
+[img0 | text]).
 It is not a pretrained model: use it where Florence-2 is too large (CPU tests, the demo).
 """
 
@@ -17,7 +18,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from xvla_jax import config_keys
-from xvla_jax.models import layers
+from xvla_jax.models import layers, text_tower
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,7 +74,7 @@ def tokens_per_image(cfg: PatchTextConfig, image_size: int) -> int:
     return 1 + (image_size // cfg.patch_size) ** 2
 
 
-class Encoder(nnx.Module):
+class Encoder(text_tower.JointTextEncoder):
     def __init__(self, cfg: PatchTextConfig, *, image_size: int, text_len: int, dtype=jnp.float32, rngs: nnx.Rngs):
         if image_size % cfg.patch_size:
             raise ValueError(f"image_size={image_size} is not divisible by patch_size={cfg.patch_size}")
@@ -94,14 +95,8 @@ class Encoder(nnx.Module):
         self.vision_norm = layers.LayerNorm(w, dtype=dtype, rngs=rngs)
         self.image_proj = layers.Linear(w, d, axes=("embed", None), dtype=dtype, rngs=rngs)
         self.image_proj_norm = layers.LayerNorm(d, axis_name=None, dtype=dtype, rngs=rngs)
-        self.token_embed = layers.param(rngs, normal, (cfg.vocab_size, d), ("vocab", "embed"))
-        self.text_pos = layers.param(rngs, normal, (self.tokens_per_image + text_len, d), (None, "embed"))
-        self.text = layers.StackedBlocks(
-            lambda r: layers.PreLNBlock(d, cfg.text_heads, 4 * d, dropout_rate=cfg.dropout, dtype=dtype, rngs=r),
-            cfg.text_depth,
-            rngs=rngs,
-        )
-        self.text_norm = layers.LayerNorm(d, dtype=dtype, rngs=rngs)
+        tower = dict(heads=cfg.text_heads, depth=cfg.text_depth, vocab_size=cfg.vocab_size, dropout=cfg.dropout)
+        self.init_text_tower(d, **tower, text_len=text_len, dtype=dtype, rngs=rngs)
         self.dtype = dtype
 
     def encode_images(self, images: jax.Array, mask: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
@@ -120,11 +115,4 @@ class Encoder(nnx.Module):
     def encode(self, main_image, text_ids, main_mask, *, train: bool = False, rng=None) -> jax.Array:
         r1, r2 = layers.split_rng(rng, 2)
         img = self.encode_images(main_image[:, None], main_mask[:, None], train=train, rng=r1)[:, 0]
-        txt = jnp.take(self.token_embed[...], text_ids, axis=0).astype(self.dtype)
-        x = jnp.concatenate([img, txt], axis=1) + self.text_pos[...].astype(self.dtype)
-        return self.text_norm(self.text(x, train=train, rng=r2))
-
-    def encode_aux(self, aux_images, aux_mask, *, train: bool = False, rng=None) -> jax.Array:
-        b, v = aux_images.shape[:2]
-        x = self.encode_images(aux_images, aux_mask, train=train, rng=rng)
-        return x.reshape(b, v * self.tokens_per_image, self.output_dim)
+        return self.encode_joint(img, text_ids, train=train, rng=r2)
