@@ -61,23 +61,33 @@ def _arrays(stats: Mapping[str, object], keys) -> list[np.ndarray]:
     return [np.asarray(stats[k], dtype=np.float32) for k in keys]
 
 
+def _scale_offset(stats: Mapping[str, object], mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """Normalized = (x - offset) / scale in both modes: mean_std (mean, std); bounds (q01..q99 -> [-1, 1])."""
+    if mode == "mean_std":
+        mean, std = _arrays(stats, ("mean", "std"))
+        return np.maximum(std, _STD_EPS), mean
+    lo, hi = _arrays(stats, ("q01", "q99"))
+    half = np.maximum(hi - lo, _STD_EPS) / 2.0
+    return half, lo + half
+
+
+def _masked(new: np.ndarray, old: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """`new` on the dims of `mask` (all when None), `old` elsewhere, as float32."""
+    out = new if mask is None else np.where(np.asarray(mask, bool), new, old)
+    return out.astype(np.float32)
+
+
 def normalize(
     x: np.ndarray, stats: Mapping[str, object], mask: np.ndarray | None = None, mode: str = "mean_std"
 ) -> np.ndarray:
     """`x [..., d]` -> normalized float32; mean_std: (x-mean)/std; bounds: q01..q99 -> [-1, 1] clipped."""
     x = np.asarray(x, dtype=np.float32)
     mode = _mode(mode)
-    if mode == "mean_std":
-        mean, std = _arrays(stats, ("mean", "std"))
-        y = (x - mean) / np.maximum(std, _STD_EPS)
-    elif mode == "bounds":
-        lo, hi = _arrays(stats, ("q01", "q99"))
-        y = np.clip(2.0 * (x - lo) / np.maximum(hi - lo, _STD_EPS) - 1.0, -1.0, 1.0)
-    else:
-        raise ValueError(f"normalization mode {mode!r}; expected one of {MODES}")
-    if mask is not None:
-        y = np.where(np.asarray(mask, bool), y, x)
-    return y.astype(np.float32)
+    scale, offset = _scale_offset(stats, mode)
+    y = (x - offset) / scale
+    if mode == "bounds":
+        y = np.clip(y, -1.0, 1.0)
+    return _masked(y, x, mask)
 
 
 def unnormalize(
@@ -85,15 +95,5 @@ def unnormalize(
 ) -> np.ndarray:
     """Inverse of `normalize` (bounds mode is exact only inside [q01, q99])."""
     y = np.asarray(y, dtype=np.float32)
-    mode = _mode(mode)
-    if mode == "mean_std":
-        mean, std = _arrays(stats, ("mean", "std"))
-        x = y * np.maximum(std, _STD_EPS) + mean
-    elif mode == "bounds":
-        lo, hi = _arrays(stats, ("q01", "q99"))
-        x = (y + 1.0) / 2.0 * np.maximum(hi - lo, _STD_EPS) + lo
-    else:
-        raise ValueError(f"normalization mode {mode!r}; expected one of {MODES}")
-    if mask is not None:
-        x = np.where(np.asarray(mask, bool), x, y)
-    return x.astype(np.float32)
+    scale, offset = _scale_offset(stats, _mode(mode))
+    return _masked(y * scale + offset, y, mask)
