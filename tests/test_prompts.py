@@ -41,18 +41,26 @@ def _meta():
     }
 
 
-def test_new_domain_config_uses_the_pretrained_processing(tmp_path):
-    dom = {
+def _lerobot_domain(data_dir: Path, **fields) -> dict:
+    """The new LeRobot domain "new" (id 3) of the retrieval tests, with `fields` added."""
+    return {
         "name": "new",
         "tfds_name": "new",
-        "data_dir": str(tmp_path),
+        "data_dir": str(data_dir),
         "domain_id": 3,
         "format": "lerobot",
         "main_camera": "observation.images.top",
-        "split": "train",
+        **fields,
     }
-    other = dict(dom, name="other", domain_id=2)
-    (tmp_path / "data_config.json").write_text(json.dumps({"domains": [dom, other], "tokenizer_path": "/new/tok"}))
+
+
+def _write_data_config(data_dir: Path, domains: list[dict], tokenizer_path: str) -> None:
+    (data_dir / "data_config.json").write_text(json.dumps({"domains": domains, "tokenizer_path": tokenizer_path}))
+
+
+def test_new_domain_config_uses_the_pretrained_processing(tmp_path):
+    dom = _lerobot_domain(tmp_path, split="train")
+    _write_data_config(tmp_path, [dom, dict(dom, name="other", domain_id=2)], "/new/tok")
     data = prompts.load_data_config(str(tmp_path))
     with pytest.raises(ValueError, match=r"2 domains \['new', 'other'\]; pick one with --domain"):
         prompts.new_domain_config(data, _meta(), "/pre")
@@ -138,17 +146,8 @@ def test_retrieve_end_to_end_on_lerobot_shots(tmp_path, monkeypatch):
         )
     lerobot_writer.write_dataset(str(tmp_path / "new"), eps, version="v3.0", codec="libx264")
     tokenizer.train_word_level(["pick up the cube"], str(tmp_path / "tok"))
-    dom = {
-        "name": "new",
-        "tfds_name": "new",
-        "data_dir": str(tmp_path),
-        "domain_id": 3,
-        "format": "lerobot",
-        "main_camera": "observation.images.top",
-        "standardize": "ee_euler",
-        "qdur": 0.2,
-    }
-    (tmp_path / "data_config.json").write_text(json.dumps({"domains": [dom], "tokenizer_path": str(tmp_path / "tok")}))
+    dom = _lerobot_domain(tmp_path, standardize="ee_euler", qdur=0.2)
+    _write_data_config(tmp_path, [dom], str(tmp_path / "tok"))
     cfg = micro_config()
     with nnx.use_eager_sharding(False):
         model = xvla.XVLA(cfg, rngs=nnx.Rngs(0))
