@@ -276,11 +276,7 @@ class DomainReader:
             raise ValueError(f"{where}: 'timestamp' is not strictly increasing (first: {t[:4].tolist()})")
         raw_prop = self._matrix(rows[s.proprio_key], where, s.proprio_key) if s.proprio_key else None
         traj, prop = self._standardized(act, raw_prop, where)
-        if s.action_kind == "delta":  # commands: a zero command is a real action, not a pause (as rlds)
-            frames = np.arange(max(T - s.min_future_steps, 0), dtype=np.int64)
-        else:
-            frames = _resample.moving_frames(t, traj, s.qdur, min_future_steps=s.min_future_steps)
-        num_cand = max(T - s.min_future_steps, 0)
+        frames, num_static = _resample.start_frames(s.action_kind, t, traj, s.qdur, min_future_steps=s.min_future_steps)
         images = {}
         if with_images:
             tol = 0.4 / self.meta.fps  # nearest frame, never a neighbour
@@ -299,7 +295,7 @@ class DomainReader:
             text = self.meta.tasks.get(task, "")
             if task not in self.meta.tasks and self.meta.tasks:
                 raise KeyError(f"{where}: task_index {task} is not in the task table ({len(self.meta.tasks)} tasks)")
-        return _rlds.Episode(s.name, i, t, traj, prop, images, str(text or ""), frames, num_cand - len(frames))
+        return _rlds.Episode(s.name, i, t, traj, prop, images, str(text or ""), frames, num_static)
 
     def _image_column(self, col, where: str, cam: str) -> list[bytes]:
         out = []

@@ -68,6 +68,22 @@ def moving_frames(
     return np.nonzero(np.max(np.abs(p1 - p0), axis=1) >= eps)[0]
 
 
+def start_frames(
+    action_kind: str, t: np.ndarray, traj: np.ndarray, qdur: float, *, min_future_steps: int
+) -> tuple[np.ndarray, int]:
+    """The frames an episode's samples start at, and how many candidate frames were left out as static.
+
+    Candidates are 0..T-1-min_future_steps. "delta" (commands) keeps them all: a zero command is a real action,
+    not a pause. "absolute" keeps those whose first resampled step moves (`moving_frames`).
+    """
+    num_candidates = max(len(t) - min_future_steps, 0)
+    if action_kind == "delta":
+        frames = np.arange(num_candidates, dtype=np.int64)
+    else:
+        frames = moving_frames(t, traj, qdur, min_future_steps=min_future_steps)
+    return frames, num_candidates - len(frames)
+
+
 def command_chunk(traj: np.ndarray, idx: int, chunk_len: int) -> tuple[np.ndarray, np.ndarray]:
     """Commands `traj[idx : idx + chunk_len]` at the control rate -> (chunk [chunk_len, d] float32, valid [chunk_len]).
 

@@ -330,11 +330,7 @@ class DomainReader:
         if not np.all(np.isfinite(traj)):
             raise BadEpisode("bad_values", f"{where}: standardization produced NaN/Inf")
         t = np.arange(T, dtype=np.float64) / s.control_hz
-        if s.action_kind == "delta":  # commands: a zero command at step t is a real action, not a pause
-            frames = np.arange(max(T - s.min_future_steps, 0), dtype=np.int64)
-        else:
-            frames = _resample.moving_frames(t, traj, s.qdur, min_future_steps=s.min_future_steps)
-        num_cand = max(T - s.min_future_steps, 0)
+        frames, num_static = _resample.start_frames(s.action_kind, t, traj, s.qdur, min_future_steps=s.min_future_steps)
         images = {}
         if with_images:
             for cam in s.cameras:
@@ -348,7 +344,7 @@ class DomainReader:
         text = text[0] if text is not None and len(text) else _lookup(meta, s.language_key)
         if isinstance(text, bytes):
             text = text.decode("utf-8")
-        return Episode(s.name, i, t, traj, prop, images, str(text or ""), frames, num_cand - len(frames))
+        return Episode(s.name, i, t, traj, prop, images, str(text or ""), frames, num_static)
 
     def _field(self, flat, key, where, what) -> np.ndarray:
         if key not in flat:
