@@ -17,9 +17,13 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from xvla_jax.models import weights
+from xvla_jax import batch as _batch
+from xvla_jax import convert
+from xvla_jax.models import action_space, flow, weights, xvla
+from xvla_jax.models import config as _config
 from xvla_jax.models.florence import config as fconfig
 from xvla_jax.models.florence import encoder as fenc
+from xvla_jax.peers import torch_xvla
 
 pytestmark = pytest.mark.parity
 ATOL = 1e-4
@@ -160,20 +164,36 @@ def test_drop_path_rates_match(models):
 # -- the whole policy: native Florence-2 + the PyTorch SoftPromptedTransformer of `xvla_jax.peers.torch_xvla` ----
 
 
+def _our_policy(cfg, params) -> xvla.XVLA:
+    graphdef, state = nnx.split(xvla.abstract(cfg))
+    nnx.replace_by_pure_dict(state, jax.tree.map(jnp.asarray, params))
+    return nnx.merge(graphdef, state)
+
+
+def _policy_inputs(r: np.random.Generator, mask, domain, vocab_size: int, num_actions: int):
+    """Random 2-view 64 px uint8 images, text ids, proprio and noise for `len(domain)` samples, and their Observation."""
+    b = len(domain)
+    images = r.integers(0, 256, (b, 2, 64, 64, 3), dtype=np.uint8)
+    ids = r.integers(0, vocab_size, (b, TEXT_LEN)).astype(np.int32)
+    proprio = r.standard_normal((b, 20)).astype(np.float32)
+    noise = r.standard_normal((b, num_actions, 20)).astype(np.float32)
+    obs = _batch.Observation(
+        images=jnp.asarray(images),
+        image_mask=jnp.asarray(mask),
+        text_ids=jnp.asarray(ids),
+        proprio=jnp.asarray(proprio),
+        domain_id=jnp.asarray(domain),
+    )
+    return images, ids, proprio, noise, obs
+
+
 def test_whole_policy_matches_torch_after_conversion(models):
     """LeRobot-layout state dict (native Florence-2 + transformer) → converter → XVLA.sample_actions == torch."""
-    from xvla_jax import batch as _batch
-    from xvla_jax import convert
-    from xvla_jax.models import config as _config
-    from xvla_jax.models import xvla
-
     tm, enc = models
     fields = {k: (list(v) if isinstance(v, tuple) else v) for k, v in enc.cfg.to_dict().items()}
     cfg = _config.variant(
         "tiny", encoder={"kind": "florence2", **fields}, image_size=64, text_len=TEXT_LEN, num_views=2
     )
-    from xvla_jax.peers import torch_xvla
-
     torch.manual_seed(1)
     tt = torch_xvla.SoftPromptedTransformer(cfg.transformer).eval()
     torch_xvla.perturb(tt)
@@ -183,24 +203,11 @@ def test_whole_policy_matches_torch_after_conversion(models):
     sd.update({f"model.transformer.{k}": v.detach().numpy() for k, v in tt.state_dict().items()})
     params, how = convert.convert_tensors(sd, cfg)
     assert how == {"layout": "lerobot", "prefix": "model."}
-    graphdef, state = nnx.split(xvla.abstract(cfg))
-    nnx.replace_by_pure_dict(state, jax.tree.map(jnp.asarray, params))
-    model = nnx.merge(graphdef, state)
-
-    r = np.random.default_rng(7)
+    model = _our_policy(cfg, params)
     b, tc = 2, cfg.transformer
-    images = r.integers(0, 256, (b, 2, 64, 64, 3), dtype=np.uint8)
-    mask = np.array([[True, True], [True, False]])
-    ids = r.integers(0, TEXT["vocab_size"], (b, TEXT_LEN)).astype(np.int32)
-    proprio = r.standard_normal((b, 20)).astype(np.float32)
-    domain = np.array([3, 1], np.int32)
-    noise = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
-    obs = _batch.Observation(
-        images=jnp.asarray(images),
-        image_mask=jnp.asarray(mask),
-        text_ids=jnp.asarray(ids),
-        proprio=jnp.asarray(proprio),
-        domain_id=jnp.asarray(domain),
+    mask, domain = np.array([[True, True], [True, False]]), np.array([3, 1], np.int32)
+    images, ids, proprio, noise, obs = _policy_inputs(
+        np.random.default_rng(7), mask, domain, TEXT["vocab_size"], tc.num_actions
     )
     got = jax.jit(lambda m, o, x: m.sample_actions(jax.random.key(0), o, num_steps=2, noise=x))(model, obs, noise)
 
@@ -229,11 +236,6 @@ def test_whole_policy_matches_torch_after_conversion(models):
 @pytest.mark.slow  # ~11 s
 def test_reference_policy_matches_ours_in_train_loss_and_sampling():
     """`peers.torch_xvla.build` (what benchmarks/peer_speed.py times) holds the same policy: loss and chunks agree."""
-    from xvla_jax import batch as _batch
-    from xvla_jax.models import config as _config
-    from xvla_jax.models import xvla
-    from xvla_jax.peers import torch_xvla
-
     enc = dict(
         kind="florence2",
         size="tiny",
@@ -246,35 +248,20 @@ def test_reference_policy_matches_ours_in_train_loss_and_sampling():
     cfg = _config.variant("tiny", encoder=enc, image_size=64, text_len=TEXT_LEN, num_views=2)
     tm, params = torch_xvla.build(cfg, seed=3)
     tm.eval()
-    graphdef, state = nnx.split(xvla.abstract(cfg))
-    nnx.replace_by_pure_dict(state, jax.tree.map(jnp.asarray, params))
-    model = nnx.merge(graphdef, state)
+    model = _our_policy(cfg, params)
     r = np.random.default_rng(5)
     b, tc = 3, cfg.transformer
-    images = r.integers(0, 256, (b, 2, 64, 64, 3), dtype=np.uint8)
-    mask = np.array([[True, True], [True, False], [True, True]])
-    ids = r.integers(0, 1024, (b, TEXT_LEN)).astype(np.int32)
-    proprio = r.standard_normal((b, 20)).astype(np.float32)
-    domain = np.array([0, 3, 1], np.int32)
-    noise = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
+    mask, domain = np.array([[True, True], [True, False], [True, True]]), np.array([0, 3, 1], np.int32)
+    images, ids, proprio, noise, obs = _policy_inputs(r, mask, domain, 1024, tc.num_actions)
     actions = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
     actions[..., [9, 19]] = r.integers(0, 2, (b, tc.num_actions, 2))
     t = np.array([0.1, 0.5, 0.9], np.float32)
-    obs = _batch.Observation(
-        images=jnp.asarray(images),
-        image_mask=jnp.asarray(mask),
-        text_ids=jnp.asarray(ids),
-        proprio=jnp.asarray(proprio),
-        domain_id=jnp.asarray(domain),
-    )
     T = torch.from_numpy
     with torch.no_grad():
         ref_loss = float(tm.compute_loss(T(images), T(mask), T(ids), T(proprio), T(domain), T(actions), T(t), T(noise)))
     ref = tm.sample_actions(T(images), T(mask), T(ids), T(proprio), T(domain), T(noise), num_steps=3).numpy()
 
     def our_loss(m, o):
-        from xvla_jax.models import action_space, flow
-
         x_t = flow.interpolate(jnp.asarray(actions), jnp.asarray(noise), jnp.asarray(t))
         vl, aux = m.encode_observation(o)
         pred = m.denoise(o, vl, aux, x_t, jnp.asarray(t))
