@@ -129,3 +129,24 @@ def test_exact_gelu_and_its_closed_form_gradient_match_autodiff_of_jax_gelu():
     xb = x.astype(jnp.bfloat16)
     assert layers.gelu_exact(xb).dtype == jnp.bfloat16
     assert jax.grad(lambda v: jnp.sum(layers.gelu_exact(v).astype(jnp.float32)))(xb).dtype == jnp.bfloat16
+
+
+def test_layer_norm_closed_form_backward_matches_autodiff_of_the_forward():
+    kx, ks, kb, kg = jax.random.split(jax.random.key(3), 4)
+    x = 3.0 + 2.0 * jax.random.normal(kx, (2, 5, 16))
+    scale, bias = 1.0 + 0.1 * jax.random.normal(ks, (16,)), 0.1 * jax.random.normal(kb, (16,))
+    cot = jax.random.normal(kg, x.shape)
+
+    def plain(x, s, b):
+        mean = jnp.mean(x, -1, keepdims=True)
+        var = jnp.mean(jnp.square(x - mean), -1, keepdims=True)
+        return (x - mean) * jax.lax.rsqrt(var + 1e-5) * s + b
+
+    ours = lambda x, s, b: jnp.sum(layers.layer_norm(x, s, b, 1e-5) * cot)
+    ref = lambda x, s, b: jnp.sum(plain(x, s, b) * cot)
+    np.testing.assert_allclose(layers.layer_norm(x, scale, bias, 1e-5), plain(x, scale, bias), atol=1e-5)
+    for got, want in zip(jax.grad(ours, (0, 1, 2))(x, scale, bias), jax.grad(ref, (0, 1, 2))(x, scale, bias)):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    # a bf16 activation gets a bf16 gradient (statistics still in float32)
+    gx = jax.grad(lambda x: jnp.sum(layers.layer_norm(x, scale, bias, 1e-5)))(x.astype(jnp.bfloat16))
+    assert gx.dtype == jnp.bfloat16

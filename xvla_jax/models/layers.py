@@ -182,11 +182,42 @@ class LayerNorm(nnx.Module):
         self.dtype = dtype
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        x32 = x.astype(jnp.float32)
-        mean = jnp.mean(x32, axis=-1, keepdims=True)
-        var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
-        y = (x32 - mean) * jax.lax.rsqrt(var + self.eps) * self.scale[...] + self.bias[...]
-        return y.astype(self.dtype)
+        return layer_norm(x, self.scale[...], self.bias[...], self.eps).astype(self.dtype)
+
+
+def _layer_norm_stats(x: jax.Array, eps: float):
+    x32 = x.astype(jnp.float32)
+    mean = jnp.mean(x32, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
+    return x32, mean, jax.lax.rsqrt(var + eps)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> jax.Array:
+    """float32 `(x - mean) / sqrt(var + eps) * scale + bias` over the last dim, with the textbook backward.
+
+    Autodiff of the forward differentiates the mean and the variance as separate reductions (five passes over the
+    activation per LayerNorm); the closed form `r (g' - mean(g') - x̂ mean(g' x̂))`, g' = g·scale, needs two.
+    """
+    x32, mean, rstd = _layer_norm_stats(x, eps)
+    return (x32 - mean) * rstd * scale + bias
+
+
+def _layer_norm_fwd(x, scale, bias, eps):
+    x32, mean, rstd = _layer_norm_stats(x, eps)
+    return (x32 - mean) * rstd * scale + bias, (x, mean, rstd, scale)
+
+
+def _layer_norm_bwd(eps, res, g):
+    x, mean, rstd, scale = res
+    xhat = (x.astype(jnp.float32) - mean) * rstd
+    lead = tuple(range(g.ndim - 1))
+    gs = g * scale
+    dx = rstd * (gs - jnp.mean(gs, axis=-1, keepdims=True) - xhat * jnp.mean(gs * xhat, axis=-1, keepdims=True))
+    return dx.astype(x.dtype), jnp.sum(g * xhat, axis=lead), jnp.sum(g, axis=lead)
+
+
+layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
 
 
 def dot_product_attention(q, k, v, *, dropout_rate: float, train: bool, rng) -> jax.Array:
