@@ -19,6 +19,7 @@ import numpy as np
 
 from xvla_jax.data import images as _images
 from xvla_jax.data import lerobot as _lerobot
+from xvla_jax.data import synthetic as _synthetic
 from xvla_jax.data import video as _video
 
 
@@ -41,22 +42,7 @@ def _features(meta: _lerobot.Meta, cams: list[str], vecs: list[str], fmt: str):
     for k in vecs:
         dst = obs if rlds_key(k).startswith("observation/") else step
         dst[rlds_key(k).split("/")[-1]] = F.Tensor(shape=tuple(meta.features[k]["shape"]), dtype=np.float32)
-    return F.FeaturesDict(
-        {
-            "steps": F.Dataset(
-                {
-                    "observation": F.FeaturesDict(obs),
-                    **step,
-                    "language_instruction": F.Text(),
-                    "reward": F.Scalar(dtype=np.float32),
-                    "is_first": F.Scalar(dtype=np.bool_),
-                    "is_last": F.Scalar(dtype=np.bool_),
-                    "is_terminal": F.Scalar(dtype=np.bool_),
-                }
-            ),
-            "episode_metadata": F.FeaturesDict({"episode_index": F.Scalar(dtype=np.int64)}),
-        }
-    )
+    return _synthetic.rlds_episode_features(obs, step, "episode_index")
 
 
 def _episode(meta, ep: int, cams, vecs, fmt: str, cache) -> dict:
@@ -87,8 +73,6 @@ def _episode(meta, ep: int, cams, vecs, fmt: str, cache) -> dict:
 
 def convert(src: str, out: str, *, name: str | None = None, image_format: str = "png") -> dict:
     """Writes `out/<name>/1.0.0` (RLDS array_record); returns {"splits": {split: episodes}, "domain": spec keys}."""
-    from xvla_jax.data import synthetic as _synthetic
-
     meta = _lerobot.Meta(src)
     name = name or re.sub(r"[^a-z0-9_]", "_", os.path.basename(os.path.normpath(src)).lower()) or "lerobot"
     cams = [k for k, f in meta.features.items() if f.get("dtype") in ("video", "image")]

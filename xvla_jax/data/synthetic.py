@@ -177,21 +177,26 @@ def rlds_features(
     F = tfds.features
     obs = {cam: F.Image(shape=(image_size, image_size, 3), dtype=np.uint8, encoding_format=fmt) for cam in cams}
     obs["state"] = F.Tensor(shape=(state_dim or raw_dim,), dtype=np.float32)
+    return rlds_episode_features(obs, {"action": F.Tensor(shape=(raw_dim,), dtype=action_dtype)}, "episode_id")
+
+
+def rlds_episode_features(observation: dict, step: dict, metadata_key: str):
+    """TFDS FeaturesDict of an RLDS episode: `steps` = observation features + `step` fields + the instruction and
+    the standard RLDS reward / is_first / is_last / is_terminal; `episode_metadata` = {metadata_key: int64}."""
+    import tensorflow_datasets as tfds
+
+    F = tfds.features
+    steps = {
+        "observation": F.FeaturesDict(observation),
+        **step,
+        "language_instruction": F.Text(),
+        "reward": F.Scalar(dtype=np.float32),
+        "is_first": F.Scalar(dtype=np.bool_),
+        "is_last": F.Scalar(dtype=np.bool_),
+        "is_terminal": F.Scalar(dtype=np.bool_),
+    }
     return F.FeaturesDict(
-        {
-            "steps": F.Dataset(
-                {
-                    "observation": F.FeaturesDict(obs),
-                    "action": F.Tensor(shape=(raw_dim,), dtype=action_dtype),
-                    "language_instruction": F.Text(),
-                    "reward": F.Scalar(dtype=np.float32),
-                    "is_first": F.Scalar(dtype=np.bool_),
-                    "is_last": F.Scalar(dtype=np.bool_),
-                    "is_terminal": F.Scalar(dtype=np.bool_),
-                }
-            ),
-            "episode_metadata": F.FeaturesDict({"episode_id": F.Scalar(dtype=np.int64)}),
-        }
+        {"steps": F.Dataset(steps), "episode_metadata": F.FeaturesDict({metadata_key: F.Scalar(dtype=np.int64)})}
     )
 
 
