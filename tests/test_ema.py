@@ -2,7 +2,6 @@
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 import pytest
 from training_fixtures import mesh, micro_config, train_config
 
@@ -41,8 +40,7 @@ def test_resume_is_exact_and_checkpoint_params_are_the_ema(tmp_path):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(x, y)  # bit for bit on CPU
     with checkpoint.Manager(str(tmp_path / "full"), read_only=True) as m:
-        args = ocp.args.Composite(train_state=ocp.args.StandardRestore())
-        online = m._m.restore(4, args=args).train_state["online_params"]
+        online = m.restore_as_stored(4, "train_state")[0]["online_params"]
     gap = max(
         float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(online))

@@ -171,6 +171,10 @@ def _public_meta(meta: dict) -> dict:
     return {k: v for k, v in meta.items() if k not in ("params_checksums", "train_state_checksums")}
 
 
+def _default_sharding():
+    return jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+
 class Manager:
     """Thin wrapper over `ocp.CheckpointManager` with the four items; keep last `keep` + every `keep_period`."""
 
@@ -235,17 +239,21 @@ class Manager:
     def meta(self, step: int) -> dict:
         return _public_meta(self.raw_meta(step))
 
-    def param_metadata(self, step: int) -> dict[str, Any]:
-        """Flat `{path: metadata with .shape/.dtype}` of the saved params."""
+    def item_metadata(self, step: int, item: str = "params") -> Any:
+        """The saved `params` / `train_state` tree with metadata leaves (`.shape`, `.dtype`) instead of arrays."""
 
         def read():
             md = self._m.item_metadata(step)
-            tree = md["params"] if isinstance(md, Mapping) or hasattr(md, "__getitem__") else md.params
+            tree = md[item] if isinstance(md, Mapping) or hasattr(md, "__getitem__") else getattr(md, item)
             if tree is None:
-                raise ValueError("no params metadata")
-            return _sharding.tree_paths(getattr(tree, "tree", tree))
+                raise ValueError(f"no {item} metadata")
+            return getattr(tree, "tree", tree)
 
-        return self._reading(step, ("params",), read)
+        return self._reading(step, (item,), read)
+
+    def param_metadata(self, step: int) -> dict[str, Any]:
+        """Flat `{path: metadata with .shape/.dtype}` of the saved params."""
+        return _sharding.tree_paths(self.item_metadata(step))
 
     # -- save --
     def save(
@@ -294,6 +302,25 @@ class Manager:
             _sharded.restore_state(data_iter, dict(out.data), where=f"checkpoint step {step} in {self.directory}")
         ts = out.train_state if abstract_train_state is not None else None
         return out.params, ts, _public_meta(meta)
+
+    def restore_as_stored(self, step: int, item: str = "params", shardings: Any = None) -> tuple[Any, dict]:
+        """(the `params` / `train_state` item in its saved structure, shapes and dtypes, meta); checksums verified.
+
+        For what has no target tree yet (an adapters-only LoRA step, a checkpoint of unknown config).
+        `shardings`: a tree matching the stored item, one Sharding for every leaf, or None (the first local device).
+        """
+        meta = self.raw_meta(step)
+        md = self.item_metadata(step, item)
+        if shardings is None or isinstance(shardings, jax.sharding.Sharding):
+            sh = shardings if isinstance(shardings, jax.sharding.Sharding) else _default_sharding()
+            shardings = jax.tree.map(lambda _: sh, md)
+        abstract = jax.tree.map(
+            lambda x, s: jax.ShapeDtypeStruct(tuple(x.shape), np.dtype(x.dtype), sharding=s), md, shardings
+        )
+        args = ocp.args.Composite(**{item: ocp.args.StandardRestore(abstract)})
+        tree = self._reading(step, (item,), lambda: self._m.restore(step, args=args)[item])
+        verify_checksums(self.directory, step, tree, meta, item=item)
+        return tree, _public_meta(meta)
 
     def restore_newest(
         self, *, abstract_params: Any, abstract_train_state: Any | None = None, data_iter: Any | None = None
@@ -370,10 +397,6 @@ def save_inference(workdir: str, step: int, params: Any, meta: Mapping[str, Any]
         m.save(step, params=params, meta=meta)
 
 
-def _default_sharding():
-    return jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-
-
 def select_steps(m: Manager, step: int | None = None) -> list[int]:
     """The steps to try, newest first: `[step]` when one is asked for, else every complete step.
 
@@ -402,7 +425,7 @@ def restore_params(workdir: str, step: int | None = None, *, shardings: Any = No
         raise FileNotFoundError(f"no checkpoints under {checkpoint_dir(workdir)}")
     with Manager(workdir, read_only=True) as m:
         return newest_restorable(
-            m, select_steps(m, step), lambda s: restore_step_params(m, s, shardings), explicit=step is not None
+            m, select_steps(m, step), lambda s: m.restore_as_stored(s, shardings=shardings), explicit=step is not None
         )
 
 
@@ -438,7 +461,7 @@ def intact_steps(m: Manager, exclude: int | None = None) -> list[int]:
             continue
         try:
             m.meta(s)
-            restore_step_params(m, s)
+            m.restore_as_stored(s)
         except CheckpointDamagedError:
             continue
         ok.append(s)
@@ -450,26 +473,3 @@ def damaged_step_error(m: Manager, e: CheckpointDamagedError) -> CheckpointDamag
     ok = intact_steps(m, exclude=e.step)
     hint = f"intact steps: {ok}; pass --step {ok[0]}" if ok else "no other step restores"
     return CheckpointDamagedError(e.directory, e.step, f"{e.reason} ({hint})")
-
-
-def restore_step_params(m: Manager, step: int, shardings: Any = None) -> tuple[Any, dict]:
-    """(params item, meta) of `step` of an open Manager, checksums verified; damage raises CheckpointDamagedError.
-
-    `shardings`: a tree matching the stored params, one Sharding for every leaf, or None (the first local device).
-    """
-    meta = m.raw_meta(step)
-    md = m._reading(step, ("params",), lambda: m._m.item_metadata(step)["params"])
-    md = getattr(md, "tree", md)
-    if shardings is None or isinstance(shardings, jax.sharding.Sharding):
-        sh = shardings if isinstance(shardings, jax.sharding.Sharding) else _default_sharding()
-        shardings = jax.tree.map(lambda _: sh, md)
-    abstract = jax.tree.map(
-        lambda x, s: jax.ShapeDtypeStruct(tuple(x.shape), np.dtype(x.dtype), sharding=s), md, shardings
-    )
-    params = m._reading(
-        step,
-        ("params",),
-        lambda: m._m.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract))).params,
-    )
-    verify_checksums(m.directory, step, params, meta)
-    return params, _public_meta(meta)

@@ -121,7 +121,7 @@ def _load_step(m: _checkpoint.Manager, workdir: str, step: int, place: Placement
     shardings = place(cfg, meta, state)
     lora = meta.get("lora") or {}
     if lora.get("adapters_only"):
-        adapters, _ = _checkpoint.restore_step_params(m, step)
+        adapters, _ = m.restore_as_stored(step)
         pure = _merge_adapters(adapters, lora, workdir)
         _checkpoint.check_shapes(
             _sharding.tree_paths(pure), _sharding.tree_paths(shapes), "merged LoRA params", step, m.directory
@@ -129,7 +129,7 @@ def _load_step(m: _checkpoint.Manager, workdir: str, step: int, place: Placement
         pure = jax.device_put(pure, shardings)
     else:
         m.check_params(step, shapes)  # before reading: a config mismatch is named as such, not taken for damage
-        pure, _ = _checkpoint.restore_step_params(m, step, shardings)
+        pure, _ = m.restore_as_stored(step, shardings=shardings)
     if cfg.dtype == "bfloat16":
         pure = jax.tree.map(lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, pure)
     nnx.replace_by_pure_dict(state, pure)
