@@ -105,6 +105,6 @@ def test_adapters_only_checkpoint_merges_with_base(lora_run, tmp_path):
     for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(merged)):
         np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-7)
     # with target shardings (what eval/serving pass) the merged params land in them
-    placed = loading.load(str(tmp_path / "ad"), place=lambda *_: s.model_param_shardings).params
+    placed = loading.load(str(tmp_path / "ad"), place=lambda *_: s).params
     k = placed["transformer"]["vlm_proj"]["kernel"]
     assert k.sharding == s.model_param_shardings["transformer"]["vlm_proj"]["kernel"]

@@ -14,6 +14,7 @@ skipped with a warning; a damaged `--step` is an error naming the intact steps. 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -38,9 +39,15 @@ from xvla_jax.training import state as _state
 from xvla_jax.training import step as _step
 
 
-def _eval_setup(mcfg: _model_config.XVLAConfig, cfg: Mapping[str, Any], mesh) -> _state.Setup:
-    """The sharded setup of the run's model on `mesh` (default: a data-parallel mesh of the run's devices),
-    with the run's sharding rules (`meta["config"]`); the optimizer is never used."""
+def _eval_setup(mcfg: _model_config.XVLAConfig, meta: Mapping[str, Any], state=None, *, mesh=None) -> _state.Setup:
+    """The sharded setup of a checkpoint's model on `mesh` (default: a data-parallel mesh of the run's devices),
+    with the run's sharding rules (`meta["config"]`); the optimizer is never used.
+
+    A `loading.Placement` (with `mesh` bound): `loading.load` places each step it tries in the setup built for
+    that step, and hands back the loaded step's setup as `Loaded.placed`.
+    """
+    del state  # the setup derives the shapes from `mcfg`
+    cfg = meta.get("config") or {}
     if mesh is None:
         n = int(cfg.get("mesh_devices") or 0)
         mesh = _sharding.make_mesh([("data", -1)], devices=jax.devices()[:n] if n else None)
@@ -64,15 +71,8 @@ def evaluate_workdir(
     mesh=None,
 ) -> dict:
     """`{"step": N, "l1": {domain: x, "mean": x}}` for a checkpoint in `workdir`."""
-    setups: list[_state.Setup] = []
-
-    def place(mcfg, meta, state):  # the params land in the eval setup's shardings (the last call: the step loaded)
-        del state
-        setups.append(_eval_setup(mcfg, meta.get("config") or {}, mesh))
-        return setups[-1].model_param_shardings
-
-    loaded = _loading.load(workdir, step, place=place)
-    setup, meta, mcfg = setups[-1], loaded.meta, loaded.cfg
+    loaded = _loading.load(workdir, step, place=functools.partial(_eval_setup, mesh=mesh))
+    setup, meta, mcfg = loaded.placed, loaded.meta, loaded.cfg
     cfg = meta.get("config") or {}
     seed = int(cfg.get("seed", 0))
     ev = cfg.get("eval", {})

@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -31,8 +31,23 @@ from xvla_jax.models import config as _config
 from xvla_jax.models import xvla as _xvla
 from xvla_jax.training import lora as _lora
 
-# (model config, meta, abstract nnx.Param state) -> a tree of shardings matching the model's pure param dict
-Placement = Callable[[_config.XVLAConfig, Mapping[str, Any], nnx.State], Any]
+
+class Placed(Protocol):
+    """What a placement returns for the step being loaded: at least where the params go. A `training.state.Setup`
+    is one (eval places the params in the sharded setup it then evaluates with, and gets it back as `placed`)."""
+
+    model_param_shardings: Any  # a tree of shardings matching the model's pure param dict
+
+
+# (model config, meta, abstract nnx.Param state) -> Placed; called once per step tried (a damaged one is skipped)
+Placement = Callable[[_config.XVLAConfig, Mapping[str, Any], nnx.State], Placed]
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamShardings:
+    """The plain `Placed`: shardings only."""
+
+    model_param_shardings: Any
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +60,7 @@ class Loaded:
     cfg: _config.XVLAConfig
     graphdef: Any
     state: nnx.State  # the model's nnx.Param state holding the restored arrays
+    placed: Placed  # what the placement returned for this step (e.g. the eval setup the params are sharded for)
 
     @property
     def params(self) -> dict:
@@ -71,13 +87,14 @@ class Loaded:
 def placement(mesh: jax.sharding.Mesh | None = None) -> Placement:
     """Params by the default logical rules on `mesh`, or all on the first device when `mesh` is None."""
 
-    def place(cfg, meta, state):
+    def place(cfg, meta, state) -> ParamShardings:
         del cfg, meta
         shapes = nnx.to_pure_dict(state)
         if mesh is None:
             dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-            return jax.tree.map(lambda _: dev, shapes)
-        return _sharding.param_shardings(_sharding.logical_specs(state), shapes, mesh, _sharding.DEFAULT_RULES)
+            return ParamShardings(jax.tree.map(lambda _: dev, shapes))
+        rules = _sharding.DEFAULT_RULES
+        return ParamShardings(_sharding.param_shardings(_sharding.logical_specs(state), shapes, mesh, rules))
 
     return place
 
@@ -95,7 +112,7 @@ def load(
 
     Args:
       mesh: place the params by the default logical rules on this mesh (default: the first device).
-      place: a custom placement (e.g. a training setup's shardings); overrides `mesh`.
+      place: a custom placement (e.g. `lambda cfg, meta, state: setup` for a training setup); overrides `mesh`.
       dtype: "float32" / "bfloat16" compute dtype (bfloat16 also stores the params in bf16); None: as trained.
     """
     workdir, step = _checkpoint.resolve_workdir(path, step)
@@ -118,7 +135,8 @@ def _load_step(m: _checkpoint.Manager, workdir: str, step: int, place: Placement
         cfg = cfg.replace(dtype=dtype)
     graphdef, state = nnx.split(_xvla.abstract(cfg), nnx.Param)
     shapes = nnx.to_pure_dict(state)
-    shardings = place(cfg, meta, state)
+    placed = place(cfg, meta, state)
+    shardings = placed.model_param_shardings
     lora = meta.get("lora") or {}
     if lora.get("adapters_only"):
         adapters, _ = m.restore_as_stored(step)
@@ -133,7 +151,7 @@ def _load_step(m: _checkpoint.Manager, workdir: str, step: int, place: Placement
     if cfg.dtype == "bfloat16":
         pure = jax.tree.map(lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, pure)
     nnx.replace_by_pure_dict(state, pure)
-    return Loaded(workdir=workdir, step=int(step), meta=meta, cfg=cfg, graphdef=graphdef, state=state)
+    return Loaded(workdir=workdir, step=int(step), meta=meta, cfg=cfg, graphdef=graphdef, state=state, placed=placed)
 
 
 def _merge_adapters(adapters: Any, lora: Mapping[str, Any], workdir: str) -> Any:
