@@ -2,6 +2,7 @@
 
 import json
 import os
+import struct
 
 import pytest
 from training_fixtures import train_config
@@ -29,12 +30,30 @@ def test_eval_json_last_line(run, capsys):
         assert parsed["l1"][k] == pytest.approx(v, rel=1e-5)
 
 
-def test_tensorboard_scalars_written(run):
+def _tensorboard_tags(logdir: str) -> set[str]:
+    """Scalar tags in the TFRecord event files of `logdir` (length, crc, Event proto, crc per record)."""
+    from tensorboardX.proto import event_pb2
+
+    tags = set()
+    for name in os.listdir(logdir):
+        with open(os.path.join(logdir, name), "rb") as f:
+            data = f.read()
+        pos = 0
+        while pos < len(data):
+            (n,) = struct.unpack("<Q", data[pos : pos + 8])
+            event = event_pb2.Event.FromString(data[pos + 12 : pos + 12 + n])
+            tags |= {v.tag for v in event.summary.value}
+            pos += 12 + n + 4
+    return tags
+
+
+def test_training_writes_loss_lr_speed_and_eval_scalars_to_tensorboard(run):
     wd, out = run
-    files = os.listdir(os.path.join(wd, "tb"))
-    assert any(f.startswith("events.out.tfevents") for f in files)
+    tags = _tensorboard_tags(os.path.join(wd, "tb"))
     for k in ("loss", "grad_norm", "lr/vlm", "lr/core", "samples_per_s", "data_wait_s", "position_loss"):
         assert k in out["train"], k
+        assert f"train/{k}" in tags, (k, sorted(tags))
+    assert "eval/l1/mean" in tags, sorted(tags)
 
 
 def test_eval_missing_step(run):
