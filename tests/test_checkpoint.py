@@ -34,7 +34,7 @@ def saved(tmp_path_factory):
     return wd, cfg, jax.device_get(st.params), jax.device_get(st.opt_state), s8
 
 
-def test_layout_and_latest(saved):
+def test_a_step_holds_the_four_items_and_one_json_of_iterator_states(saved):
     wd, *_ = saved
     d = os.path.join(wd, "checkpoints", "7")
     assert {"params", "train_state", "data", "meta"} <= set(os.listdir(d))
@@ -47,7 +47,7 @@ def test_layout_and_latest(saved):
 
 
 @pytest.mark.parametrize("shape", [(1, 4, 1), (1, 1, 1), (2, 2, 2)])
-def test_restore_onto_other_device_counts(saved, shape):
+def test_restore_onto_other_device_counts_gives_the_saved_values_in_the_target_shardings(saved, shape):
     wd, cfg, params, opt, s8 = saved
     s = make_setup(cfg, shape)
     it = fake_data.FakeIterator(cfg, 2)
@@ -65,7 +65,7 @@ def test_restore_onto_other_device_counts(saved, shape):
         np.testing.assert_array_equal(a, b)
 
 
-def test_restore_params_only(saved):
+def test_restore_params_reads_params_and_meta_and_lists_the_steps_for_a_missing_one(saved):
     wd, cfg, params, *_ = saved
     p, meta = checkpoint.restore_params(wd)
     assert meta["step"] == 7 and meta["model"] == cfg.to_dict()
@@ -85,7 +85,7 @@ def test_shape_mismatch_lists_params(saved):
     assert "different shapes" in msg
 
 
-def test_interrupted_save_is_ignored_and_retention(tmp_path):
+def test_retention_keeps_the_last_two_and_every_fourth_and_a_temporary_dir_is_no_step(tmp_path):
     wd = str(tmp_path)
     x = {"w": np.arange(4.0, dtype=np.float32)}
     with checkpoint.Manager(wd, keep=2, keep_period=4) as m:
@@ -100,7 +100,7 @@ def test_interrupted_save_is_ignored_and_retention(tmp_path):
     np.testing.assert_array_equal(p["w"], x["w"] + 6)
 
 
-def test_save_inference(tmp_path):
+def test_save_inference_round_trips_params_and_meta(tmp_path):
     x = {"transformer": {"w": np.ones((2, 3), np.float32)}}
     checkpoint.save_inference(str(tmp_path), 0, x, {"source": "convert"})
     p, meta = checkpoint.restore_params(str(tmp_path), 0)

@@ -9,7 +9,7 @@ import pytest
 from xvla_jax.training import compile_cache
 
 
-def test_resolve_settings(tmp_path, monkeypatch):
+def test_cache_dir_comes_from_the_env_xdg_the_workdir_off_or_a_path(tmp_path, monkeypatch):
     monkeypatch.setenv("XVLA_CACHE_DIR", str(tmp_path / "c"))
     assert compile_cache.resolve("auto", "/w") == str(tmp_path / "c" / "jax_compilation")
     monkeypatch.delenv("XVLA_CACHE_DIR")

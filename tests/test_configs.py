@@ -26,7 +26,7 @@ from xvla_jax.training import finetune as ft
         (peft, None),
     ],
 )
-def test_configs_build_typed(mod, arg):
+def test_configs_are_locked_and_build_a_typed_experiment(mod, arg):
     c = mod.get_config(arg)
     assert c.is_locked
     exp = experiment.from_config(c)
@@ -38,7 +38,7 @@ def test_configs_build_typed(mod, arg):
         c.not_a_key = 1
 
 
-def test_pretrain_recipe_numbers():
+def test_pretrain_config_has_the_papers_recipe():
     c = pretrain.get_config()
     assert c.batch_size == 1024 and c.num_steps == 200_000 and c.optimizer.lr == 1e-4
     assert c.optimizer.learning_coef == 0.1 and c.data.mixture == "xvla_pretrain"
@@ -47,21 +47,21 @@ def test_pretrain_recipe_numbers():
     assert ids["agibot"] == 15 and ids["droid_left"] == 13 and ids["robomind_franka_dual"] == 17
 
 
-def test_finetune_and_peft_recipe():
+def test_finetune_and_peft_configs_set_the_two_step_schedule_and_lora():
     c = finetune.get_config("init=/x")
     assert c.optimizer.freeze_steps == 1000 and c.optimizer.warmup_steps == 1000 and c.init.workdir == "/x"
     p = peft.get_config("init=/x")
     assert p.lora.enabled and p.lora.rank == 8 and p.lora.alpha == 16.0
 
 
-def test_parse_arg():
+def test_parse_arg_types_values_and_flags_and_refuses_unknown_names():
     a = config_defaults.parse_arg("variant=small,fake,steps=7", variant="tiny", fake=False, steps=1)
     assert (a.variant, a.fake, a.steps) == ("small", True, 7)
     with pytest.raises(ValueError, match="unknown"):
         config_defaults.parse_arg("bogus=1", variant="tiny")
 
 
-def test_finetune_adapt_domain_rows():
+def test_adapt_copies_and_freshens_domain_rows_and_refuses_other_shapes():
     fresh = {
         "transformer": {
             "soft_prompts": {"table": np.zeros((5, 2, 3), np.float32)},

@@ -26,7 +26,7 @@ def _model_cfg(**enc):
     )
 
 
-def test_tokens_masks_and_logical_axes():
+def test_token_counts_zeroed_missing_views_and_named_param_axes():
     cfg = _model_cfg()
     assert encoders.tokens_per_image(cfg.encoder, 16) == 1 + 4 + 4
     model = xvla.create(cfg)

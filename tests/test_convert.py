@@ -127,7 +127,7 @@ def test_transforms_follow_reference_conventions(cfg):
 
 
 @pytest.mark.parametrize("layout", weights.LAYOUTS)
-def test_roundtrip_through_cli(tmp_path, cfg, params, layout):
+def test_cli_conversion_reproduces_params_config_and_assets(tmp_path, cfg, params, layout):
     """Random params → inverse mapping → safetensors + config.json with HF names → convert → identical arrays."""
     rules = weights.xvla_rules(cfg, layout)
     tensors = weights.from_params(params, rules)
@@ -208,7 +208,7 @@ def test_errors_list_unmapped_missing_and_mismatched_keys(cfg, params):
     assert "shape mismatch vlm.language_model.final_logits_bias: checkpoint (1, 7), expected (1, 1024)" in text
 
 
-def test_cli_refuses_with_the_list(tmp_path, cfg, params, capsys):
+def test_cli_lists_unmapped_and_missing_keys_and_writes_nothing(tmp_path, cfg, params, capsys):
     tensors = weights.from_params(params, weights.xvla_rules(cfg, "official"))
     tensors["vlm.extra_thing"] = np.zeros(3, np.float32)
     del tensors["transformer.norm.bias"]
@@ -232,7 +232,7 @@ def test_cli_refuses_with_the_list(tmp_path, cfg, params, capsys):
     assert not (tmp_path / "w" / "checkpoints").exists()
 
 
-def test_detect_layout_and_bad_temporal_buffer(cfg, params):
+def test_layout_is_told_by_key_names_and_a_wrong_temporal_table_is_refused(cfg, params):
     off = weights.from_params(params, weights.xvla_rules(cfg, "official"))
     lr = weights.from_params(params, weights.xvla_rules(cfg, "lerobot"))
     old_lr = weights.from_params(params, weights.xvla_rules(cfg, "official", prefix="model."))
@@ -252,7 +252,7 @@ def test_detect_layout_and_bad_temporal_buffer(cfg, params):
         )
 
 
-def test_config_from_hf_released_values():
+def test_released_config_json_maps_to_the_0_9b_variant():
     """The X-VLA-0.9B config.json (vendored Florence format) → our 0.9b variant."""
     hf = {
         "model_type": "xvla",

@@ -15,7 +15,7 @@ def _cfg(domains, **kw):
     return config.DataConfig.from_dict(dict(domains=domains, tokenizer_path="/tok", **kw))
 
 
-def test_roundtrip_and_defaults():
+def test_data_config_defaults_and_dict_round_trip():
     c = _cfg([_dom(aux_cameras=["wrist"], standardize="ee_quat"), _dom(name="b", domain_id=3, weight=2.0)])
     assert c.image_size == 224 and c.text_len == 50 and c.num_views == 3 and c.num_workers == 0
     assert c.domains[0].cameras == ("image", "wrist")
@@ -48,12 +48,12 @@ def test_unknown_keys_rejected():
         (dict(normalize="zscore"), "normalize='zscore'"),
     ],
 )
-def test_domain_validation(bad, msg):
+def test_bad_domain_fields_are_refused_with_the_reason(bad, msg):
     with pytest.raises(ValueError, match=msg.replace("(", r"\(").replace(")", r"\)")):
         _cfg([_dom(**bad)])
 
 
-def test_config_validation():
+def test_contradictory_data_configs_are_refused_with_the_reason():
     with pytest.raises(ValueError, match="all domain weights are zero"):
         _cfg([_dom(weight=0.0), _dom(name="b", domain_id=1, weight=0.0)])
     with pytest.raises(ValueError, match=r"domain ids \[0\] are used by more than one domain"):
@@ -72,7 +72,7 @@ def test_config_validation():
         _cfg([_dom()], frames_per_episode=0)
 
 
-def test_weights_normalization_and_mixture():
+def test_weights_sum_to_one_and_a_named_mixture_overrides_them():
     assert config.normalized_weights({"a": 2, "b": 6}) == {"a": 0.25, "b": 0.75}
     assert config.normalized_weights({"a": 1, "b": 1}, {"a": 300, "b": 100}) == {"a": 0.75, "b": 0.25}
     with pytest.raises(ValueError, match="non-negative"):

@@ -53,7 +53,7 @@ def _with_domain(cfg, **changes):
     return cfg.replace(domains=[d])
 
 
-def test_missing_keys(synth_cfg):
+def test_missing_keys_splits_and_versions_are_named(synth_cfg):
     with pytest.raises(
         KeyError,
         match=r"dataset 'synth_quat'.*camera key 'observation/front' not found; observation "
@@ -72,7 +72,7 @@ def test_missing_keys(synth_cfg):
         rlds.DomainReader(_with_domain(synth_cfg, version="9.9.9").domains[0])
 
 
-def test_wrong_shape_and_dtype(synth_cfg, bad_data_dir):
+def test_wrong_shapes_and_dtypes_are_named_with_the_expected_ones(synth_cfg, bad_data_dir):
     with pytest.raises(
         ValueError,
         match=r"dataset 'synth_quat'.*action key 'action' has shape \(8,\) dtype float32, "
@@ -119,7 +119,7 @@ def test_bad_episodes_skipped_and_counted(bad_data_dir):
         assert after.get(reason, 0) > before.get(reason, 0)
 
 
-def test_nan_error_mode(bad_data_dir):
+def test_nan_in_error_mode_raises_naming_the_episode_step_and_dim(bad_data_dir):
     r = rlds.DomainReader(_spec(bad_data_dir, on_bad_values="error"))
     nan_ep = None
     for i in range(len(r)):
@@ -133,7 +133,7 @@ def test_nan_error_mode(bad_data_dir):
     assert nan_ep is not None
 
 
-def test_truncated_array_record(tmp_path):
+def test_truncated_array_record_is_a_read_error_naming_the_dataset(tmp_path):
     src = synthetic_dict()["domains"][0]
     dst = tmp_path / "trunc"
     shutil.copytree(os.path.join(src["data_dir"], src["tfds_name"]), dst / src["tfds_name"])

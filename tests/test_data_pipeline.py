@@ -41,7 +41,7 @@ def _assert_same(b1, b2):
         np.testing.assert_array_equal(f1[k], f2[k], err_msg=k)
 
 
-def test_batch_structure(synth_cfg):
+def test_train_batch_shapes_dtypes_masks_and_zeroed_missing_views(synth_cfg):
     it = pipeline.make_train_iterator(synth_cfg, batch_size=32)
     b = next(it)
     assert isinstance(b, _batch.Batch)
@@ -85,7 +85,7 @@ def test_samples_match_hand_resampling(synth_cfg):
         assert int(b["frame"][i]) in ep.frames  # static frames are never sampled
 
 
-def test_mixture_proportions_10k(synth_cfg):
+def test_sampled_domain_shares_match_the_weights_within_2_points(synth_cfg):
     w = {"synth_quat": 0.5, "synth_euler": 0.3, "synth_bimanual": 0.15, "synth_joint": 0.05}
     doms = [dict(d.to_dict(), weight=w[d.name] * 7) for d in synth_cfg.domains]  # unnormalized on purpose
     cfg = synth_cfg.replace(domains=doms, frames_per_episode=8)
@@ -96,7 +96,7 @@ def test_mixture_proportions_10k(synth_cfg):
     assert pipeline.mixture_weights(cfg) == pytest.approx(w)
 
 
-def test_balance_by_transitions_and_named_mixture(synth_cfg):
+def test_balanced_weights_follow_transitions_and_a_named_mixture_samples_only_its_domains(synth_cfg):
     st = pipeline.domain_stats(synth_cfg)
     w = pipeline.mixture_weights(synth_cfg.replace(balance_by_transitions=True))
     tot = sum(s["num_transitions"] for s in st.values())
@@ -110,7 +110,7 @@ def test_balance_by_transitions_and_named_mixture(synth_cfg):
     assert {next(it)["domain"] for _ in range(200)} == {"synth_quat", "synth_euler"}
 
 
-def test_cross_trajectory(many_cfg):
+def test_a_batch_mixes_many_trajectories_at_most_4_samples_each(many_cfg):
     it = pipeline.make_train_iterator(many_cfg, batch_size=32, as_dict=True, prefetch=0)
     for _ in range(4):
         b = next(it)
@@ -124,7 +124,7 @@ def test_cross_trajectory(many_cfg):
 
 
 @pytest.mark.parametrize("prefetch", [0, 2])
-def test_exact_resume_get_set_state(synth_cfg, prefetch):
+def test_set_state_resumes_the_same_batches_and_fresh_iterators_agree(synth_cfg, prefetch):
     it = pipeline.make_train_iterator(synth_cfg, batch_size=8, prefetch=prefetch)
     _take(it, 3)
     state = it.get_state()
@@ -142,7 +142,7 @@ def test_exact_resume_get_set_state(synth_cfg, prefetch):
         i.close()
 
 
-def test_restore_at_every_state(synth_cfg):
+def test_restoring_any_saved_state_gives_the_batch_that_followed_it(synth_cfg):
     cfg = synth_cfg.replace(shuffle_window=16)  # several windows inside the checked range
     it = pipeline.make_train_iterator(cfg, batch_size=4, prefetch=0)
     states, batches = [], []
@@ -171,7 +171,7 @@ def test_named_mixture_resumes_after_domain_and_weight_changes(synth_cfg):
     assert set(next(it3).observation.domain_id.tolist()) <= {0, 1}
 
 
-def test_orbax_roundtrip(synth_cfg, tmp_path):
+def test_iterator_saved_and_restored_through_orbax_continues_identically(synth_cfg, tmp_path):
     ocp = pytest.importorskip("orbax.checkpoint")
     it = pipeline.make_train_iterator(synth_cfg, batch_size=8)
     _take(it, 2)
@@ -188,7 +188,7 @@ def test_orbax_roundtrip(synth_cfg, tmp_path):
     fresh.close()
 
 
-def test_host_sharding_disjoint(many_cfg):
+def test_two_processes_read_disjoint_episodes_and_too_many_are_refused(many_cfg):
     eps = []
     for pid in range(2):
         it = pipeline.make_train_iterator(
@@ -201,7 +201,7 @@ def test_host_sharding_disjoint(many_cfg):
         pipeline.make_train_iterator(many_cfg, batch_size=4, process_index=40, process_count=41)
 
 
-def test_eval_iterator_heldout_deterministic(synth_cfg):
+def test_eval_batches_are_deterministic_cover_every_domain_and_hold_out_the_last_episodes(synth_cfg):
     def run(cfg, **kw):
         return [_flat(b) for b in pipeline.make_eval_iterator(cfg, batch_size=4, as_dict=True, **kw)]
 
@@ -222,7 +222,7 @@ def test_eval_iterator_heldout_deterministic(synth_cfg):
 
 
 @pytest.mark.slow
-def test_mp_prefetch_workers_resume(synth_cfg):
+def test_iterator_with_worker_processes_resumes_exactly(synth_cfg):
     cfg = synth_cfg.replace(num_workers=2)
     it = pipeline.make_train_iterator(cfg, batch_size=8)
     _take(it, 2)
@@ -236,7 +236,7 @@ def test_mp_prefetch_workers_resume(synth_cfg):
     it2.close()
 
 
-def test_normalize_and_proprio_key(synth_cfg):
+def test_normalized_actions_and_proprio_match_the_stats_and_invert(synth_cfg):
     from xvla_jax.data import normalize
 
     st = pipeline.domain_stats(synth_cfg)["synth_quat"]
@@ -284,7 +284,7 @@ def test_serving_observation_matches_training(synth_cfg):
     assert o.domain_id.tolist() == [spec.domain_id] and o.text_ids.shape == (1, 50) and doms[0].name == spec.name
 
 
-def test_epoch_shuffle_and_describe(synth_cfg):
+def test_each_epoch_is_a_new_addressable_permutation_and_describe_lists_domain_settings(synth_cfg):
     src = pipeline.EpochShuffledIndices([10, 11, 12, 13, 14], seed=3)
     e0, e1 = [src[i] for i in range(5)], [src[i] for i in range(5, 10)]
     assert sorted(e0) == sorted(e1) == [10, 11, 12, 13, 14] and e0 != e1  # every epoch a new permutation
@@ -337,7 +337,7 @@ def test_record_parser_routes_ragged_records_to_tfds(synth_cfg, monkeypatch):
     assert r._parse(r._src[0])[0] != "tfds"
 
 
-def test_tune_malloc(monkeypatch):
+def test_tune_malloc_leaves_the_users_settings_alone(monkeypatch):
     import sys
 
     monkeypatch.setattr(malloc, "_MALLOC_TUNED", False)

@@ -12,7 +12,7 @@ from data_fixtures import synthetic_dict
 from xvla_jax.data import config, convert, rlds, stats, synthetic
 
 
-def test_synthetic_cli_and_content(tmp_path, capsys):
+def test_synthetic_cli_writes_three_domains_their_config_tokenizer_and_stats(tmp_path, capsys):
     synthetic.main(["--out", str(tmp_path / "s"), "--episodes", "2", "--eval-episodes", "1", "--image-size", "16"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["domains"] == ["synth_quat", "synth_euler", "synth_bimanual"]
@@ -45,7 +45,7 @@ def test_synthetic_actions_follow_instruction_and_image():
         assert abs(px[0] - xs.mean()) < 2.0 and abs(px[1] - ys.mean()) < 2.0
 
 
-def test_stats_cache_and_cli(tmp_path, capsys):
+def test_stats_are_cached_per_standardization_and_the_cli_prints_them(tmp_path, capsys):
     d = synthetic_dict()
     spec = config.DataConfig.from_dict(d).domain("synth_euler")
     s = stats.get_stats(spec)
@@ -81,7 +81,7 @@ def _to_tfrecord(src_dir, dst_dir):
         json.dump(info, f)
 
 
-def test_convert_bytes_roundtrip_and_tf_missing(tmp_path, capsys):
+def test_tfrecord_to_array_record_keeps_every_episode_and_refuses_bad_inputs(tmp_path, capsys):
     spec = config.DataConfig.from_dict(synthetic_dict()).domain("synth_bimanual")
     vdir = rlds.resolve_version_dir(spec)
     tfr = tmp_path / "tfr" / "synth_bimanual" / "1.0.0"

@@ -48,7 +48,7 @@ def test_resample_reference_shapes_and_soft_gripper():
     assert 0.5 in set(np.round(a[:, 9], 6).tolist())
 
 
-def test_static_skip():
+def test_static_frames_are_skipped_and_the_vectorized_check_agrees():
     t = np.arange(6) / 10.0
     tr = _traj([0, 0, 0, 1, 2, 2])
     assert resample.is_static(t, tr, 0, 0.1, num_points=2)
@@ -84,7 +84,7 @@ def test_standardizations_against_known_rotations():
     np.testing.assert_array_equal(x[0], [*range(7)] + [0] * 13)
 
 
-def test_standardize_errors():
+def test_standardize_names_a_wrong_width_an_unknown_mode_and_bad_kwargs():
     with pytest.raises(ValueError, match="expected last dim 8"):
         standardize.apply("ee_quat", np.zeros((3, 7)))
     with pytest.raises(ValueError, match="unknown standardization 'nope'"):
@@ -93,7 +93,7 @@ def test_standardize_errors():
         standardize.apply("ee_quat", np.zeros(8), {"seq": "xyz"})
 
 
-def test_normalize_roundtrip_and_mask():
+def test_normalize_inverts_and_leaves_unmasked_dims_raw():
     rng = np.random.default_rng(0)
     x = rng.normal(3.0, 2.0, size=(100, 20)).astype(np.float32)
     st = {"mean": x.mean(0), "std": x.std(0), "q01": np.quantile(x, 0.01, 0), "q99": np.quantile(x, 0.99, 0)}
@@ -116,7 +116,7 @@ def test_normalize_roundtrip_and_mask():
         normalize.normalize(x, {"mean": st["mean"]})
 
 
-def test_images_resize_and_jitter():
+def test_images_resize_bicubic_and_seeded_jitter_is_reproducible():
     rng = np.random.default_rng(0)
     img = rng.integers(0, 255, size=(48, 64, 3), dtype=np.uint8)
     out = images.preprocess(images.encode(img, "png"), 224)
@@ -286,7 +286,7 @@ def test_png_fast_decode_identical_to_pil_and_falls_back(inflate, monkeypatch):
             images.decode(data, where="dataset 'x' episode 1")
 
 
-def test_tokenizer_json_and_bart_files(tmp_path):
+def test_word_level_and_bart_tokenizers_pad_truncate_and_keep_eos(tmp_path):
     tokenizer.train_word_level(["pick up the red block", "put down the blue ball"], str(tmp_path / "wl"))
     tok = tokenizer.Tokenizer(str(tmp_path / "wl"), text_len=6)
     ids = tok.encode("Pick up the BLUE block now please")
@@ -309,7 +309,7 @@ def test_tokenizer_json_and_bart_files(tmp_path):
         tokenizer.Tokenizer(str(tmp_path / "nothing"))
 
 
-def test_frame_sample_masks_auto_vs_ee6d():
+def test_auto_masks_only_the_real_dims_and_ee6d_all():
     t = np.arange(10) / 10.0
     tr = np.zeros((10, 20), np.float32)
     tr[:, :7] = np.arange(10)[:, None]

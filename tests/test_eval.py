@@ -18,7 +18,7 @@ def run(tmp_path_factory):
     return wd, out
 
 
-def test_eval_json_last_line(run, capsys):
+def test_eval_json_last_line_repeats_the_end_of_training_l1(run, capsys):
     wd, out = run
     res = _eval.main(["--workdir", wd, "--json"])
     last = capsys.readouterr().out.strip().splitlines()[-1]
@@ -56,7 +56,7 @@ def test_training_writes_loss_lr_speed_and_eval_scalars_to_tensorboard(run):
     assert "eval/l1/mean" in tags, sorted(tags)
 
 
-def test_eval_missing_step(run):
+def test_eval_of_a_missing_step_lists_the_available_ones(run):
     wd, _ = run
     with pytest.raises(FileNotFoundError, match="available"):
         _eval.evaluate_workdir(wd, 123)

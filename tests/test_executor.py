@@ -182,7 +182,7 @@ def test_async_inference_measures_round_trip_and_asks_early():
         assert run.dropped == [3, 3]
 
 
-def test_gripper_threshold_and_config_errors():
+def test_gripper_snaps_to_the_configured_values_and_bad_configs_are_refused():
     ex = _ex.ChunkExecutor(_ex.ExecutorConfig(mode="interpolate", gripper_values=(-1.0, 1.0)))
     ex.add_chunk(chunk_from(1.0), t_obs=1.0)
     assert ex.command(1.0)[9] == -1.0 and ex.command(1.9)[9] == 1.0

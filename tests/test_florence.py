@@ -81,7 +81,7 @@ def _eval(m, img, ids, mask):
 # -- config --------------------------------------------------------------------------------------------------------
 
 
-def test_config_sizes_and_errors():
+def test_florence_sizes_token_grids_and_config_errors():
     large = fenc.config_from_dict({"size": "large"})
     assert large.embed_dim == (256, 512, 1024, 2048) and large.depths == (1, 1, 9, 1)
     assert large.num_heads == large.num_groups == (8, 16, 32, 64) and large.window_size == 12
@@ -275,7 +275,7 @@ def test_bart_positions_offset_and_post_ln(tiny):
     np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-4, atol=1e-4)
 
 
-def test_train_mode_dropout_and_drop_path(tiny, inputs):
+def test_train_mode_is_stochastic_and_needs_an_rng(tiny, inputs):
     img, ids = inputs
     mask = jnp.ones((2, 3), bool)
     train = jax.jit(lambda m, k: m.encode(img[:, 0], ids, mask[:, 0], train=True, rng=k))
@@ -303,7 +303,7 @@ def test_bart_refuses_too_long_input(tiny):
         tiny.text(jnp.zeros((1, 257, 32)))
 
 
-def test_bfloat16_compute(inputs):
+def test_bfloat16_compute_gives_bf16_tokens_and_keeps_float32_params(inputs):
     img, ids = inputs
     cfg = fenc.config_from_dict(MICRO)
     with nnx.use_eager_sharding(False):
@@ -316,7 +316,7 @@ def test_bfloat16_compute(inputs):
     assert enc.text.embed_tokens.dtype == jnp.float32  # parameters stay float32
 
 
-def test_xvla_with_florence_encoder_traces():
+def test_xvla_with_florence_encoder_traces_loss_and_sampling_shapes():
     """The policy with the Florence-2 encoder: loss and sampling trace with the right shapes (no compile)."""
     cfg = _config.variant("tiny", encoder={"kind": "florence2", "size": "tiny"})
     model = xvla.abstract(cfg)

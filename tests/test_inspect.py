@@ -23,7 +23,7 @@ def _run(*args):
 
 
 @pytest.mark.slow  # ~15 s: a subprocess compiles a sharded plan
-def test_inspect_json_plan():
+def test_inspect_json_reports_mesh_params_and_fsdp_shrinks_per_device_state():
     r = _run(
         "--config",
         "configs/demo.py",

@@ -104,7 +104,7 @@ def _cfg(*specs, **kw) -> config.DataConfig:
 
 
 @pytest.mark.parametrize("kind", ["v2.1", "v3.0", "v3.0-image"])
-def test_reader_frame_exact(kind):
+def test_reader_returns_the_frame_of_every_timestamp(kind):
     r = readers.open_reader(_spec(kind))
     assert isinstance(r, lerobot.DomainReader) and len(r) == EPISODES
     for i, want in enumerate(_episodes()):
@@ -156,7 +156,7 @@ def test_pipeline_alignment_and_mid_episode_resume(kind):
     it2.close()
 
 
-def test_sharding_eval_split_and_stats():
+def test_processes_read_disjoint_episodes_eval_holds_out_the_last_and_stats_count_the_rest():
     spec = _spec("v3.0")
     cfg = _cfg(spec)
     seen = []

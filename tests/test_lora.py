@@ -25,7 +25,7 @@ def test_targets_cover_linear_kernels_only():
     assert "encoder.token_embed" not in tg and "transformer.pos_emb" not in tg
 
 
-def test_zero_b_equals_base_and_merge_math():
+def test_lora_with_zero_b_is_the_base_and_merge_adds_the_scaled_product():
     cfg = micro_config()
     s = make_setup(cfg)
     base = jax.device_get(state.init_model_params(s, 0))

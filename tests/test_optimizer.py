@@ -9,7 +9,7 @@ from training_fixtures import make_setup, micro_config
 from xvla_jax.training import fake_data, optimizer, schedule, state, step
 
 
-def test_group_of():
+def test_every_parameter_path_falls_in_one_optimizer_group():
     g = optimizer.group_of
     assert g("encoder.text.blocks.attn.qkv_kernel") == "vlm"
     assert g("transformer.soft_prompts.table") == "soft_prompts"
@@ -28,7 +28,7 @@ def test_group_of():
         g("head.kernel")
 
 
-def test_schedule_two_step_adaptation():
+def test_two_step_schedule_freezes_warms_up_and_decays_to_the_floor():
     c = schedule.ScheduleConfig(
         lr=1e-4,
         learning_coef=0.1,
@@ -52,7 +52,7 @@ def test_schedule_two_step_adaptation():
     assert float(schedule.group_lrs(5, const)["vlm"]) == pytest.approx(1e-5)
 
 
-def test_from_dict_rejects_unknown():
+def test_optimizer_from_dict_refuses_unknown_keys():
     with pytest.raises(ValueError, match="unknown keys"):
         optimizer.from_dict({"lr": 1e-3, "betas": (0.9, 0.9)})
 
@@ -107,7 +107,7 @@ def test_freeze_phase_moves_only_prompts_and_heads(frozen_run):
     assert float(np.abs(mu["encoder"]["patch_embed"]["kernel"]).max()) > 0
 
 
-def test_lr_metrics_per_group(frozen_run):
+def test_metrics_report_each_groups_lr_during_the_freeze(frozen_run):
     _, _, ms = frozen_run
     m = ms[0]
     assert float(m["lr/vlm"]) == 0.0 and float(m["lr/core"]) == 0.0

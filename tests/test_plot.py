@@ -21,7 +21,7 @@ def _is_png(path: str) -> bool:
         return f.read(8) == PNG and os.path.getsize(path) > 2000
 
 
-def test_curves_from_metrics_jsonl(tmp_path):
+def test_curves_group_the_metrics_and_skip_a_torn_last_line(tmp_path):
     path = tmp_path / "metrics.jsonl"
     with open(path, "w") as f:
         f.writelines(
@@ -69,7 +69,7 @@ def test_prompt_maps_near_copies_are_close(tmp_path):
     assert _is_png(tmp_path / "t.png") and _is_png(tmp_path / "c.png")
 
 
-def test_chunk_plot_numbers_and_dim_choice(tmp_path):
+def test_chunk_plot_picks_moving_dims_and_reports_l1_and_spread(tmp_path):
     rng = np.random.default_rng(1)
     truth = np.zeros((2, 30, 20))
     truth[..., 0] = np.linspace(0, 1, 30)
@@ -104,7 +104,7 @@ def test_page_lists_sections_and_registered_outputs(tmp_path):
 
 
 @pytest.mark.slow
-def test_plot_cli_on_a_trained_run(tmp_path):
+def test_plot_cli_writes_curves_prompt_maps_and_the_page_for_a_trained_run(tmp_path):
     from training_fixtures import train_config
 
     from xvla_jax import train

@@ -27,7 +27,7 @@ def _reference(model, obs, seed, num_steps=10):
     return np.asarray(_REF[id(model)](jax.random.key(seed), jax.tree.map(jnp.asarray, obs)))
 
 
-def test_predict_shape_finite_deterministic(tiny_policy):
+def test_predict_is_finite_seeded_and_gives_gripper_probabilities(tiny_policy):
     ob = observation(0)
     a = tiny_policy.predict(ob, seed=0)
     assert a.shape == (30, 20) and a.dtype == np.float32
@@ -58,7 +58,7 @@ def test_matches_sample_actions_and_training_preprocessing(tiny_ckpt, tiny_polic
     np.testing.assert_allclose(got, _reference(model, obs, 7)[0], rtol=1e-5, atol=1e-5)
 
 
-def test_image_containers(tiny_policy):
+def test_every_image_container_preprocesses_alike_and_unknown_keys_are_refused(tiny_policy):
     ob = observation(0, views=2)
     a, b = ob["images"]
     want, _ = tiny_policy.preprocess([ob])
@@ -82,7 +82,7 @@ def test_batch_equals_single(tiny_policy):
     np.testing.assert_allclose(np.stack(batch), raw, atol=1e-6)
 
 
-def test_domain_by_name_or_id_and_unknown(tiny_policy):
+def test_domain_by_name_or_id_gives_the_same_chunk_and_unknown_ones_list_the_known(tiny_policy):
     ob = observation(0)
     np.testing.assert_array_equal(tiny_policy.predict(ob, seed=0), tiny_policy.predict({**ob, "domain": 3}, seed=0))
     np.testing.assert_array_equal(tiny_policy.predict(ob, seed=0), tiny_policy.predict({**ob, "domain": "3"}, seed=0))
@@ -141,7 +141,7 @@ def test_bad_observations_raise_input_errors(tiny_policy, change, match):
         tiny_policy.predict({**observation(0), **change})
 
 
-def test_missing_keys(tiny_policy):
+def test_a_missing_observation_key_is_named(tiny_policy):
     ob = observation(0)
     del ob["proprio"]
     with pytest.raises(_policy.PolicyInputError, match=r"missing keys \['proprio'\]"):
@@ -159,7 +159,7 @@ def test_compiles_once_per_step_count(tiny_policy):
     assert not np.allclose(a2, tiny_policy.predict(observation(0), seed=0))
 
 
-def test_resolve_workdir(tiny_ckpt):
+def test_workdir_checkpoints_or_step_dir_resolve_to_the_workdir_and_step(tiny_ckpt):
     workdir = tiny_ckpt[0]
     ck = os.path.join(workdir, "checkpoints")
     assert _policy.resolve_workdir(workdir) == (workdir, None)
@@ -173,7 +173,7 @@ def test_resolve_workdir(tiny_ckpt):
         _policy.Policy.from_checkpoint(workdir, step=5)
 
 
-def test_checkpoint_without_tokenizer(tiny_ckpt, tmp_path):
+def test_checkpoint_without_tokenizer_needs_one_and_metadata_describes_the_policy(tiny_ckpt, tmp_path):
     workdir, model = tiny_ckpt
     save_checkpoint(str(tmp_path), model, tokenizer=False)
     with pytest.raises(ValueError, match="has no tokenizer"):
@@ -194,7 +194,7 @@ def test_checkpoint_without_tokenizer(tiny_ckpt, tmp_path):
 
 
 @pytest.mark.slow
-def test_bfloat16_and_mesh(tiny_ckpt, tiny_policy):
+def test_bfloat16_and_sharded_policies_predict_close_to_float32(tiny_ckpt, tiny_policy):
     from xvla_jax import sharding
 
     workdir, _ = tiny_ckpt

@@ -39,7 +39,7 @@ RAW_STATES = {  # raw robot state in each synthetic domain's native layout
 }
 
 
-def test_policy_on_trained_checkpoint(trained):
+def test_trained_policy_preprocesses_like_training_and_matches_sample_actions(trained):
     from xvla_jax import checkpoint, policy
     from xvla_jax.data import config as data_config
     from xvla_jax.data import images, normalize, rlds, tokenizer
@@ -87,7 +87,7 @@ def test_policy_on_trained_checkpoint(trained):
         np.testing.assert_allclose(a, ref, rtol=1e-5, atol=1e-5, err_msg=spec.name)
 
 
-def test_server_on_trained_checkpoint(trained):
+def test_server_on_a_trained_checkpoint_answers_act_and_metadata(trained):
     from xvla_jax import policy
     from xvla_jax.serving import client, server
 

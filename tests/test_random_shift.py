@@ -30,7 +30,7 @@ def test_shift_is_a_seeded_translation_with_edge_padding():
     np.testing.assert_array_equal(images.random_shift(img, 0, rng), img)
 
 
-def test_config_bounds():
+def test_random_shift_is_off_by_default_and_must_be_below_the_image_size():
     dom = dict(name="a", tfds_name="a", data_dir="/x", domain_id=0)
     assert config.DataConfig(domains=(dom,), tokenizer_path="", image_size=16).random_shift == 0
     with pytest.raises(ValueError, match="random_shift"):

@@ -77,7 +77,7 @@ def _same(a, b) -> bool:
 
 
 # ----------------------------------------------------------------------------------------------- two runs
-def test_two_cli_runs_on_one_workdir(tmp_path):
+def test_second_cli_run_on_a_busy_workdir_exits_2_and_the_first_finishes_cleanly(tmp_path):
     wd = str(tmp_path / "wd")
     first = subprocess.Popen(
         _cmd(wd, steps=300, every=50), cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
@@ -215,7 +215,7 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
 
 # ----------------------------------------------------------------------------------------------- SIGTERM
 @pytest.mark.parametrize("where", ["restore", "compile"])
-def test_sigterm_during_restore_or_compile(trained, tmp_path, monkeypatch, capsys, where):
+def test_sigterm_during_restore_or_compile_exits_with_nothing_lost(trained, tmp_path, monkeypatch, capsys, where):
     from xvla_jax.training import step as _step
 
     wd = str(tmp_path / "wd")
@@ -235,7 +235,7 @@ def test_sigterm_during_restore_or_compile(trained, tmp_path, monkeypatch, capsy
     assert checkpoint.latest_step(wd) == 4 and sorted(os.listdir(os.path.join(wd, "checkpoints"))) == ["2", "4"]
 
 
-def test_sigterm_cli_during_startup(tmp_path):
+def test_sigterm_during_cli_startup_exits_0_saying_nothing_was_lost(tmp_path):
     p = subprocess.Popen(
         _cmd(str(tmp_path / "wd")), cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )

@@ -14,7 +14,7 @@ def _random_quats(n, seed=0):
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
-def test_known_rotations_both_layouts():
+def test_known_rotations_give_the_expected_rot6d_in_both_layouts():
     # identity: row = [1,0,0,1,0,0]; col = [1,0,0,0,1,0]
     np.testing.assert_allclose(rot6d.matrix_to_rot6d(np.eye(3), "row"), [1, 0, 0, 1, 0, 0])
     np.testing.assert_allclose(rot6d.matrix_to_rot6d(np.eye(3), "col"), [1, 0, 0, 0, 1, 0])
@@ -30,7 +30,7 @@ def test_known_rotations_both_layouts():
     np.testing.assert_allclose(rot6d.euler_to_matrix([0, 0, np.pi / 2]), Rz90, atol=1e-12)
 
 
-def test_against_scipy():
+def test_quaternion_and_euler_matrices_match_scipy():
     Rotation = pytest.importorskip("scipy.spatial.transform").Rotation
     q = _random_quats(64)
     np.testing.assert_allclose(rot6d.quat_to_matrix(q), Rotation.from_quat(q).as_matrix(), atol=1e-12)
@@ -42,7 +42,7 @@ def test_against_scipy():
 
 
 @pytest.mark.parametrize("layout", rot6d.LAYOUTS)
-def test_roundtrips(layout):
+def test_quat_matrix_rot6d_and_euler_round_trip(layout):
     q = _random_quats(100)
     r = rot6d.quat_to_matrix(q)
     v = rot6d.matrix_to_rot6d(r, layout)
@@ -62,7 +62,7 @@ def test_gram_schmidt_reorthonormalizes_noisy_input():
     np.testing.assert_allclose(m, r, atol=1e-2)
 
 
-def test_layout_conversion_and_errors():
+def test_row_col_layout_conversion_and_bad_inputs_are_refused():
     v_row = rot6d.matrix_to_rot6d(Rz90 @ Rx90, "row")
     v_col = rot6d.matrix_to_rot6d(Rz90 @ Rx90, "col")
     np.testing.assert_allclose(rot6d.convert_layout(v_row, "row", "col"), v_col)

@@ -84,7 +84,7 @@ def test_json_numpy_wire_format_matches_package():
     np.testing.assert_array_equal(_jn.decode([[1, 2], [3, 4]], "x"), [[1, 2], [3, 4]])
 
 
-def test_health_and_metadata(server, tiny_policy):
+def test_health_is_ok_and_metadata_lists_chunk_domains_and_step_range(server, tiny_policy):
     c = _client.Client(server.host, server.port)
     assert c.health() == {"status": "ok"}
     meta = c.metadata()
@@ -93,7 +93,7 @@ def test_health_and_metadata(server, tiny_policy):
     assert meta["steps"] == {"default": 10, "min": 1, "max": 100}
 
 
-def test_libero_client_request(server, tiny_policy):
+def test_libero_client_request_gets_the_policys_chunk(server, tiny_policy):
     requests = pytest.importorskip("requests")
     obs, goal = libero_obs(0), "put the bowl on the plate"
     payload = libero_query(obs, goal)
@@ -126,7 +126,7 @@ def _png(img: np.ndarray) -> np.ndarray:
     return np.frombuffer(buf.getvalue(), np.uint8)
 
 
-def test_encoded_image_bytes(server, tiny_policy):
+def test_png_bytes_and_arrays_give_the_same_chunk_and_bgr_decodes_like_cv2(server, tiny_policy):
     rng = np.random.default_rng(1)
     img = rng.integers(0, 256, (40, 50, 3), dtype=np.uint8)
     base = {
@@ -243,7 +243,7 @@ def test_malformed_requests_get_4xx_and_server_survives(server):
     assert e.value.code == 405
 
 
-def test_body_limit_and_client_errors(tiny_policy):
+def test_oversized_body_is_a_413_and_the_server_stays_up(tiny_policy):
     app = _server.create_app(tiny_policy, limits=_server.Limits(max_body_bytes=2000), warmup_steps=())
     with _server.BackgroundServer(app) as s:
         code, data = _post(s.url, json.dumps(_valid()).encode())
@@ -283,7 +283,7 @@ def test_concurrent_requests_are_serialized(server, tiny_policy, monkeypatch):
     assert most[0] == 1, f"{most[0]} requests ran inside the policy at once"
 
 
-def test_cli_entry_point(tiny_ckpt, tmp_path, monkeypatch, capsys):
+def test_serve_cli_writes_the_info_file_and_batches_by_default(tiny_ckpt, tmp_path, monkeypatch, capsys):
     from xvla_jax import serve
 
     calls = []
@@ -317,7 +317,7 @@ def test_cli_entry_point(tiny_ckpt, tmp_path, monkeypatch, capsys):
         serve.parse_args([])  # --checkpoint is required
 
 
-def test_cli_batching_flags(capsys):
+def test_batching_flags_map_to_batch_configs_and_bad_values_exit(capsys):
     from xvla_jax import serve
 
     def config(*flags):

@@ -32,7 +32,7 @@ def batched_server(tiny_policy):
     app.state.batcher.close()
 
 
-def test_buckets():
+def test_batch_buckets_are_powers_of_two_up_to_max_batch():
     assert _batching.BatchConfig(max_batch=5).buckets == (1, 2, 4, 8)
     assert _batching.BatchConfig(max_batch=1).buckets == (1,)
     assert [_batching.BatchConfig(max_batch=16).bucket(n) for n in (1, 2, 3, 5, 16)] == [1, 2, 4, 8, 16]
@@ -84,7 +84,7 @@ def test_unseeded_requests_follow_the_policy_stream(batched_server, tiny_policy)
     assert np.abs(a - b).max() > 1e-3  # fresh noise per request
 
 
-def test_original_protocol_and_batched_form_errors(batched_server):
+def test_batched_server_answers_the_original_protocol_and_names_bad_batched_requests(batched_server):
     srv, _ = batched_server
 
     def post(body) -> tuple[int, dict]:

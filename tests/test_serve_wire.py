@@ -60,7 +60,7 @@ def test_response_body_numbers_match_tolist():
     assert np.asarray(got["action"], np.float32).tobytes() == a.tobytes()
 
 
-def test_without_the_serve_extra(monkeypatch):
+def test_stdlib_fallbacks_decode_and_encode_like_pybase64_and_orjson(monkeypatch):
     """The standard-library fallbacks of pybase64 and orjson give the same results."""
     value = json.dumps({"__numpy__": B64, "dtype": "|u1", "shape": [6, 5, 3]})
     a = np.random.default_rng(2).normal(size=(4, 3))

@@ -26,12 +26,12 @@ def test_make_mesh_fills_and_is_auto():
         ([("data", -1), ("fsdp", -1)], "at most one -1"),
     ],
 )
-def test_make_mesh_errors(axes, msg):
+def test_impossible_mesh_shapes_are_refused_with_the_reason(axes, msg):
     with pytest.raises(ValueError, match=msg):
         sharding.make_mesh(axes)
 
 
-def test_logical_to_mesh_fallbacks():
+def test_indivisible_small_or_reused_axes_fall_back_to_unsharded():
     m = mesh((2, 2, 2))
     rules = sharding.DEFAULT_RULES
     assert sharding.logical_to_mesh(("embed", "mlp"), (8, 16), m, rules) == P("fsdp", "tensor")
@@ -61,7 +61,7 @@ def test_param_shardings_follow_rules():
     assert any("qkv_kernel" in ln and "MiB/device" in ln for ln in lines)
 
 
-def test_check_batch_size():
+def test_batch_size_must_divide_over_the_batch_shards():
     m = mesh((2, 2, 2))
     sharding.check_batch_size(8, m, sharding.DEFAULT_RULES)
     with pytest.raises(ValueError, match="not divisible by the 4 batch shards"):

@@ -56,7 +56,7 @@ def run(monkeypatch, mode, exec_steps, **kw) -> np.ndarray:
     return a, out["replans"]
 
 
-def test_executor_modes_on_a_fake_env(monkeypatch):
+def test_each_executor_mode_commands_the_expected_setpoints_on_a_fake_env(monkeypatch):
     a, replans = run(monkeypatch, "none", 4)
     want = [[s - s % 4, s % 4, 1, 0] for s in range(10)]  # chunk[:4] of the plan made every 4 steps
     np.testing.assert_array_equal(a, want)

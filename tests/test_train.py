@@ -58,7 +58,7 @@ def _data_config(synth, steps):
 
 
 @pytest.mark.slow  # ~25 s: three runs on a real data stream
-def test_exact_resume_with_data_stream(synth, tmp_path):
+def test_resume_on_real_data_is_bit_identical_and_meta_records_domains_and_tokenizer(synth, tmp_path):
     N = 2
     full = train.main(_data_config(synth, 4 * N), str(tmp_path / "full"))
     part = str(tmp_path / "part")
@@ -128,7 +128,7 @@ def test_cli_rejects_unknown_config_key(tmp_path):
     assert not os.path.exists(os.path.join(tmp_path, "checkpoints"))
 
 
-def test_bad_value_rejected_at_startup(tmp_path):
+def test_bad_action_mode_or_indivisible_batch_is_refused_at_startup(tmp_path):
     c = train_config(**{"model.action_mode": "bogus"})
     with pytest.raises(ValueError, match="action_mode='bogus'"):
         train.main(c, str(tmp_path))

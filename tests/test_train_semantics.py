@@ -64,7 +64,7 @@ def test_text_ids_out_of_the_model_vocabulary_fail_loudly(tmp_path):
     assert int(np.max(batch.observation.text_ids)) < 8  # fake data draws below the model's vocabulary
 
 
-def test_schedule_notice_on_resume():
+def test_resume_notice_names_only_a_changed_lr_schedule():
     ocfg = optimizer.from_dict({"lr": 1e-3, "use_cosine_decay": True, "total_steps": 200})
     prev = {"num_steps": 100, "optimizer": {"lr": 1e-3, "use_cosine_decay": True, "total_steps": 0}}
     msg = run_meta.schedule_notice(prev, ocfg)
@@ -96,7 +96,7 @@ def test_config_file_outside_the_repo_runs_from_its_own_directory(tmp_path):
     assert "CONFIG-OK 8" in out.stdout, out.stderr[-2000:]
 
 
-def test_sim_fetch_config_builds_typed():
+def test_sim_fetch_config_builds_the_delta_auto_experiment():
     from configs import sim_fetch
 
     c = sim_fetch.get_config("chunk=4,image=32")
