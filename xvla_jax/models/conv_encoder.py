@@ -14,6 +14,11 @@ Per image the encoder emits (same interface as `patch_text_encoder`; see models/
   embedding (row + column tables);
 then the main view's tokens are prepended to the instruction's token embeddings and both run through
 `text_depth` joint pre-LN blocks (`text_tower`, shared with patch_text; like BART over [image | text]).
+
+`keypoints_to_action`: the main view's keypoint (x, y) also go, flattened (`action_state_dim = 2 * keypoints`),
+into the action tokens' input beside the proprio (XVLA widens the action encoder's input for them), the way a
+robomimic-style CNN policy maps keypoints + proprio straight to its actions: the positions then need not be
+read back out of the VL tokens through attention.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ class ConvTextConfig:
     text_heads: int = 2
     vocab_size: int = 256
     dropout: float = 0.0
+    keypoints_to_action: bool = False  # also feed the main view's keypoint (x, y) to the action tokens (see top)
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -56,6 +62,8 @@ class ConvTextConfig:
             raise ValueError(f"{where}: channels {bad} are not positive multiples of group_norm_groups")
         if self.keypoints < 0 or self.map_grid < 0 or self.keypoints + self.map_grid == 0:
             raise ValueError(f"{where}: keypoints={self.keypoints}, map_grid={self.map_grid}: need >= 0, not both 0")
+        if self.keypoints_to_action and not self.keypoints:
+            raise ValueError(f"{where}: keypoints_to_action=True needs keypoints > 0")
         if self.output_dim % self.text_heads:
             raise ValueError(f"{where}: output_dim={self.output_dim} not divisible by text_heads={self.text_heads}")
 
@@ -144,6 +152,8 @@ class Encoder(text_tower.JointTextEncoder):
         self.cfg = cfg
         self.output_dim = d = cfg.output_dim
         self.tokens_per_image = tokens_per_image(cfg, image_size)
+        # Width of the per-sample state this encoder hands to the action tokens (read by XVLA; 0 = none).
+        self.action_state_dim = 2 * cfg.keypoints if cfg.keypoints_to_action else 0
         # Named attributes (conv0, norm0, ...), not an nnx.List: a list's integer keys come back from Orbax as
         # strings, and the checkpoint then no longer matches the model's param tree.
         cin = 3
@@ -176,10 +186,15 @@ class Encoder(text_tower.JointTextEncoder):
 
     def image_tokens(self, images: jax.Array) -> jax.Array:
         """`[n h w 3]` -> `[n tokens_per_image d]` (before the joint text blocks)."""
+        return self.image_tokens_and_keypoints(images)[0]
+
+    def image_tokens_and_keypoints(self, images: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """`[n h w 3]` -> tokens `[n tokens_per_image d]` and keypoint (x, y) `[n keypoints 2]` in [-1, 1]."""
         cfg = self.cfg
         f = self.feature_map(images)
         n, h, w, c = f.shape
         toks = [self.global_proj(jnp.mean(f, axis=(1, 2)))[:, None]]
+        xy = jnp.zeros((n, 0, 2), jnp.float32)
         if cfg.keypoints:
             xy, feat = spatial_softmax(self.kp_logits(f), f)
             kp = self.kp_pos_proj(fourier(xy, cfg.fourier_bands)) + self.kp_feat_proj(feat)
@@ -189,7 +204,7 @@ class Encoder(text_tower.JointTextEncoder):
             pooled = f.reshape(n, g, h // g, g, w // g, c).mean(axis=(2, 4)).reshape(n, g * g, c)
             pos = (self.map_row[...][:, None] + self.map_col[...][None, :]).reshape(g * g, -1)
             toks.append(self.map_proj(pooled) + pos.astype(self.dtype))
-        return self.image_norm(jnp.concatenate(toks, axis=1))
+        return self.image_norm(jnp.concatenate(toks, axis=1)), xy
 
     def encode_images(self, images: jax.Array, mask: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
         """`[b v h w 3]` -> `[b v n d]`, zeros for views where mask is False."""
@@ -202,3 +217,15 @@ class Encoder(text_tower.JointTextEncoder):
     def encode(self, main_image, text_ids, main_mask, *, train: bool = False, rng=None) -> jax.Array:
         img = self.encode_images(main_image[:, None], main_mask[:, None])[:, 0]
         return self.encode_joint(img, text_ids, train=train, rng=rng)
+
+    def encode_with_state(
+        self, main_image, text_ids, main_mask, *, train: bool = False, rng=None
+    ) -> tuple[jax.Array, jax.Array]:
+        """`encode` plus the action tokens' state `[b action_state_dim]`: the main view's keypoint (x, y),
+        flattened, zeros where the view is missing (one conv stem pass for both)."""
+        if not self.action_state_dim:
+            raise ValueError("model.encoder (conv_text): encode_with_state needs keypoints_to_action=True")
+        tokens, xy = self.image_tokens_and_keypoints(main_image)
+        img = jnp.where(main_mask[:, None, None], tokens, 0.0).astype(self.dtype)
+        state = jnp.where(main_mask[:, None], xy.reshape(xy.shape[0], -1), 0.0)
+        return self.encode_joint(img, text_ids, train=train, rng=rng), state

@@ -11,6 +11,8 @@ and applies ImageNet mean/std on device (the reference's CLIPImageProcessor). Th
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -63,7 +65,13 @@ class XVLA(nnx.Module):
             raise ValueError(
                 f"encoder emits {self.encoder.output_dim}-d tokens but transformer.vl_dim={cfg.transformer.vl_dim}"
             )
-        self.transformer = _transformer.SoftPromptedTransformer(cfg.transformer, dtype=dtype, rngs=rngs)
+        # An encoder may hand the action tokens a per-sample state beside the proprio (conv_text's
+        # `keypoints_to_action`); the action encoder's input widens by it. 0 for every other encoder.
+        self.action_state_dim = getattr(self.encoder, "action_state_dim", 0)
+        tcfg = cfg.transformer
+        if self.action_state_dim:
+            tcfg = dataclasses.replace(tcfg, dim_proprio=tcfg.dim_proprio + self.action_state_dim)
+        self.transformer = _transformer.SoftPromptedTransformer(tcfg, dtype=dtype, rngs=rngs)
         if cfg.residual_proprio:  # zero-init the offset head: the untrained model holds the current pose
             dec = self.transformer.action_decoder
             dec.kernel[...] = jnp.zeros(dec.kernel.shape, jnp.float32)
@@ -87,22 +95,37 @@ class XVLA(nnx.Module):
                 f"observation.proprio has dim {obs.proprio.shape[-1]}, expected {cfg.transformer.dim_proprio}"
             )
 
-    def encode_observation(self, obs: _batch.Observation, *, train: bool = False, rng=None):
-        """→ (vlm_features `[b s d]`, aux tokens `[b s_aux d]`)."""
+    def encode_observation(self, obs: _batch.Observation, *, train: bool = False, rng=None, with_state=False):
+        """→ (vlm_features `[b s d]`, aux tokens `[b s_aux d]`), and with `with_state` the encoder's state for
+        the action tokens `[b action_state_dim]` (None when the encoder gives none) as a third item."""
         self._check(obs)
         r1, r2 = layers.split_rng(rng, 2)
         images = normalize_images(obs.images, self.dtype)
         mask = obs.image_mask.astype(bool)
-        vl = self.encoder.encode(images[:, 0], obs.text_ids, mask[:, 0], train=train, rng=r1)
+        state = None
+        if self.action_state_dim:
+            vl, state = self.encoder.encode_with_state(images[:, 0], obs.text_ids, mask[:, 0], train=train, rng=r1)
+        else:
+            vl = self.encoder.encode(images[:, 0], obs.text_ids, mask[:, 0], train=train, rng=r1)
         if self.cfg.num_views > 1:
             aux = self.encoder.encode_aux(images[:, 1:], mask[:, 1:], train=train, rng=r2)
         else:
             aux = jnp.zeros((images.shape[0], 0, self.encoder.output_dim), vl.dtype)
-        return vl, aux
+        return (vl, aux, state) if with_state else (vl, aux)
 
-    def denoise(self, obs: _batch.Observation, vl, aux, x_t, t, *, train: bool = False, rng=None) -> jax.Array:
-        """One network evaluation: Â = f(x_t, t | observation)."""
+    def denoise(
+        self, obs: _batch.Observation, vl, aux, x_t, t, *, state=None, train: bool = False, rng=None
+    ) -> jax.Array:
+        """One network evaluation: Â = f(x_t, t | observation); `state`: the encoder's action-token state."""
         noisy, proprio = action_space.preprocess(self.cfg.action_mode, x_t, obs.proprio.astype(jnp.float32))
+        if self.action_state_dim:
+            if state is None or state.shape[-1] != self.action_state_dim:
+                got = None if state is None else tuple(state.shape)
+                raise ValueError(
+                    f"denoise: the encoder feeds the action tokens a [b {self.action_state_dim}] state "
+                    f"(encode_observation(..., with_state=True)); got {got}"
+                )
+            proprio = jnp.concatenate([proprio, state.astype(jnp.float32)], axis=-1)
         out = self.transformer(
             domain_id=obs.domain_id,
             vlm_features=vl,
@@ -128,8 +151,8 @@ class XVLA(nnx.Module):
         t = flow.stratified_time(r_t, b)
         noise = jax.random.normal(r_noise, actions.shape, jnp.float32)
         x_t = flow.interpolate(actions, noise, t)
-        vl, aux = self.encode_observation(obs, train=train, rng=r_enc if train else None)
-        pred = self.denoise(obs, vl, aux, x_t, t, train=train, rng=r_tf if train else None)
+        vl, aux, state = self.encode_observation(obs, train=train, rng=r_enc if train else None, with_state=True)
+        pred = self.denoise(obs, vl, aux, x_t, t, state=state, train=train, rng=r_tf if train else None)
         loss, parts = action_space.loss(
             self.cfg.action_mode, pred, actions, batch.action_mask, real_dim=self.cfg.real_action_dim
         )
@@ -142,8 +165,8 @@ class XVLA(nnx.Module):
         tc = self.cfg.transformer
         if noise is None:
             noise = jax.random.normal(rng, (obs.batch_size, tc.num_actions, tc.dim_action), jnp.float32)
-        vl, aux = self.encode_observation(obs, train=False)
-        out = flow.sample(lambda x_t, t: self.denoise(obs, vl, aux, x_t, t, train=False), noise, num_steps)
+        vl, aux, state = self.encode_observation(obs, train=False, with_state=True)
+        out = flow.sample(lambda x_t, t: self.denoise(obs, vl, aux, x_t, t, state=state, train=False), noise, num_steps)
         return action_space.postprocess(self.cfg.action_mode, out)
 
 
