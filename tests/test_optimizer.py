@@ -1,6 +1,7 @@
 """X-VLA optimizer recipe: groups, schedule, freeze phase as LR 0, global clip over all params."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
@@ -114,3 +115,20 @@ def test_metrics_report_each_groups_lr_during_the_freeze(frozen_run):
     assert float(m["lr/soft_prompts"]) == pytest.approx(5e-3)
     assert float(m["lr/action_heads"]) == pytest.approx(1e-2)
     assert np.isfinite(m["grad_norm"]) and m["grad_norm"] > 0
+
+
+@pytest.mark.parametrize("scale", [0.01, 100.0])
+def test_clip_scales_by_torch_clip_grad_norm_coefficient(scale):
+    """g · min(1, max_norm / (‖g‖ + 1e-6)) over all leaves together, as torch.nn.utils.clip_grad_norm_."""
+    rng = np.random.default_rng(0)
+    grads = {
+        "a": scale * rng.normal(size=(3, 4)).astype(np.float32),
+        "b": scale * rng.normal(size=5).astype(np.float32),
+    }
+    clipped, _ = optimizer.clip_by_global_norm(1.0).update(jax.tree.map(jnp.asarray, grads), optax.EmptyState())
+    norm = np.sqrt(sum(np.sum(g.astype(np.float64) ** 2) for g in grads.values()))
+    coef = min(1.0, 1.0 / (norm + 1e-6))
+    for k in grads:
+        np.testing.assert_allclose(clipped[k], grads[k] * coef, rtol=1e-6)
+    total = np.sqrt(sum(np.sum(np.asarray(v, np.float64) ** 2) for v in clipped.values()))
+    assert total <= 1.0 + 1e-6 and (scale < 1 or abs(total - 1.0) < 1e-5)

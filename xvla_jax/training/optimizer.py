@@ -77,12 +77,28 @@ def scale_by_group_lr(labels: Any, lr_fn: Callable[[jax.Array], dict[str, jax.Ar
     return optax.GradientTransformation(init, update)
 
 
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+    """torch `clip_grad_norm_(params, max_norm)`, which X-VLA calls: g ← g · min(1, max_norm / (‖g‖ + 1e-6)).
+
+    One scalar multiply per leaf, which XLA fuses into the Adam moment updates; `optax.clip_by_global_norm`'s
+    per-leaf select-and-divide is materialized as its own kernel for every parameter (≈ 190 more kernels to
+    compile at shape a) and omits torch's 1e-6.
+    """
+
+    def update(updates, state, params=None):
+        del params
+        coef = jnp.minimum(1.0, max_norm / (optax.tree.norm(updates) + 1e-6))
+        return jax.tree.map(lambda g: g * coef.astype(g.dtype), updates), state
+
+    return optax.GradientTransformation(optax.init_empty_state, update)
+
+
 def make(c: OptimizerConfig, params: Any) -> optax.GradientTransformation:
     """The transformation for a (trainable) params tree; `params` only provides the structure for the labels."""
     labels = group_labels(params)
     parts = []
     if c.clip_norm:
-        parts.append(optax.clip_by_global_norm(c.clip_norm))
+        parts.append(clip_by_global_norm(c.clip_norm))
     parts.append(optax.scale_by_adam(b1=c.b1, b2=c.b2, eps=c.eps))
     if c.weight_decay:
         parts.append(optax.add_decayed_weights(c.weight_decay))
