@@ -18,6 +18,7 @@ import threading
 from typing import Any
 
 from xvla_jax.data import config as _config
+from xvla_jax.data import readers as _readers
 from xvla_jax.data import rlds as _rlds
 
 REASONS = ("empty", "one_step", "bad_values")  # reasons an episode is skipped whole
@@ -84,7 +85,6 @@ COUNTS = SkipCounter()  # what this process's pipeline read so far
 
 def scan(cfg: _config.DataConfig, max_episodes: int) -> dict[str, dict[str, Any]]:
     """Counts over the first `max_episodes` (-1: all) training episodes of each dataset (images not decoded)."""
-    from xvla_jax.data import readers as _readers
 
     counter = SkipCounter()
     for spec in cfg.domains:

@@ -27,6 +27,10 @@ import types
 import numpy as np
 
 from xvla_jax.actions import rot6d as _rot6d
+from xvla_jax.data import config as _config
+from xvla_jax.data import images as _images
+from xvla_jax.data import stats as _stats
+from xvla_jax.data import tokenizer as _tokenizer
 
 COLORS = {"red": (220, 40, 40), "blue": (40, 70, 220), "green": (40, 180, 60), "yellow": (230, 210, 40)}
 VERSION = "1.0.0"
@@ -158,7 +162,6 @@ def _episode(dom, rng: np.random.Generator, size: int, fmt: str):
 
 
 def _encode(img, fmt):
-    from xvla_jax.data import images as _images
 
     return _images.encode(img, fmt)
 
@@ -285,7 +288,6 @@ def write_synthetic(
     domains: list[str] | None = None,
 ) -> dict:
     """Writes the dataset, tokenizer, stats and `data_config.json`; returns the `DataConfig` dict."""
-    from xvla_jax.data import tokenizer as _tokenizer
 
     os.makedirs(out_dir, exist_ok=True)
     eval_episodes = max(2, episodes_per_domain // 8) if eval_episodes is None else eval_episodes
@@ -309,9 +311,6 @@ def write_synthetic(
     with open(os.path.join(out_dir, "data_config.json"), "w") as f:
         json.dump(cfg, f, indent=1)
     if compute_stats:
-        from xvla_jax.data import config as _config
-        from xvla_jax.data import stats as _stats
-
         for spec in _config.DataConfig.from_dict(cfg).domains:
             _stats.get_stats(spec, recompute=True)
     return cfg

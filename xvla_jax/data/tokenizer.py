@@ -12,6 +12,9 @@ import os
 
 import numpy as np
 
+from xvla_jax.data import readers as _readers
+from xvla_jax.data import rlds as _rlds
+
 _PAD_TOKENS = ("<pad>", "[PAD]", "<|pad|>")
 
 
@@ -90,8 +93,6 @@ def train_word_level(texts, out_dir: str, *, extra_tokens=()) -> str:
 
 def instructions(cfg) -> list[str]:
     """Distinct instructions of every domain's training and held-out episodes (images are not decoded)."""
-    from xvla_jax.data import readers as _readers
-    from xvla_jax.data import rlds as _rlds
 
     texts: set[str] = set()
     for spec in cfg.domains:
