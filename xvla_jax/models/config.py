@@ -14,6 +14,7 @@ from typing import Any
 from xvla_jax import batch as _batch
 from xvla_jax import config_keys
 from xvla_jax.actions import modes as _modes
+from xvla_jax.models import encoders
 
 DTYPES = ("float32", "bfloat16")
 
@@ -193,9 +194,7 @@ VARIANTS = tuple(_TRANSFORMER_SIZES)
 
 
 def encoder_width(encoder: Mapping[str, Any]) -> int:
-    """Output width of an encoder config (lazy import: the encoder registry lives with the encoders)."""
-    from xvla_jax.models import encoders
-
+    """Output width of an encoder config (the encoder registry lives with the encoders)."""
     return encoders.output_dim(encoder)
 
 

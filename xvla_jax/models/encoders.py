@@ -20,6 +20,9 @@ from typing import Any, Protocol
 import jax
 from flax import nnx
 
+from xvla_jax.models import conv_encoder, patch_text_encoder
+from xvla_jax.models.florence import encoder as florence_encoder
+
 
 class VLEncoder(Protocol):
     output_dim: int
@@ -40,20 +43,13 @@ class VLEncoder(Protocol):
     ) -> jax.Array: ...
 
 
+_MODULES = {"patch_text": patch_text_encoder, "florence2": florence_encoder, "conv_text": conv_encoder}
+
+
 def _module(kind: str):
-    if kind == "patch_text":
-        from xvla_jax.models import patch_text_encoder
-
-        return patch_text_encoder
-    if kind == "florence2":
-        from xvla_jax.models.florence import encoder as florence_encoder
-
-        return florence_encoder
-    if kind == "conv_text":
-        from xvla_jax.models import conv_encoder
-
-        return conv_encoder
-    raise ValueError(f"unknown encoder kind {kind!r}; known: ['patch_text', 'florence2', 'conv_text']")
+    if kind not in _MODULES:
+        raise ValueError(f"unknown encoder kind {kind!r}; known: {sorted(_MODULES)}")
+    return _MODULES[kind]
 
 
 def _split(cfg: Mapping[str, Any]) -> tuple[str, dict[str, Any]]:
