@@ -10,8 +10,8 @@ from the instructions. Arguments (`configs/sim_fetch.py:data=DIR,steps=3000,chun
 predicted = `model.transformer.num_actions`), `image` (model input size), `hidden`/`depth` (action transformer),
 `lr`, `batch`, `jitter` (color jitter), `shift` (random-shift pixels, DrQ; 0 = off), `encoder`: `conv` (default:
 `conv_text`, a conv stem with `convs` channels / `strides`, `keypoints` spatial-softmax keypoint tokens and
-`grid`² pooled feature-map tokens; `kp_action`: the keypoints' (x, y) also go to the action tokens beside the
-proprio) or `patch` (the patch ViT, `patch` / `width`; it does not localize when
+`grid`² pooled feature-map tokens; `kp_action` (default on): the keypoints' (x, y) also go to the action tokens
+beside the proprio) or `patch` (the patch ViT, `patch` / `width`; it does not localize when
 trained from scratch here). EMA: `--config.ema.decay=0.995`.
 """
 
@@ -49,7 +49,7 @@ def _encoder(arg) -> dict:
             "strides": _ints(arg.strides),
             "keypoints": arg.keypoints,
             "map_grid": arg.grid,
-            "keypoints_to_action": arg.kp_action,
+            "keypoints_to_action": bool(arg.kp_action and arg.keypoints),  # keypoints=0: nothing to feed
             "output_dim": arg.hidden,
             "text_depth": 1,
             "text_heads": 2,
@@ -82,7 +82,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         keypoints=16,
         grid=4,
         shift=4,
-        kp_action=False,
+        kp_action=True,
     )
     c = config_defaults.base_config()
     c.model = config_defaults.model_dict(
