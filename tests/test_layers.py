@@ -150,27 +150,3 @@ def test_layer_norm_closed_form_backward_matches_autodiff_of_the_forward():
     # a bf16 activation gets a bf16 gradient (statistics still in float32)
     gx = jax.grad(lambda x: jnp.sum(layers.layer_norm(x, scale, bias, 1e-5)))(x.astype(jnp.bfloat16))
     assert gx.dtype == jnp.bfloat16
-
-
-def test_stacked_layer_weights_are_not_copied_inside_a_loop_over_the_stack():
-    """The sampler calls the stacked blocks once per denoise step: each layer's weights must be read in place,
-    not sliced out of the stack (a full copy) at every step."""
-    import re
-
-    with nnx.use_eager_sharding(False):
-        blocks = layers.StackedBlocks(lambda r: layers.Mlp(24, 40, rngs=r), 3, rngs=nnx.Rngs(0))
-    graphdef, state = nnx.split(blocks)
-
-    def run(state, x):
-        model = nnx.merge(graphdef, state)
-        return jax.lax.fori_loop(0, 5, lambda i, h: model(h), x)
-
-    hlo = jax.jit(run).lower(state, jnp.ones((2, 7, 24))).compile().as_text()
-    bodies = re.findall(r"body=%?([\w.\-]+)", hlo)
-    assert bodies, "expected a while loop in the compiled program"
-    for name in bodies:
-        body = re.search(rf"\n%?{re.escape(name)} [^\n]*\{{\n(.*?)\n\}}", hlo, re.S).group(1)
-        copies = [
-            ln for ln in body.split("\n") if re.search(r"= f32\[(24,40|40,24)\]\{[\d,]+\} (fusion|slice|copy)", ln)
-        ]
-        assert not copies, f"per-layer weights copied inside the loop body: {copies[:2]}"

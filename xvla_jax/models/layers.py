@@ -360,16 +360,6 @@ class StackedBlocks(nnx.Module):
 UNROLL_MAX_DEPTH = 4
 
 
-def layer_slice(a: jax.Array, i: int) -> jax.Array:
-    """Layer `i` of a stacked parameter, as a dynamic slice at an index XLA cannot fold back into a static slice.
-
-    Inside a loop (the sampler's denoise steps) XLA never hoists a static slice of a loop-invariant on its own
-    ("not worth hoisting individually"), so every step would copy every layer's weights out of the stack (a
-    quarter of the sampling time at shape a, batch 1); a dynamic slice is read in place by its consumer.
-    """
-    return jax.lax.dynamic_index_in_dim(a, jax.lax.optimization_barrier(jnp.int32(i)), keepdims=False)
-
-
 def scan_layers(body, x: jax.Array, xs, depth: int) -> jax.Array:
     """`body(x, xs[i]) -> (x, _)` over stacked layers: a Python loop up to `UNROLL_MAX_DEPTH` layers, else `lax.scan`.
 
@@ -379,7 +369,7 @@ def scan_layers(body, x: jax.Array, xs, depth: int) -> jax.Array:
     """
     if depth <= UNROLL_MAX_DEPTH:
         for i in range(depth):
-            x, _ = body(x, jax.tree.map(lambda a, i=i: layer_slice(a, i), xs))
+            x, _ = body(x, jax.tree.map(lambda a, i=i: a[i], xs))
         return x
     x, _ = jax.lax.scan(body, x, xs)
     return x
