@@ -185,13 +185,6 @@ class LayerNorm(nnx.Module):
         return layer_norm(x, self.scale[...], self.bias[...], self.eps).astype(self.dtype)
 
 
-def _layer_norm_stats(x: jax.Array, eps: float):
-    x32 = x.astype(jnp.float32)
-    mean = jnp.mean(x32, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True)
-    return x32, mean, jax.lax.rsqrt(var + eps)
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
 def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> jax.Array:
     """float32 `(x - mean) / sqrt(var + eps) * scale + bias` over the last dim, with the textbook backward.
@@ -199,12 +192,13 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> j
     Autodiff of the forward differentiates the mean and the variance as separate reductions (five passes over the
     activation per LayerNorm); the closed form `r (g' - mean(g') - x̂ mean(g' x̂))`, g' = g·scale, needs two.
     """
-    x32, mean, rstd = _layer_norm_stats(x, eps)
-    return (x32 - mean) * rstd * scale + bias
+    return _layer_norm_fwd(x, scale, bias, eps)[0]
 
 
 def _layer_norm_fwd(x, scale, bias, eps):
-    x32, mean, rstd = _layer_norm_stats(x, eps)
+    x32 = x.astype(jnp.float32)
+    mean = jnp.mean(x32, axis=-1, keepdims=True)
+    rstd = jax.lax.rsqrt(jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True) + eps)
     return (x32 - mean) * rstd * scale + bias, (x, mean, rstd, scale)
 
 
