@@ -68,6 +68,17 @@ def step(action, *, cams=("image",), size=IMAGE, text="pick up the red block", d
     }
 
 
+def quat_actions(T: int, moving=None, x0: float = 0.0) -> list[np.ndarray]:
+    """ee_quat actions `[x, y, z, qx, qy, qz, qw, grip]` of T steps; x advances 0.05 at the steps in `moving`
+    (default: every step), so a `moving` of a few steps makes a nearly static episode."""
+    moving = range(T) if moving is None else moving
+    x, out = x0, []
+    for i in range(T):
+        x += 0.05 if i in moving else 0.0
+        out.append(np.r_[x, 0, 0.3, 0, 0, 0, 1, 0])
+    return out
+
+
 def write_custom(
     name: str, episodes: list[list[dict]], *, raw_dim: int = 8, cams=("image",), action_dtype=np.float32
 ) -> str:

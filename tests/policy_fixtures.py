@@ -6,6 +6,12 @@ import os
 
 import numpy as np
 import pytest
+from flax import nnx
+
+from xvla_jax import checkpoint
+from xvla_jax import policy as _policy
+from xvla_jax.data import tokenizer as _tokenizer
+from xvla_jax.models import config, xvla
 
 INSTRUCTIONS = ["put the bowl on the plate", "open the top drawer", "pick up the red block"]
 
@@ -65,11 +71,6 @@ def fake_stats(seed: int = 0) -> dict:
 
 def save_checkpoint(workdir: str, model, step: int = 1, *, tokenizer: bool = True) -> dict:
     """Writes `<workdir>/checkpoints/<step>/{params, meta}` (+ `assets/tokenizer`) the way the converter does."""
-    from flax import nnx
-
-    from xvla_jax import checkpoint
-    from xvla_jax.data import tokenizer as _tokenizer
-
     if tokenizer:
         _tokenizer.train_word_level(INSTRUCTIONS, os.path.join(workdir, "assets", "tokenizer"))
     meta = {
@@ -89,8 +90,6 @@ def save_checkpoint(workdir: str, model, step: int = 1, *, tokenizer: bool = Tru
 @pytest.fixture(scope="session")
 def tiny_ckpt(tmp_path_factory):
     """(workdir, model): the tiny model saved once per session; shared by the policy and server tests."""
-    from xvla_jax.models import config, xvla
-
     model = xvla.create(config.variant("tiny"), seed=0)
     workdir = str(tmp_path_factory.mktemp("policy_ckpt"))
     save_checkpoint(workdir, model)
@@ -99,8 +98,6 @@ def tiny_ckpt(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_policy(tiny_ckpt):
-    from xvla_jax import policy as _policy
-
     return _policy.Policy.from_checkpoint(tiny_ckpt[0])
 
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import functools
 
+import data_fixtures as F
 import numpy as np
 import pytest
 
-from tests import data_fixtures as F
 from xvla_jax.data import config as _config
 from xvla_jax.data import images as _images
 from xvla_jax.data import resample as _resample

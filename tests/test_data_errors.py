@@ -5,7 +5,7 @@ import shutil
 
 import numpy as np
 import pytest
-from data_fixtures import make_cfg, step, synthetic_dict, write_custom
+from data_fixtures import make_cfg, quat_actions, step, synthetic_dict, write_custom
 
 from xvla_jax.data import config, pipeline, rlds, stats
 
@@ -15,20 +15,16 @@ def synth_cfg():
     return make_cfg(synthetic_dict())
 
 
-def _quat_traj(T, x0=0.0):
-    return [np.r_[x0 + 0.05 * i, 0, 0.3, 0, 0, 0, 1, 0] for i in range(T)]
-
-
 @pytest.fixture(scope="module")
 def bad_data_dir():
     eps = [
-        [step(a) for a in _quat_traj(12)],  # 0: good
-        [step(a) for a in _quat_traj(12)][:5]
+        [step(a) for a in quat_actions(12)],  # 0: good
+        [step(a) for a in quat_actions(12)][:5]
         + [step(np.r_[np.nan, 0, 0.3, 0, 0, 0, 1, 0])]
-        + [step(a) for a in _quat_traj(6)],  # 1: NaN at step 5
+        + [step(a) for a in quat_actions(6)],  # 1: NaN at step 5
         [],  # 2: empty
-        [step(_quat_traj(1)[0])],  # 3: one step
-        [step(a) for a in _quat_traj(12, x0=5.0)],  # 4: good
+        [step(quat_actions(1)[0])],  # 3: one step
+        [step(a) for a in quat_actions(12, x0=5.0)],  # 4: good
     ]
     return write_custom("bad", eps)
 

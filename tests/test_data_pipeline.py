@@ -9,9 +9,10 @@ import pytest
 from data_fixtures import IMAGE, make_cfg, many_episodes_dict, synthetic_dict
 
 from xvla_jax import batch as _batch
-from xvla_jax import normalization
-from xvla_jax.data import malloc, pipeline, resample, rlds, samples
-from xvla_jax.registry import Domain
+from xvla_jax import normalization, transforms
+from xvla_jax.data import config, malloc, normalize, pipeline, resample, rlds, samples, tokenizer
+from xvla_jax.models import config as model_config
+from xvla_jax.registry import Domain, Registry
 
 
 @pytest.fixture
@@ -101,7 +102,6 @@ def test_balanced_weights_follow_transitions_and_a_named_mixture_samples_only_it
     w = pipeline.mixture_weights(synth_cfg.replace(balance_by_transitions=True))
     tot = sum(s["num_transitions"] for s in st.values())
     assert w == pytest.approx({n: s["num_transitions"] / tot for n, s in st.items()})
-    from xvla_jax.data import config
 
     config.MIXTURES["test_mix"] = {"synth_quat": 3.0, "synth_euler": 1.0}
     w = pipeline.mixture_weights(synth_cfg.replace(mixture="test_mix"))
@@ -237,8 +237,6 @@ def test_iterator_with_worker_processes_resumes_exactly(synth_cfg):
 
 
 def test_normalized_actions_and_proprio_match_the_stats_and_invert(synth_cfg):
-    from xvla_jax.data import normalize
-
     st = pipeline.domain_stats(synth_cfg)["synth_quat"]
     doms = [dict(synth_cfg.domains[0].to_dict(), normalize="mean_std", proprio_key="state")]
     cfg = synth_cfg.replace(domains=doms)
@@ -259,11 +257,6 @@ def test_normalized_actions_and_proprio_match_the_stats_and_invert(synth_cfg):
 
 def test_serving_observation_matches_training(synth_cfg):
     """The policy's input transform, fed the registry a training run records, sees a training frame's inputs."""
-    from xvla_jax import transforms
-    from xvla_jax.data import tokenizer
-    from xvla_jax.models import config as model_config
-    from xvla_jax.registry import Registry
-
     spec = synth_cfg.domain("synth_euler")
     ep = rlds.DomainReader(spec).read(0)
     raw = np.array([0.1, 0.2, 0.3, np.pi, 0, 0.5, 0.0])

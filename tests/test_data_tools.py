@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from data_fixtures import synthetic_dict
 
-from xvla_jax.data import config, convert, rlds, stats, synthetic
+from xvla_jax.data import config, convert, images, rlds, stats, synthetic, tokenizer
 
 
 def test_synthetic_cli_writes_three_domains_their_config_tokenizer_and_stats(tmp_path, capsys):
@@ -22,7 +22,6 @@ def test_synthetic_cli_writes_three_domains_their_config_tokenizer_and_stats(tmp
     assert [len(d.cameras) for d in cfg.domains] == [1, 3, 2]
     assert os.path.isfile(tmp_path / "s" / "tokenizer" / "tokenizer.json")
     assert glob.glob(str(tmp_path / "s" / "synth_quat" / "1.0.0" / "xvla_stats-*.json"))
-    from xvla_jax.data import tokenizer
 
     assert tokenizer.load(cfg.tokenizer_path).vocab_size < 1024
 
@@ -31,7 +30,6 @@ def test_synthetic_actions_follow_instruction_and_image():
     """The named object's image position sets where the arm goes: the data has something to learn."""
     spec = config.DataConfig.from_dict(synthetic_dict()).domain("synth_quat")
     r = rlds.DomainReader(spec)
-    from xvla_jax.data import images
 
     for i in range(len(r)):
         ep = r.read(i)

@@ -5,6 +5,7 @@ import os
 import struct
 
 import pytest
+from tensorboardX.proto import event_pb2
 from training_fixtures import train_config
 
 from xvla_jax import eval as _eval
@@ -32,8 +33,6 @@ def test_eval_json_last_line_repeats_the_end_of_training_l1(run, capsys):
 
 def _tensorboard_tags(logdir: str) -> set[str]:
     """Scalar tags in the TFRecord event files of `logdir` (length, crc, Event proto, crc per record)."""
-    from tensorboardX.proto import event_pb2
-
     tags = set()
     for name in os.listdir(logdir):
         with open(os.path.join(logdir, name), "rb") as f:

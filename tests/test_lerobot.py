@@ -15,7 +15,19 @@ import pytest
 pytest.importorskip("av")
 pytest.importorskip("pyarrow")
 
-from xvla_jax.data import config, lerobot, lerobot_writer, pipeline, readers, resample, rlds, standardize, tokenizer
+from xvla_jax.data import (
+    config,
+    images,
+    lerobot,
+    lerobot_convert,
+    lerobot_writer,
+    pipeline,
+    readers,
+    resample,
+    rlds,
+    standardize,
+    tokenizer,
+)
 
 FPS, SIZE, EPISODES, PIX = 30, 64, 5, 16
 CAM, AUX = "observation.images.top", "observation.images.wrist"
@@ -116,8 +128,6 @@ def test_reader_returns_the_frame_of_every_timestamp(kind):
         for j in range(T):
             got = np.asarray(ep.images[CAM][j]) if kind != "v3.0-image" else None
             if got is None:  # image features: lossless PNG bytes in the Parquet rows
-                from xvla_jax.data import images
-
                 got = images.preprocess(ep.images[CAM][j], SIZE)
                 np.testing.assert_array_equal(got, want[CAM][j])
             assert _decode_pattern(got) == (i, j), (kind, i, j)
@@ -173,8 +183,6 @@ def test_processes_read_disjoint_episodes_eval_holds_out_the_last_and_stats_coun
 
 
 def test_convert_to_rlds_and_mix_with_lerobot():
-    from xvla_jax.data import lerobot_convert
-
     out = os.path.join(_root(), "rlds")
     res = lerobot_convert.convert(_dataset("v3.0"), out, name="lr_rlds")
     assert res["splits"] == {"train": EPISODES}
@@ -190,7 +198,6 @@ def test_convert_to_rlds_and_mix_with_lerobot():
         np.testing.assert_array_equal(x.traj, y.traj)
         np.testing.assert_array_equal(x.proprio, y.proprio)
         assert x.text == y.text
-        from xvla_jax.data import images
 
         for j in (0, len(x.t) - 1):
             np.testing.assert_array_equal(np.asarray(x.images[CAM][j]), images.preprocess(y.images["top"][j], SIZE))

@@ -18,6 +18,7 @@ import pytest
 from flax import traverse_util
 
 from xvla_jax import checkpoint
+from xvla_jax.data import synthetic
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 6
@@ -87,8 +88,6 @@ def _assert_same(a, b):
 
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
-    from xvla_jax.data import synthetic
-
     d = tmp_path_factory.mktemp("synth")
     synthetic.write_synthetic(str(d), episodes_per_domain=12, image_size=32)
     return str(d)

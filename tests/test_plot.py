@@ -11,7 +11,9 @@ import pytest
 pytest.importorskip("matplotlib")
 pytest.importorskip("sklearn")
 
-from xvla_jax import plot
+from training_fixtures import train_config
+
+from xvla_jax import plot, train
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -105,10 +107,6 @@ def test_page_lists_sections_and_registered_outputs(tmp_path):
 
 @pytest.mark.slow
 def test_plot_cli_writes_curves_prompt_maps_and_the_page_for_a_trained_run(tmp_path):
-    from training_fixtures import train_config
-
-    from xvla_jax import train
-
     wd = str(tmp_path / "run")
     train.main(train_config(), wd)
     out = plot.main(["--workdir", wd])

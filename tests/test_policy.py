@@ -9,10 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import nnx
 from policy_fixtures import fake_stats, observation, save_checkpoint
 
 from xvla_jax import policy as _policy
 from xvla_jax import sampler as _sampler
+from xvla_jax import sharding
 from xvla_jax.data import images as _images
 from xvla_jax.data import normalize as _normalize
 from xvla_jax.data import standardize as _standardize
@@ -187,16 +189,11 @@ def test_checkpoint_without_tokenizer_needs_one_and_metadata_describes_the_polic
         "action_dim": 7,
         "normalized": False,
     }
-    assert meta["num_params"] == sum(
-        int(np.prod(x.shape))
-        for x in jax.tree.leaves(__import__("flax").nnx.state(model, __import__("flax").nnx.Param))
-    )
+    assert meta["num_params"] == sum(int(np.prod(x.shape)) for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
 
 
 @pytest.mark.slow
 def test_bfloat16_and_sharded_policies_predict_close_to_float32(tiny_ckpt, tiny_policy):
-    from xvla_jax import sharding
-
     workdir, _ = tiny_ckpt
     ob = observation(0)
     ref = tiny_policy.predict(ob, seed=0)

@@ -10,14 +10,19 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from configs import demo
+from xvla_jax import checkpoint, policy, train
+from xvla_jax.data import config as data_config
+from xvla_jax.data import images, normalize, rlds, tokenizer
+from xvla_jax.models import config as model_config
+from xvla_jax.models import xvla
+from xvla_jax.serving import client, server
+
 pytestmark = pytest.mark.slow  # ~40 s of train-step compile on 2 cores
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    from configs import demo
-    from xvla_jax import train
-
     d = tmp_path_factory.mktemp("demo")
     c = demo.get_config("steps=2")
     c.unlock()
@@ -40,12 +45,6 @@ RAW_STATES = {  # raw robot state in each synthetic domain's native layout
 
 
 def test_trained_policy_preprocesses_like_training_and_matches_sample_actions(trained):
-    from xvla_jax import checkpoint, policy
-    from xvla_jax.data import config as data_config
-    from xvla_jax.data import images, normalize, rlds, tokenizer
-    from xvla_jax.models import config as model_config
-    from xvla_jax.models import xvla
-
     pol = policy.Policy.from_checkpoint(trained)
     assert pol.meta["source"] == "train" and pol.meta["step"] == 2
     dcfg = data_config.DataConfig.from_dict(pol.meta["data"])
@@ -88,9 +87,6 @@ def test_trained_policy_preprocesses_like_training_and_matches_sample_actions(tr
 
 
 def test_server_on_a_trained_checkpoint_answers_act_and_metadata(trained):
-    from xvla_jax import policy
-    from xvla_jax.serving import client, server
-
     pol = policy.Policy.from_checkpoint(trained)
     name, dom = min(pol.domains.items(), key=lambda kv: kv[1].domain_id)
     with server.BackgroundServer(server.create_app(pol)) as s:

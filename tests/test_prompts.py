@@ -3,21 +3,22 @@
 from __future__ import annotations
 
 import json
-import sys
 import types
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
+from flax import nnx
+from training_fixtures import micro_config
 
-from xvla_jax import prompts
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from configs import finetune
+from xvla_jax import loading, prompts
+from xvla_jax.data import lerobot_writer, tokenizer
+from xvla_jax.models import xvla
 
 
 def test_score_uses_the_same_draws_for_every_candidate():
-    import jax
-
     seen = {}
 
     def loss(batch, domain_id, key):  # a loss whose draw-to-draw noise dwarfs the domain differences
@@ -91,8 +92,6 @@ def _retrieval(tmp_path, **kw) -> str:
 
 
 def test_finetune_config_init_from_retrieved(tmp_path):
-    from configs import finetune
-
     path = _retrieval(tmp_path)
     c = finetune.get_config(f"demo,init_from=retrieved,retrieval={path}")
     assert c.init.workdir == str(tmp_path / "pre") and c.init.step == 600
@@ -125,13 +124,6 @@ def test_format_table_lists_the_ranking():
 @pytest.mark.slow  # ~20 s on 2 shared cores: compiles the micro model's loss
 def test_retrieve_end_to_end_on_lerobot_shots(tmp_path, monkeypatch):
     """retrieve() glue on a micro model and a LeRobot dataset: every row scored on the same shots, JSON written."""
-    from flax import nnx
-    from training_fixtures import micro_config
-
-    from xvla_jax import loading
-    from xvla_jax.data import lerobot_writer, tokenizer
-    from xvla_jax.models import xvla
-
     rng = np.random.default_rng(0)
     eps = []
     for _ in range(3):

@@ -4,48 +4,37 @@ each kind of damage, SIGKILL at random moments) are in `test_reliability_slow.py
 
 from __future__ import annotations
 
-import glob
 import json
+import logging
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
+from checkpoint_damage import DAMAGE, damage
+from data_fixtures import make_cfg, quat_actions, step, synthetic_dict, write_custom
 from policy_fixtures import save_checkpoint
-from training_fixtures import micro_config, train_config
+from training_fixtures import make_setup, micro_config, train_config
 
-from xvla_jax import checkpoint, train, user_errors
+from xvla_jax import checkpoint, serve, train, user_errors
+from xvla_jax import eval as _eval
+from xvla_jax.data import config as _data_config
+from xvla_jax.data import pipeline, skips
+from xvla_jax.serving import server as _server
 from xvla_jax.training import config_values, data_setup, evaluation, experiment, workdir_lock
+from xvla_jax.training import step as _step
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-# ----------------------------------------------------------------------------------------------- damage helpers
-def damage(step_dir: str, kind: str) -> None:
-    """Damage one checkpoint step the way disks and interrupted copies do."""
-    if kind in ("truncate", "zero"):
-        files = sorted(glob.glob(os.path.join(step_dir, "params", "ocdbt.process_0", "d", "*")), key=os.path.getsize)
-        big = files[-1]  # the largest params data file
-        n = os.path.getsize(big)
-        with open(big, "r+b") as f:
-            if kind == "truncate":
-                f.truncate(n // 2)
-            else:  # a block in the middle: a read error, or numbers that fail the saved checksums
-                f.seek(n // 3)
-                f.write(b"\0" * min(4096, n - n // 3))
-    elif kind in ("no_meta", "no_params"):
-        shutil.rmtree(os.path.join(step_dir, kind[3:]))
-    else:
-        raise ValueError(kind)
-
-
-DAMAGE = ("truncate", "zero", "no_meta", "no_params")
-
-
+# ----------------------------------------------------------------------------------------------- damaged steps
 @pytest.fixture(scope="module")
 def two_steps(tmp_path_factory):
     """A params + meta checkpoint at steps 1 and 2 (a small real param tree, no training)."""
@@ -102,8 +91,6 @@ def test_params_that_decode_to_other_numbers_fail_their_checksum(two_steps, tmp_
 
 
 def test_resume_skips_a_train_state_that_fails_its_checksum(tmp_path):
-    import jax
-
     def put(tree):
         return jax.tree.map(
             lambda x: jax.ShapeDtypeStruct(
@@ -125,8 +112,8 @@ def test_resume_skips_a_train_state_that_fails_its_checksum(tmp_path):
         os.path.join(other, "checkpoints", "2", "train_state"), os.path.join(wd, "checkpoints", "2", "train_state")
     )
     with checkpoint.Manager(wd, read_only=True) as m:
-        step, _, got, meta, damaged = m.restore_newest(abstract_params=put(params), abstract_train_state=put(ts))
-    assert step == 1 and int(got["step"]) == 1 and [e.step for e in damaged] == [2]
+        got_step, _, got, meta, damaged = m.restore_newest(abstract_params=put(params), abstract_train_state=put(ts))
+    assert got_step == 1 and int(got["step"]) == 1 and [e.step for e in damaged] == [2]
     assert "train_state ['mu'] do not match the checksums" in str(damaged[0])
     assert not any(k.endswith("_checksums") for k in meta)
 
@@ -232,8 +219,6 @@ def tiny_two_steps(tiny_ckpt, tmp_path_factory):
 
 
 def test_eval_cli_damaged_step_is_one_line(tiny_two_steps, tmp_path, capsys):
-    from xvla_jax import eval as _eval
-
     wd = str(tmp_path / "wd")
     shutil.copytree(tiny_two_steps, wd)
     damage(os.path.join(wd, "checkpoints", "2"), "truncate")
@@ -251,8 +236,6 @@ def test_eval_cli_damaged_step_is_one_line(tiny_two_steps, tmp_path, capsys):
 
 # ----------------------------------------------------------------------------------------------- serving
 def test_serve_skips_a_damaged_latest_step(tiny_two_steps, tmp_path, caplog):
-    from xvla_jax import serve
-
     wd = str(tmp_path / "wd")
     shutil.copytree(tiny_two_steps, wd)
     damage(os.path.join(wd, "checkpoints", "2"), "zero")
@@ -266,12 +249,6 @@ def test_serve_skips_a_damaged_latest_step(tiny_two_steps, tmp_path, caplog):
 # ----------------------------------------------------------------------------------------------- eval
 def test_eval_uses_a_short_remainder_and_refuses_nothing(tmp_path):
     """Held-out frames fewer than the eval batch: padded + masked (every real sample counted once)."""
-    import jax.numpy as jnp
-    from data_fixtures import make_cfg, synthetic_dict
-    from training_fixtures import make_setup
-
-    from xvla_jax.data import pipeline
-
     cfg = make_cfg(synthetic_dict())
     cfg = cfg.replace(domains=[cfg.domains[0]])  # one domain: 2 held-out episodes x 2 frames = 4 samples
     setup = make_setup(micro_config(num_views=cfg.num_views, image_size=cfg.image_size, text_len=cfg.text_len))
@@ -294,39 +271,25 @@ def test_eval_uses_a_short_remainder_and_refuses_nothing(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------- skip counts
-def _quat(T, moving=None, x0=0.0):
-    """ee_quat actions of T steps; only the steps in `moving` (default all) advance the position."""
-    moving = range(T) if moving is None else moving
-    x, out = x0, []
-    for i in range(T):
-        x += 0.05 if i in moving else 0.0
-        out.append(np.r_[x, 0, 0.3, 0, 0, 0, 1, 0])
-    return out
-
-
 @pytest.fixture(scope="module")
 def skip_dataset():
     """Real array_record episodes: 2 good, NaN, empty, one-step, and 2 nearly static (moving at 3 of 40 steps)."""
-    from data_fixtures import step, write_custom
-
-    nan = _quat(12)
+    nan = quat_actions(12)
     nan[4] = np.r_[np.nan, 0, 0.3, 0, 0, 0, 1, 0]
     eps = [
-        _quat(12),
+        quat_actions(12),
         [step(a) for a in nan],
         [],
-        _quat(1),
-        _quat(40, moving={5, 20, 30}),
-        _quat(12, x0=3.0),
-        _quat(40, moving={2, 12, 33}),
+        quat_actions(1),
+        quat_actions(40, moving={5, 20, 30}),
+        quat_actions(12, x0=3.0),
+        quat_actions(40, moving={2, 12, 33}),
     ]
     eps = [e if not e or isinstance(e[0], dict) else [step(a) for a in e] for e in eps]
     return write_custom("skips", eps)
 
 
 def _skip_spec(data_dir, **kw):
-    from xvla_jax.data import config as _data_config
-
     d = {
         "name": "skips",
         "tfds_name": "skips",
@@ -341,11 +304,6 @@ def _skip_spec(data_dir, **kw):
 
 
 def test_skip_counts_per_dataset_and_reason(skip_dataset):
-    from data_fixtures import synthetic_dict
-
-    from xvla_jax.data import config as _data_config
-    from xvla_jax.data import pipeline, skips
-
     cfg = _data_config.DataConfig(
         domains=(_skip_spec(skip_dataset),),
         image_size=16,
@@ -388,8 +346,6 @@ def test_skip_counts_per_dataset_and_reason(skip_dataset):
 
 # ----------------------------------------------------------------------------------------------- own dataset
 def test_own_dataset_from_the_command_line(skip_dataset, tmp_path):
-    from data_fixtures import synthetic_dict
-
     tok = synthetic_dict()["tokenizer_path"]
     spec = {"name": "mine", "tfds_name": "skips", "data_dir": skip_dataset, "domain_id": 1, "standardize": "ee_quat"}
     path = tmp_path / "mine.json"
@@ -414,11 +370,6 @@ def test_own_dataset_from_the_command_line(skip_dataset, tmp_path):
 
 # ----------------------------------------------------------------------------------------------- server
 def test_client_disconnecting_mid_body_is_one_info_line(tiny_policy, caplog):
-    import logging
-    import socket
-
-    from xvla_jax.serving import server as _server
-
     app = _server.create_app(tiny_policy, warmup_steps=())
     with _server.BackgroundServer(app) as s, caplog.at_level(logging.INFO, logger=_server.log.name):
         with socket.create_connection((s.host, s.port)) as c:
@@ -435,13 +386,9 @@ def test_client_disconnecting_mid_body_is_one_info_line(tiny_policy, caplog):
 
 
 def test_nothing_to_evaluate_fails_at_startup(tmp_path, monkeypatch):
-    from data_fixtures import step, synthetic_dict, write_custom
-
-    from xvla_jax.training import step as _step
-
     monkeypatch.setattr(_step, "compile_train_step", lambda *a, **k: pytest.fail("got to the compile"))
 
-    d = write_custom("bad_heldout", [[step(a) for a in _quat(12)]] * 3 + [[]])  # held out: the empty episode
+    d = write_custom("bad_heldout", [[step(a) for a in quat_actions(12)]] * 3 + [[]])  # held out: the empty episode
     spec = {
         "name": "h",
         "tfds_name": "bad_heldout",

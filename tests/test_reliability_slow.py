@@ -2,7 +2,7 @@
 SIGKILL at 10 random moments (async saves included) then a bit-identical resume, SIGTERM during restore and
 compile, user errors of the CLI (one line, exit code 2), training on one's own dataset from the command line.
 
-This module is also the config file of its CLI runs: `--config tests/test_reliability_slow.py:steps=N`.
+The CLI runs train the micro model on fake data: `--config tests/training_fixtures.py:steps=N,every=K`.
 """
 
 from __future__ import annotations
@@ -19,24 +19,19 @@ import time
 import jax
 import numpy as np
 import pytest
+from checkpoint_damage import DAMAGE, damage
+from data_fixtures import quat_actions, step, synthetic_dict, write_custom
+from training_fixtures import train_config
+
+from xvla_jax import checkpoint, serve, train
+from xvla_jax import eval as _eval
+from xvla_jax.training import step as _step
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
-if HERE not in sys.path:  # loaded by ml_collections as a config file too
-    sys.path.insert(0, HERE)
-
-from test_reliability import DAMAGE, _quat, damage
-from training_fixtures import train_config
-
-from xvla_jax import checkpoint, config_defaults, train
+CLI_CONFIG = os.path.join(HERE, "training_fixtures.py")  # its get_config: the micro model on fake data
 
 pytestmark = pytest.mark.slow
-
-
-def get_config(arg: str | None = None):
-    """The micro model on fake data (CLI runs of these tests): `:steps=N,every=K`."""
-    a = config_defaults.parse_arg(arg, steps=8, every=2)
-    return train_config(num_steps=a.steps, **{"checkpoint.every": a.every})
 
 
 def _cmd(workdir: str, *extra: str, steps: int = 8, every: int = 2) -> list[str]:
@@ -45,21 +40,27 @@ def _cmd(workdir: str, *extra: str, steps: int = 8, every: int = 2) -> list[str]
         "-m",
         "xvla_jax.train",
         "--config",
-        f"{__file__}:steps={steps},every={every}",
+        f"{CLI_CONFIG}:steps={steps},every={every}",
         "--workdir",
         workdir,
         *extra,
     ]
 
 
-def _env(**kw) -> dict:
-    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1", **kw)
+def _env() -> dict:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
     env.pop("XVLA_DEBUG", None)
     return env
 
 
-def _run(cmd: list[str], **kw) -> subprocess.CompletedProcess:
-    return subprocess.run(cmd, check=False, **kw)
+def _run(cmd: list[str], *, timeout: float) -> subprocess.CompletedProcess:
+    """A CLI run from the repo root to its end, stdout and stderr captured as text."""
+    return subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=timeout, check=False)
+
+
+def _popen(cmd: list[str], *, stderr=subprocess.PIPE) -> subprocess.Popen:
+    """A CLI run from the repo root in the background (stdout piped as text, to wait for a line)."""
+    return subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=stderr, text=True)
 
 
 def _jsonl(path: str) -> list[dict]:
@@ -67,8 +68,8 @@ def _jsonl(path: str) -> list[dict]:
         return [json.loads(ln) for ln in f]
 
 
-def _params(workdir: str, step: int | None = None):
-    p, meta = checkpoint.restore_params(workdir, step)
+def _params(workdir: str, at: int | None = None):
+    p, meta = checkpoint.restore_params(workdir, at)
     return meta["step"], jax.tree.leaves(p)
 
 
@@ -79,15 +80,13 @@ def _same(a, b) -> bool:
 # ----------------------------------------------------------------------------------------------- two runs
 def test_second_cli_run_on_a_busy_workdir_exits_2_and_the_first_finishes_cleanly(tmp_path):
     wd = str(tmp_path / "wd")
-    first = subprocess.Popen(
-        _cmd(wd, steps=300, every=50), cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-    )
+    first = _popen(_cmd(wd, steps=300, every=50), stderr=subprocess.STDOUT)
     try:
         for line in first.stdout:
             if "train step compiled" in line:
                 break
         t0 = time.time()
-        second = _run(_cmd(wd, steps=300, every=50), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+        second = _run(_cmd(wd, steps=300, every=50), timeout=120)
         assert second.returncode == 2, second.stderr[-2000:]
         err = [ln for ln in second.stderr.splitlines() if ln.strip()]
         assert "Traceback" not in second.stderr, second.stderr
@@ -117,11 +116,6 @@ def trained(tmp_path_factory):
 
 @pytest.mark.parametrize("kind", DAMAGE)
 def test_damaged_latest_step_resume_eval_serve(trained, tmp_path, kind, capsys, caplog):
-    from data_fixtures import synthetic_dict
-
-    from xvla_jax import eval as _eval
-    from xvla_jax import serve
-
     base, (full_step, full_params) = trained
     wd = str(tmp_path / "wd")
     shutil.copytree(base, wd)
@@ -143,8 +137,8 @@ def test_damaged_latest_step_resume_eval_serve(trained, tmp_path, kind, capsys, 
     said = capsys.readouterr().out
     assert out["step"] == 6 and "resuming from step 2 instead" in said and "cannot be restored" in said
     assert os.path.isdir(os.path.join(wd, checkpoint.DAMAGED_DIRNAME, "4"))
-    step, params = _params(wd)
-    assert step == full_step == 6 and _same(params, full_params)
+    got_step, params = _params(wd)
+    assert got_step == full_step == 6 and _same(params, full_params)
 
 
 # ----------------------------------------------------------------------------------------------- SIGKILL
@@ -167,7 +161,7 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
     bit-identical to an uninterrupted run."""
     steps = 60
     ref = str(tmp_path / "ref")
-    r = _run(_cmd(ref, steps=steps, every=1), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
+    r = _run(_cmd(ref, steps=steps, every=1), timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     wd = str(tmp_path / "wd")
     rng = random.Random(12)
@@ -175,14 +169,7 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
     for k in range(10):
         before = checkpoint.latest_step(wd) if os.path.isdir(wd) else None
         started = time.time()
-        p = subprocess.Popen(
-            _cmd(wd, steps=steps, every=1),
-            cwd=ROOT,
-            env=_env(),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
+        p = _popen(_cmd(wd, steps=steps, every=1), stderr=subprocess.STDOUT)
         if k % 3 == 0:  # start-up: imports, mesh, lock, restore
             time.sleep(rng.uniform(0.5, 6.0))
             moment = "start-up"
@@ -205,7 +192,7 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
     print("\nkill | moment | latest before | latest after | tmp dirs left")
     for row in table:
         print(" | ".join(map(str, row)))
-    r = _run(_cmd(wd, steps=steps, every=1), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
+    r = _run(_cmd(wd, steps=steps, every=1), timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert _params(wd)[0] == _params(ref)[0] == steps
     assert _same(_params(wd)[1], _params(ref)[1])
@@ -216,8 +203,6 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
 # ----------------------------------------------------------------------------------------------- SIGTERM
 @pytest.mark.parametrize("where", ["restore", "compile"])
 def test_sigterm_during_restore_or_compile_exits_with_nothing_lost(trained, tmp_path, monkeypatch, capsys, where):
-    from xvla_jax.training import step as _step
-
     wd = str(tmp_path / "wd")
     shutil.copytree(trained[0], wd)
     target = (checkpoint.Manager, "restore_newest") if where == "restore" else (_step, "compile_train_step")
@@ -236,9 +221,7 @@ def test_sigterm_during_restore_or_compile_exits_with_nothing_lost(trained, tmp_
 
 
 def test_sigterm_during_cli_startup_exits_0_saying_nothing_was_lost(tmp_path):
-    p = subprocess.Popen(
-        _cmd(str(tmp_path / "wd")), cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-    )
+    p = _popen(_cmd(str(tmp_path / "wd")))
     for line in p.stdout:
         if line.startswith("workdir:"):  # set-up done, compile next
             break
@@ -251,32 +234,19 @@ def test_sigterm_during_cli_startup_exits_0_saying_nothing_was_lost(tmp_path):
 # ----------------------------------------------------------------------------------------------- user errors
 def test_cli_user_errors_one_line_exit_2(tmp_path):
     wd = str(tmp_path / "wd")
-    r = _run(
-        _cmd(wd, "--config.num_steps=-1", "--config.checkpoint.every=-5"),
-        cwd=ROOT,
-        env=_env(),
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    r = _run(_cmd(wd, "--config.num_steps=-1", "--config.checkpoint.every=-5"), timeout=120)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "config.num_steps=-1: expected >= 1" in lines[0], r.stderr
     assert "config.checkpoint.every=-5" in lines[0]
-    r = _run(
-        _cmd(wd, "--config.num_steps=-1", "--debug"), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120
-    )
+    r = _run(_cmd(wd, "--config.num_steps=-1", "--debug"), timeout=120)
     assert r.returncode != 0 and "Traceback" in r.stderr
-    r = _run(
-        _cmd(wd, "--config.optimizer.lr_typo=1"), cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120
-    )
+    r = _run(_cmd(wd, "--config.optimizer.lr_typo=1"), timeout=120)
     assert r.returncode == 2 and "lr_typo" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_cli_nan_error_mode_message_is_last_line(tmp_path):
-    from data_fixtures import step, synthetic_dict, write_custom
-
-    nan = _quat(12)
+    nan = quat_actions(12)
     nan[4] = np.r_[np.nan, 0, 0.3, 0, 0, 0, 1, 0]
     d = write_custom("nan_error", [[step(a) for a in nan]] * 3)
     spec = {
@@ -298,10 +268,6 @@ def test_cli_nan_error_mode_message_is_last_line(tmp_path):
             f"--config.data.domains_json={json.dumps([spec])}",
             f"--config.data.tokenizer_path={synthetic_dict()['tokenizer_path']}",
         ),
-        cwd=ROOT,
-        env=_env(),
-        capture_output=True,
-        text=True,
         timeout=300,
     )
     assert r.returncode == 2, r.stderr[-3000:]
@@ -313,22 +279,18 @@ def test_cli_nan_error_mode_message_is_last_line(tmp_path):
 def test_train_on_own_dataset_from_cli_with_skip_totals(tmp_path):
     """`--config.data.domains_json` on a dataset with NaN, empty, one-step and nearly static episodes: totals at
     start-up, a loud warning, counts in the checkpoint meta and the metrics; then eval of it."""
-    from data_fixtures import step, synthetic_dict, write_custom
-
-    from xvla_jax import eval as _eval
-
-    nan = _quat(12)
+    nan = quat_actions(12)
     nan[4] = np.r_[np.nan, 0, 0.3, 0, 0, 0, 1, 0]
     eps = [
-        _quat(12),
+        quat_actions(12),
         nan,
         [],
-        _quat(1),
-        _quat(40, moving={5, 20, 30}),
-        _quat(12, x0=3.0),
-        _quat(40, moving={2}),
-        _quat(12, x0=1.0),
-        _quat(12, x0=2.0),
+        quat_actions(1),
+        quat_actions(40, moving={5, 20, 30}),
+        quat_actions(12, x0=3.0),
+        quat_actions(40, moving={2}),
+        quat_actions(12, x0=1.0),
+        quat_actions(12, x0=2.0),
     ]
     d = write_custom("own", [[step(a) for a in e] for e in eps])
     spec = {
@@ -355,10 +317,6 @@ def test_train_on_own_dataset_from_cli_with_skip_totals(tmp_path):
             "--config.eval.frames_per_episode=3",
             steps=4,
         ),
-        cwd=ROOT,
-        env=_env(),
-        capture_output=True,
-        text=True,
         timeout=600,
     )
     assert r.returncode == 0, r.stderr[-3000:]

@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import base64
+import concurrent.futures
 import io
 import json
+import subprocess
+import sys
+import threading
+import time
 import urllib.request
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from xvla_jax import serve
 from xvla_jax.serving import batching as _batching
 from xvla_jax.serving import client as _client
 from xvla_jax.serving import json_numpy as _jn
@@ -257,10 +263,6 @@ def test_oversized_body_is_a_413_and_the_server_stays_up(tiny_policy):
 
 def test_concurrent_requests_are_serialized(server, tiny_policy, monkeypatch):
     """Without batching, concurrent requests never overlap inside the policy (one compiled model, one rng stream)."""
-    import concurrent.futures
-    import threading
-    import time
-
     active, most, guard = [0], [0], threading.Lock()
     predict = tiny_policy.predict
 
@@ -284,8 +286,6 @@ def test_concurrent_requests_are_serialized(server, tiny_policy, monkeypatch):
 
 
 def test_serve_cli_writes_the_info_file_and_batches_by_default(tiny_ckpt, tmp_path, monkeypatch, capsys):
-    from xvla_jax import serve
-
     calls = []
     monkeypatch.setattr(_server, "serve", lambda app, host, port, log_level: calls.append((app, host, port)))
     info = tmp_path / "info" / "info.json"
@@ -318,8 +318,6 @@ def test_serve_cli_writes_the_info_file_and_batches_by_default(tiny_ckpt, tmp_pa
 
 
 def test_batching_flags_map_to_batch_configs_and_bad_values_exit(capsys):
-    from xvla_jax import serve
-
     def config(*flags):
         return serve.batch_config(serve.parse_args(["--checkpoint", "w", *flags]))
 
@@ -339,9 +337,6 @@ def test_batching_flags_map_to_batch_configs_and_bad_values_exit(capsys):
 
 
 def test_server_without_the_serve_extra_names_the_extra():
-    import subprocess
-    import sys
-
     code = (
         "import sys; sys.modules['fastapi'] = None\n"
         "try:\n    import xvla_jax.serving.server\nexcept ModuleNotFoundError as e:\n    print(e)\n"

@@ -7,19 +7,18 @@ import os
 
 import numpy as np
 import pytest
+import safetensors.numpy
+from flax import nnx
+
+from xvla_jax import convert, policy
+from xvla_jax.data import tokenizer
+from xvla_jax.models import config, hf_config, weights, xvla
+from xvla_jax.serving import client, server
 
 pytestmark = pytest.mark.slow  # ~30 s: compiling the Florence-2 sampler on 2 cores
 
 
 def test_converted_checkpoint_serves_libero_requests(tmp_path):
-    import safetensors.numpy
-    from flax import nnx
-
-    from xvla_jax import convert, policy
-    from xvla_jax.data import tokenizer
-    from xvla_jax.models import config, hf_config, weights, xvla
-    from xvla_jax.serving import client, server
-
     cfg = config.variant("tiny", encoder={"kind": "florence2", "size": "tiny"})
     shapes = nnx.to_pure_dict(nnx.state(xvla.abstract(cfg), nnx.Param))
     rng = np.random.default_rng(0)

@@ -11,6 +11,7 @@ import pytest
 from training_fixtures import micro_config, train_config
 
 from xvla_jax import checkpoint, train
+from xvla_jax.data import synthetic
 from xvla_jax.training import data_setup, fake_data, metrics
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -29,8 +30,6 @@ def _compile_cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def synth(tmp_path_factory):
-    from xvla_jax.data import synthetic
-
     d = str(tmp_path_factory.mktemp("synth"))
     synthetic.write_synthetic(
         d, episodes_per_domain=4, eval_episodes=2, image_size=16, domains=["synth_quat", "synth_bimanual"]

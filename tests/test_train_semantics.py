@@ -6,11 +6,13 @@ import os
 import subprocess
 import sys
 
+import data_fixtures as F
 import numpy as np
 import pytest
 from training_fixtures import micro_config, train_config
 
-from tests import data_fixtures as F
+from configs import sim_fetch
+from xvla_jax.data import tokenizer
 from xvla_jax.training import data_setup, experiment, fake_data, optimizer, run_meta
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -32,7 +34,6 @@ def test_auto_tokenizer_from_instructions_and_chunk_len_from_the_model(tmp_path)
     dcfg = _resolve(_synth_config(model=mcfg.to_dict()), str(tmp_path))
     assert dcfg.chunk_len == 6
     assert dcfg.tokenizer_path == str(tmp_path / "auto_tokenizer")
-    from xvla_jax.data import tokenizer
 
     tok = tokenizer.Tokenizer(dcfg.tokenizer_path, 8)
     ids = tok.encode("pick up the red block")
@@ -97,8 +98,6 @@ def test_config_file_outside_the_repo_runs_from_its_own_directory(tmp_path):
 
 
 def test_sim_fetch_config_builds_the_delta_auto_experiment():
-    from configs import sim_fetch
-
     c = sim_fetch.get_config("chunk=4,image=32")
     exp = experiment.from_config(c)
     mcfg = exp.model

@@ -1,4 +1,8 @@
-"""Helpers shared by the training tests: a very small model, meshes, setups and configs."""
+"""Helpers shared by the training tests: a very small model, meshes, setups and configs.
+
+Also a config file: `python -m xvla_jax.train --config tests/training_fixtures.py:steps=N,every=K` trains the
+micro model on fake data (the CLI runs of `test_reliability_slow.py`).
+"""
 
 from __future__ import annotations
 
@@ -54,3 +58,9 @@ def train_config(workdir_unused=None, **over):
         node[parts[-1]] = v
     c.lock()
     return c
+
+
+def get_config(arg: str | None = None):
+    """The CLI config: `train_config` with `steps` training steps and a checkpoint every `every` (`:steps=8,every=2`)."""
+    a = config_defaults.parse_arg(arg, steps=8, every=2)
+    return train_config(num_steps=a.steps, **{"checkpoint.every": a.every})
