@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from training_fixtures import make_setup, micro_config
 
-from xvla_jax import checkpoint, loading
-from xvla_jax.training import fake_data, lora, state, step
+from xvla_jax import checkpoint, loading, lora
+from xvla_jax.training import fake_data, state, step
 
 
 def _specs(cfg):

@@ -129,7 +129,7 @@ def base_config() -> ml_collections.ConfigDict:
         copy_domains={},  # {"<new id>": <source id>}: initialise a new domain's rows from another domain's
     )
     c.lora = dict(
-        enabled=False,  # LoRA on all linear kernels of encoder + transformer (training/lora.py)
+        enabled=False,  # LoRA on all linear kernels of encoder + transformer (lora.py)
         rank=8,
         alpha=16.0,
         adapters_only=False,  # `params` checkpoints hold adapters + fully-trained modules, not merged weights

@@ -8,7 +8,7 @@ One open of the checkpoint manager per load: the step is picked (`checkpoint.sel
 damaged newer one is skipped with a warning, and a damaged requested step names the intact ones), its meta gives
 the model config, the shapes are checked once (`checkpoint.check_shapes`, before the arrays are read) and the
 params are restored straight into their shardings. Adapters-only LoRA steps are merged with the base checkpoint
-their meta names (`training.lora.merge_adapters`): storage (`checkpoint`) knows nothing of LoRA, this module
+their meta names (`lora.merge_adapters`): storage (`checkpoint`) knows nothing of LoRA, this module
 composes the two.
 """
 
@@ -25,11 +25,11 @@ import numpy as np
 from flax import nnx
 
 from xvla_jax import checkpoint as _checkpoint
+from xvla_jax import lora as _lora
 from xvla_jax import sharding as _sharding
 from xvla_jax.data import tokenizer as _tokenizer
 from xvla_jax.models import config as _config
 from xvla_jax.models import xvla as _xvla
-from xvla_jax.training import lora as _lora
 
 
 class Placed(Protocol):

@@ -36,7 +36,6 @@ from xvla_jax.models import config as _config
 from xvla_jax.models import xvla as _xvla
 from xvla_jax.registry import Domain, Registry
 from xvla_jax.sampler import Sampler
-from xvla_jax.serving import views as _views
 
 __all__ = ["Domain", "Policy", "PolicyInputError", "UnknownDomainError", "resolve_workdir"]
 
@@ -69,9 +68,7 @@ class Policy:
                 tokenizer.vocab_size,
                 self.vocab_size,
             )
-        self.inputs = _transforms.InputTransform(
-            cfg, self.domains, tokenizer, vocab_size=self.vocab_size, views=_views.views
-        )
+        self.inputs = _transforms.InputTransform(cfg, self.domains, tokenizer, vocab_size=self.vocab_size)
         self.outputs = _transforms.OutputTransform()
         self.last_timings: dict[str, float] = {}
 

@@ -9,12 +9,19 @@ did: views decoded and bicubic-resized to the model's image size (`data.images.p
 training-only jitter), missing views as zero images with mask False, the instruction tokenized and padded to
 `text_len` (`data.tokenizer`), proprio standardized and normalized for its domain (`normalization.proprio`).
 Outputs are un-normalized and cut to the domain's real dims (`auto` mode). ImageNet normalization runs on
-device inside the model. `views` turns the accepted view containers into a list (`serving.views.views`).
+device inside the model.
+
+The views may come in any of these containers (`view_list` turns each into one list, view index → image):
+
+    [main, wrist]                   # a list or tuple, main camera first; None marks a missing view
+    main                            # one HWC array, or the encoded PNG/JPEG bytes of one image
+    np.stack([main, wrist])         # a [v, h, w, 3] stack
+    {0: main, 2: wrist}             # by view index, or by the /act field names {"image0": ..., "image2": ...}
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -30,15 +37,40 @@ from xvla_jax.models import config as _config
 from xvla_jax.registry import Domain, Registry
 
 FIELDS = ("images", "instruction", "proprio", "domain")
-ViewList = Callable[[Any, int, str], list]  # (images as sent, num_views, where) -> [image or None per view]
+
+
+def _view_index(key: Any) -> Any:
+    if isinstance(key, str) and key[:5] == "image" and key[5:].isdigit():  # the /act field names
+        return int(key[5:])
+    return key
 
 
 def view_list(images: Any, num_views: int, where: str = "") -> list:
-    """The plain container: a list or tuple of views, main camera first (None: a missing view)."""
+    """`images` in any of the containers above → a list of at most `num_views` entries (None: a missing view).
+
+    Each entry stays what it was (uint8 HWC array or encoded bytes); `images()` decodes and resizes them.
+    """
+    if isinstance(images, np.ndarray) and images.ndim == 3 or isinstance(images, (bytes, bytearray)):
+        images = [images]
+    elif isinstance(images, np.ndarray) and images.ndim == 4:
+        images = list(images)
+    elif isinstance(images, Mapping):
+        idx = {_view_index(k): img for k, img in images.items()}
+        bad = [k for k in idx if not isinstance(k, int) or isinstance(k, bool) or not 0 <= k < num_views]
+        if bad:
+            raise PolicyInputError(
+                f"{where}images: mapping keys must be view indices 0..{num_views - 1} or "
+                f"'image0'..'image{num_views - 1}', got {bad}"
+            )
+        images = [idx.get(i) for i in range(max(idx, default=-1) + 1)]
     if not isinstance(images, (list, tuple)):
-        raise PolicyInputError(f"{where}images: expected a list of uint8 HWC arrays, got {type(images).__name__}")
+        raise PolicyInputError(
+            f"{where}images: expected a list of uint8 HWC arrays (or encoded bytes), got {type(images).__name__}"
+        )
     if len(images) > num_views:
-        raise PolicyInputError(f"{where}images: {len(images)} views given, the model takes at most {num_views}")
+        raise PolicyInputError(
+            f"{where}images: {len(images)} views given, the model takes at most {num_views} (model.num_views)"
+        )
     return list(images)
 
 
@@ -114,10 +146,8 @@ class InputTransform:
         tokenizer: _tokenizer.Tokenizer,
         *,
         vocab_size: int | None = None,
-        views: ViewList = view_list,
     ):
-        self.cfg, self.registry, self.tokenizer = cfg, registry, tokenizer
-        self.vocab_size, self.views = vocab_size, views
+        self.cfg, self.registry, self.tokenizer, self.vocab_size = cfg, registry, tokenizer, vocab_size
 
     def __call__(self, observations: Sequence[Mapping[str, Any]]) -> tuple[_batch.Observation, list[Domain]]:
         cfg = self.cfg
@@ -134,7 +164,7 @@ class InputTransform:
                     f"proprio, domain (got {sorted(ob)})"
                 )
             dom = self.registry.lookup(ob["domain"])
-            imgs, mask = images(self.views(ob["images"], cfg.num_views, where), cfg.num_views, cfg.image_size, where)
+            imgs, mask = images(view_list(ob["images"], cfg.num_views, where), cfg.num_views, cfg.image_size, where)
             cols["images"].append(imgs)
             cols["image_mask"].append(mask)
             cols["text_ids"].append(text_ids(ob["instruction"], self.tokenizer, self.vocab_size, where))

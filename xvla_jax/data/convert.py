@@ -24,6 +24,8 @@ import struct
 import sys
 from collections.abc import Iterator
 
+from xvla_jax.data import lerobot_convert as _lerobot_convert
+
 
 class MissingTensorFlowError(ImportError):
     pass
@@ -137,9 +139,7 @@ def main(argv=None):
     if a.from_format == "lerobot":
         if not a.dir or not a.out:
             p.error("--from lerobot needs the dataset directory and --out DATA_DIR")
-        from xvla_jax.data import lerobot_convert
-
-        print(json.dumps(lerobot_convert.convert(a.dir, a.out, name=a.name, image_format=a.image_format)))
+        print(json.dumps(_lerobot_convert.convert(a.dir, a.out, name=a.name, image_format=a.image_format)))
         return 0
     if not a.src or not a.dst:
         p.error("--src and --dst are required (or --from lerobot DIR --out DATA_DIR)")

@@ -9,14 +9,13 @@ from __future__ import annotations
 import os
 
 from xvla_jax.data import config as _config
+from xvla_jax.data import lerobot as _lerobot
 from xvla_jax.data import rlds as _rlds
 
 
 def open_reader(spec: _config.DomainSpec, split: str | None = None):
     """The reader for `spec`'s format over `split` (default `spec.split`)."""
     if spec.format == "lerobot":
-        from xvla_jax.data import lerobot as _lerobot
-
         return _lerobot.DomainReader(spec, split)
     return _rlds.DomainReader(spec, split)
 
@@ -24,8 +23,6 @@ def open_reader(spec: _config.DomainSpec, split: str | None = None):
 def source(spec: _config.DomainSpec) -> tuple[str, list[str]]:
     """(directory for a stats cache, the data files of `spec.split` whose sizes key that cache)."""
     if spec.format == "lerobot":
-        from xvla_jax.data import lerobot as _lerobot
-
         meta = _lerobot.Meta(_lerobot.root_dir(spec))
         return os.path.join(meta.root, "meta"), meta.data_files()
     import tensorflow_datasets as tfds

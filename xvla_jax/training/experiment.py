@@ -23,11 +23,11 @@ from typing import Any
 import ml_collections
 
 from xvla_jax import config_keys
+from xvla_jax import lora as _lora
 from xvla_jax.data import config as _data_config
 from xvla_jax.models import config as _model_config
 from xvla_jax.training import config_values as _config_values
 from xvla_jax.training import ema as _ema
-from xvla_jax.training import lora as _lora
 from xvla_jax.training import optimizer as _optimizer
 
 # DataConfig fields the model owns: `DataSource.resolve_fields` sets them from the model config.

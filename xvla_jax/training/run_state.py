@@ -16,11 +16,11 @@ import jax
 from jax.sharding import Mesh
 
 from xvla_jax import loading as _loading
+from xvla_jax import lora as _lora
 from xvla_jax import sharding as _sharding
 from xvla_jax.models import config as _model_config
 from xvla_jax.training import experiment as _experiment
 from xvla_jax.training import finetune as _finetune
-from xvla_jax.training import lora as _lora
 from xvla_jax.training import state as _state
 
 ToTrainable = Callable[[Any], tuple[Any, Any]]
