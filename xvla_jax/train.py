@@ -92,16 +92,12 @@ def _parse_flags(argv):
 
 
 if __name__ == "__main__":
-    # Config files outside the repo `from configs import common` too: put the checkout's root on the path.
-    _root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    if os.path.isdir(os.path.join(_root, "configs")) and _root not in sys.path:
-        sys.path.insert(0, _root)
-
-    _configs = os.path.join(_root, "configs")
+    # --help lists the configs of a source checkout (config files import only xvla_jax, so any path works).
+    _configs = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
     _names = sorted(
         f for f in (os.listdir(_configs) if os.path.isdir(_configs) else ()) if f.endswith(".py") and f[0] != "_"
     )
-    _known = f" (in {_configs}: {', '.join(n for n in _names if n != 'common.py')})" if _names else ""
+    _known = f" (in {_configs}: {', '.join(_names)})" if _names else ""
     config_flags.DEFINE_config_file(
         "config",
         None,

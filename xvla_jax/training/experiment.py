@@ -35,7 +35,7 @@ MODEL_OWNED_DATA_FIELDS = ("image_size", "text_len", "num_views", "num_domains",
 # Keys of `config.data` that steer the run rather than the DataConfig.
 RUN_DATA_KEYS = ("domains_json", "prefetch", "num_shards")
 LORA_KEYS = ("enabled", "rank", "alpha", "adapters_only")
-# Every top-level key of a trainer config (configs/common.base_config).
+# Every top-level key of a trainer config (config_defaults.base_config).
 TOP_KEYS = (
     "model", "seed", "batch_size", "num_steps", "optimizer", "mesh", "mesh_devices", "sharding_rules",
     "activation_rules", "sharding_min_bytes", "sharding_replicate", "data", "synthetic", "fake_data", "skips",
@@ -174,7 +174,7 @@ def _json(config: Any) -> dict[str, Any]:
 
 
 def from_config(config: ml_collections.ConfigDict | Mapping[str, Any]) -> Experiment:
-    """The typed experiment of a trainer config (`configs/common.base_config` lists every key).
+    """The typed experiment of a trainer config (`config_defaults.base_config` lists every key).
 
     Raises ValueError naming the key: out-of-range values (`training.config_values`, all of them at once),
     unknown keys in any section, model-owned sizes set under `data`, and invalid model/optimizer/LoRA settings.
@@ -184,7 +184,7 @@ def from_config(config: ml_collections.ConfigDict | Mapping[str, Any]) -> Experi
     unknown, missing = sorted(set(c) - set(TOP_KEYS)), sorted(set(TOP_KEYS) - set(c))
     if unknown or missing:
         raise ValueError(
-            f"config: unknown keys {unknown}, missing keys {missing}; start from configs/common.base_config()"
+            f"config: unknown keys {unknown}, missing keys {missing}; start from xvla_jax.config_defaults.base_config()"
         )
     model = _model_config.XVLAConfig.from_dict(c["model"])
     opt = dict(c["optimizer"])
