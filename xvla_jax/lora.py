@@ -26,6 +26,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from xvla_jax import pytree
 from xvla_jax import sharding as _sharding
 
 FULL_MODULES = ("transformer.soft_prompts", "transformer.action_encoder", "transformer.action_decoder")
@@ -60,9 +61,7 @@ def _set(tree: dict, path: str, value) -> None:
 
 def targets(shapes: Any, specs: Any, cfg: LoraConfig) -> dict[str, tuple[int, int, int, int]]:
     """{kernel path: (n_lead, n_in, in_size, out_size)} of the adapted kernels."""
-    spec_by_path = {}
-    for p, s in jax.tree_util.tree_flatten_with_path(specs, is_leaf=lambda x: isinstance(x, P))[0]:
-        spec_by_path[_sharding.path_str(p)] = tuple(s)
+    spec_by_path = {k: tuple(s) for k, s in pytree.tree_paths(specs, is_leaf=lambda x: isinstance(x, P)).items()}
     out = {}
     excl = re.compile(cfg.exclude) if cfg.exclude else None
     for path, x in _flat(shapes).items():

@@ -219,9 +219,6 @@ def tree_paths(tree: Any) -> dict[str, Any]:
     return pytree.tree_paths(tree, is_leaf=_is_sharding)
 
 
-path_str = pytree.path_str  # kept for callers that spell it `sharding.path_str`
-
-
 def _is_sharding(x) -> bool:
     return isinstance(x, jax.sharding.Sharding)
 
