@@ -83,6 +83,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         grid=4,
         shift=4,
         kp_action=True,
+        minutes=0.0,
     )
     c = config_defaults.base_config()
     c.model = config_defaults.model_dict(
@@ -106,6 +107,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     )
     c.batch_size = arg.batch
     c.num_steps = arg.steps
+    c.max_minutes = arg.minutes  # > 0: stop when spent, cosine fit to it (training/budget.py); steps = upper bound
     c.optimizer.lr = arg.lr
     c.optimizer.learning_coef = 1.0  # from scratch: the encoder learns at the full LR
     c.optimizer.warmup_steps = arg.warmup

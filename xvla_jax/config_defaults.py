@@ -66,6 +66,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.seed = 0  # params init, dropout/flow noise (fold_in per step), data order
     c.batch_size = 8  # global batch; each process feeds batch_size / process_count
     c.num_steps = 100  # total optimizer steps (resume continues to this)
+    # Wall-clock budget (training/budget.py): stop cleanly (final checkpoint) when spent; a cosine schedule over
+    # num_steps is fit to it from the measured steps/s. 0 = none. Counted per invocation (a resume starts anew).
+    c.max_minutes = 0.0
 
     # Optimizer recipe (X-VLA train.py; training/optimizer.py, training/schedule.py).
     c.optimizer = dict(

@@ -11,6 +11,7 @@ from typing import Any
 # key -> (minimum, what the allowed values mean); integers unless listed in _FLOATS.
 _MINIMA: dict[str, tuple[float, str]] = {
     "num_steps": (1, ">= 1"),
+    "max_minutes": (0.0, ">= 0 (0 = no budget)"),
     "batch_size": (1, ">= 1"),
     "log_every": (1, ">= 1"),
     "mesh_devices": (0, ">= 0 (0 = all devices)"),

@@ -37,7 +37,7 @@ RUN_DATA_KEYS = ("domains_json", "prefetch", "num_shards")
 LORA_KEYS = ("enabled", "rank", "alpha", "adapters_only")
 # Every top-level key of a trainer config (config_defaults.base_config).
 TOP_KEYS = (
-    "model", "seed", "batch_size", "num_steps", "optimizer", "mesh", "mesh_devices", "sharding_rules",
+    "model", "seed", "batch_size", "num_steps", "max_minutes", "optimizer", "mesh", "mesh_devices", "sharding_rules",
     "activation_rules", "sharding_min_bytes", "sharding_replicate", "data", "synthetic", "fake_data", "skips",
     "init", "lora", "ema", "compile_cache", "log_every", "progress_bar", "tensorboard", "checkpoint", "eval",
 )  # fmt: skip
@@ -144,6 +144,7 @@ class Experiment:
     seed: int
     batch_size: int
     num_steps: int
+    max_minutes: float  # wall-clock budget of the run (training/budget.py); 0 = none
     log_every: int
     progress_bar: bool
     tensorboard: bool
@@ -210,6 +211,7 @@ def from_config(config: ml_collections.ConfigDict | Mapping[str, Any]) -> Experi
         seed=int(c["seed"]),
         batch_size=int(c["batch_size"]),
         num_steps=int(c["num_steps"]),
+        max_minutes=float(c["max_minutes"]),
         log_every=max(int(c["log_every"]), 1),
         progress_bar=bool(c["progress_bar"]),
         tensorboard=bool(c["tensorboard"]),

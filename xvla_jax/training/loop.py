@@ -10,6 +10,7 @@ SIGTERM in the loop finishes the step, saves and stops (`Preempted`); before the
 
 from __future__ import annotations
 
+import concurrent.futures
 import os
 import signal
 import sys
@@ -26,6 +27,7 @@ from xvla_jax import distributed as _distributed
 from xvla_jax import sharding as _sharding
 from xvla_jax.data import skips as _skips
 from xvla_jax.models import xvla as _xvla
+from xvla_jax.training import budget as _budget
 from xvla_jax.training import compile_cache as _compile_cache
 from xvla_jax.training import data_setup as _data_setup
 from xvla_jax.training import evaluation as _evaluation
@@ -105,9 +107,43 @@ def set_aside_damaged(mgr: _checkpoint.Manager, damaged, restored: int) -> None:
     mgr.reload()
 
 
+def start_fit(budget: _budget.Budget, exp, setup: _state.Setup, step: int, num_steps: int):
+    """Fit the LR schedule to the budget (`training/budget.py`; every process agrees on the smallest total) and
+    compile the step with it: (total, a future of (setup, train_fn, compile seconds)), in a background thread when
+    one process trains, else at once (all processes must swap at the same step)."""
+    total, rate = budget.fit_total(step, num_steps)
+    if jax.process_count() > 1:
+        total = int(np.min(multihost_utils.process_allgather(np.asarray([total], np.int64))))
+    say(
+        f"budget: {rate:.2f} steps/s over steps {budget.start_step + _budget.FIT_SKIP}-{step}, {budget.left():.0f}s "
+        f"left -> LR schedule total_steps={total} (was {setup.schedule.total_steps}); compiling the step with it"
+    )
+
+    def build():
+        t0 = time.time()
+        new = _budget.refit_setup(setup, exp.optimizer, total)
+        fn = _step.compile_train_step(new, exp.batch_size)
+        return new, fn, time.time() - t0
+
+    if _budget.COMPILE_IN_BACKGROUND and jax.process_count() == 1:  # several processes must swap at one step
+        pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+        fut = pool.submit(build)
+        pool.shutdown(wait=False)
+        return total, fut
+    done = concurrent.futures.Future()
+    done.set_result(build())
+    return total, done
+
+
 def run(exp: _experiment.Experiment, workdir: str, info: Any, guard: _startup_guard.StartupGuard) -> dict[str, Any]:
     mcfg, ev = exp.model, exp.eval
     rules = list(exp.mesh.rules)
+    # The schedule follows num_steps (no explicit total_steps) and decays: a budget re-fits it to the time.
+    sched = exp.optimizer.schedule
+    follows = sched.use_cosine_decay and not exp.config.get("optimizer", {}).get("total_steps")
+    budget = _budget.Budget.start(exp.max_minutes, fit=follows)
+    if budget.enabled:
+        say(_budget.describe(exp.max_minutes, budget.fit, exp.num_steps))
 
     # -- mesh --
     mesh = _run_state.make_mesh(exp.mesh)
@@ -209,6 +245,8 @@ def run(exp: _experiment.Experiment, workdir: str, info: Any, guard: _startup_gu
     data_wait = 0.0
     t_log, n_log = time.time(), 0
     step = start
+    budget.loop_started(start)
+    refit = None  # the future of the budget-fit step (training/budget.py)
     try:
         if do_eval and ev.every and start == 0:
             last_eval = run_eval(0)  # the baseline the validation curve starts from
@@ -221,7 +259,17 @@ def run(exp: _experiment.Experiment, workdir: str, info: Any, guard: _startup_gu
                 step += 1
                 n_log += 1
                 acc.add(step, m)
-                stop = stop_requested(preempt.flag, step, log_every)
+                budget.tick(step)
+                if budget.fit_due(step):
+                    total, refit = start_fit(budget, exp, setup, step, num_steps)
+                if refit is not None and refit.done():  # the budget-fit schedule's step is compiled: swap it in
+                    setup, train_fn, secs = refit.result()
+                    refit = None
+                    meta["schedule_total_steps"] = total
+                    say(f"budget: step {step}: now on the fitted schedule (compiled in {secs:.1f}s)")
+                preempted = stop_requested(preempt.flag, step, log_every)
+                out_of_time = stop_requested(budget.spent(), step, log_every)
+                stop = preempted or out_of_time
                 final = step == num_steps or stop
                 save_now = final or (ck.every and step % ck.every == 0)
                 if step % log_every == 0 or save_now:
@@ -251,10 +299,14 @@ def run(exp: _experiment.Experiment, workdir: str, info: Any, guard: _startup_gu
                         data_iter=it,
                         meta=dict(meta, data_skips=dict(meta["data_skips"], running=running)),
                     )
-                if do_eval and not stop and ((ev.every and step % ev.every == 0) or step == num_steps):
+                if do_eval and not preempted and ((ev.every and step % ev.every == 0) or final):
                     last_eval = run_eval(step)
                 if stop:
-                    say(f"SIGTERM: saved step {step}, exiting")
+                    say(
+                        f"SIGTERM: saved step {step}, exiting"
+                        if preempted
+                        else f"budget: max_minutes={exp.max_minutes:g} spent: saved step {step}, exiting"
+                    )
                     break
     finally:
         if pbar is not None:

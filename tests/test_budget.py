@@ -1,0 +1,89 @@
+"""`config.max_minutes` (training/budget.py): the run stops cleanly when the budget is spent, and a cosine schedule
+over num_steps is fit to the measured steps/s."""
+
+import json
+import os
+
+import jax
+import pytest
+from training_fixtures import train_config
+
+from xvla_jax import checkpoint, train
+from xvla_jax.training import budget, data_setup, experiment, schedule
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compile_cache(tmp_path_factory):
+    # the first train step is the same in both runs: compiled once (persistent cache, this module only)
+    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    yield
+    jax.config.update("jax_compilation_cache_dir", old[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
+
+
+def test_fit_steps_is_the_rate_times_the_time_left_within_num_steps():
+    assert budget.fit_steps(30, 10.0, 7.0, 1000) == 100
+    assert budget.fit_steps(30, 10.0, 7.0, 80) == 80  # num_steps stays an upper bound
+    assert budget.fit_steps(30, 10.0, -5.0, 1000) == 31  # no time left: one more step, never behind the step
+    assert budget.fit_steps(80, 10.0, 7.0, 80) == 80
+
+
+def test_negative_max_minutes_is_refused_by_name():
+    with pytest.raises(ValueError, match="max_minutes"):
+        experiment.from_config(train_config(max_minutes=-1.0))
+
+
+def test_spent_budget_saves_a_final_checkpoint_and_stops(tmp_path):
+    wd = str(tmp_path)
+    out = train.main(train_config(num_steps=1000, max_minutes=1e-6, **_COSINE), wd)
+    assert out["step"] == 1 and checkpoint.latest_step(wd) == 1
+
+
+_COSINE = {  # one train-step compile shared by both runs (same shapes and schedule until the fit)
+    "optimizer.use_cosine_decay": True,
+    "optimizer.total_steps": 0,  # the schedule follows num_steps, so the budget may re-fit it
+    "optimizer.warmup_steps": 2,
+    "checkpoint.every": 1000,
+    "log_every": 5,
+}
+
+
+class _Ticking:
+    """The trainer's data iterator with a fake clock that advances `dt` per batch (the budget's clock)."""
+
+    def __init__(self, it, clock, dt):
+        self._it, self._clock, self._dt = it, clock, dt
+
+    def __next__(self):
+        self._clock["t"] += self._dt
+        return next(self._it)
+
+    def __getattr__(self, name):
+        return getattr(self._it, name)
+
+
+def test_cosine_schedule_is_fit_to_the_measured_rate_and_the_run_ends_with_it(tmp_path, monkeypatch):
+    clock = {"t": 0.0}
+    monkeypatch.setattr(budget, "clock", lambda: clock["t"])
+    monkeypatch.setattr(budget, "FIT_SKIP", 2)
+    monkeypatch.setattr(budget, "FIT_AFTER", 10)
+    monkeypatch.setattr(budget, "FIT_SHARE", 0.0)
+    monkeypatch.setattr(budget, "COMPILE_IN_BACKGROUND", False)  # swap at the fit step (deterministic)
+    orig = data_setup.train_iterator
+    monkeypatch.setattr(data_setup, "train_iterator", lambda *a, **k: _Ticking(orig(*a, **k), clock, 0.1))
+    wd = str(tmp_path)
+    # 10 steps/s (0.1 s per batch); fit at step 10 (t = 1.0 s): 2.0 s left -> 20 more steps -> total 30
+    out = train.main(train_config(num_steps=1000, max_minutes=3.0 / 60, **_COSINE), wd)
+    assert out["step"] == 30 and checkpoint.latest_step(wd) == 30
+    rows = [json.loads(line) for line in open(os.path.join(wd, "metrics.jsonl"))]
+    last = [r for r in rows if "train/lr/core" in r][-1]
+    fitted = schedule.ScheduleConfig(lr=1e-3, warmup_steps=2, use_cosine_decay=True, total_steps=30)
+
+    def window_mean(c):  # the logged LR is the mean over the window's steps (state.step 25..29)
+        return sum(float(schedule.group_lrs(s, c)["core"]) for s in range(25, 30)) / 5
+
+    assert last["step"] == 30 and last["train/lr/core"] == pytest.approx(window_mean(fitted), rel=1e-5)
+    unfitted = schedule.ScheduleConfig(lr=1e-3, warmup_steps=2, use_cosine_decay=True, total_steps=1000)
+    assert window_mean(fitted) < 0.5 * window_mean(unfitted)  # the fit changed the LR

@@ -1,0 +1,120 @@
+"""A wall-clock budget for one training run (`config.max_minutes`): stop cleanly when it is spent, and fit the
+cosine LR schedule to it.
+
+    budget = Budget.start(exp.max_minutes, fit=schedule_follows_num_steps)   # first thing in `loop.run`
+    budget.tick(step)                 # after every step
+    if budget.fit_due(step): total = budget.fit_total(step, num_steps)      # once
+    budget.spent()                    # the loop then finishes the step, saves and stops (as on SIGTERM)
+
+The clock starts with the run: data set-up and the first compile count, as they do for the CNN baseline's
+`--minutes`. The run ends at the budget or at `num_steps`, whichever comes first.
+
+How the schedule fits: a cosine schedule is defined over steps and baked into the compiled step. Once the loop
+has run `FIT_AFTER` steps and `FIT_SHARE` of the budget, it measures its own steps/s (from step `FIT_SKIP` on:
+the first steps' one-off costs excluded) and sets the schedule's `total_steps` to the step that rate reaches when
+the budget ends. It recompiles the step with it in a background thread and swaps it in when ready; until then
+the old step runs. Its schedule differs only after the warm-up, where it is constant at the peak LR. If the
+machine then gets faster, the run reaches `total_steps` early and trains on at the final LR until the budget
+ends. If it gets slower, the budget stops the run before the cosine ends.
+
+Why not a schedule over the elapsed time fraction: the LR of a step would then depend on the machine's load, so a
+resumed or repeated run could not follow the same LR per step, and the step would need the clock as an input.
+A resumed run gets a fresh budget and fits its schedule from its own step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+from xvla_jax.training import optimizer as _optimizer
+from xvla_jax.training import state as _state
+
+FIT_SKIP = 5  # steps after the compile not timed (first-call allocations, prefetch filling)
+FIT_AFTER = 30  # at least this many steps into the loop before the fit
+FIT_SHARE = 0.05  # and at least this share of the budget spent in the loop (a rate over more than a few seconds)
+COMPILE_IN_BACKGROUND = True  # the refit step compiles while training goes on (tests: False, deterministic)
+
+clock = time.monotonic  # tests replace it
+
+
+@dataclasses.dataclass
+class Budget:
+    seconds: float  # 0 = no budget
+    fit: bool  # fit the LR schedule to the budget (a cosine schedule over num_steps)
+    t_start: float
+    start_step: int = 0
+    t_loop: float = 0.0
+    _t_skip: float | None = None
+    _fitted: bool = False
+
+    @classmethod
+    def start(cls, max_minutes: float, *, fit: bool) -> Budget:
+        return cls(seconds=60.0 * float(max_minutes), fit=bool(fit and max_minutes > 0), t_start=clock())
+
+    @property
+    def enabled(self) -> bool:
+        return self.seconds > 0
+
+    def left(self) -> float:
+        return self.t_start + self.seconds - clock()
+
+    def spent(self) -> bool:
+        return self.enabled and self.left() <= 0
+
+    def loop_started(self, step: int) -> None:
+        self.start_step, self.t_loop = step, clock()
+
+    def tick(self, step: int) -> None:
+        """After each step: starts the rate measurement `FIT_SKIP` steps into the loop."""
+        if step - self.start_step == FIT_SKIP:
+            self._t_skip = clock()
+
+    def fit_due(self, step: int) -> bool:
+        return (
+            self.fit
+            and not self._fitted
+            and self._t_skip is not None
+            and step - self.start_step >= FIT_AFTER
+            and clock() - self.t_loop >= FIT_SHARE * self.seconds
+        )
+
+    def rate(self, step: int) -> float:
+        """Steps/s since step `start_step + FIT_SKIP`."""
+        return (step - self.start_step - FIT_SKIP) / max(clock() - self._t_skip, 1e-9)
+
+    def fit_total(self, step: int, num_steps: int) -> tuple[int, float]:
+        """(the schedule's total steps, the measured steps/s): where the rate gets when the budget ends, within
+        (step, num_steps]. Marks the fit done."""
+        self._fitted = True
+        rate = self.rate(step)
+        return fit_steps(step, rate, self.left(), num_steps), rate
+
+
+def fit_steps(step: int, steps_per_s: float, seconds_left: float, num_steps: int) -> int:
+    """`step` plus the steps `steps_per_s` makes in `seconds_left`, within (step, num_steps]."""
+    more = int(max(seconds_left, 0.0) * max(steps_per_s, 0.0))
+    return max(min(step + more, num_steps), min(step + 1, num_steps))
+
+
+def refit_setup(setup: _state.Setup, opt: _optimizer.OptimizerConfig, total_steps: int) -> _state.Setup:
+    """`setup` with its schedule (and the optimizer that reads it) ending at `total_steps`; the optimizer
+    state's structure is unchanged, so the running state carries over."""
+    sched = dataclasses.replace(opt.schedule, total_steps=int(total_steps))
+    tx = _optimizer.make(dataclasses.replace(opt, schedule=sched), setup.abstract.params)
+    return dataclasses.replace(setup, schedule=sched, tx=tx)
+
+
+def describe(max_minutes: float, fit: bool, num_steps: int) -> str:
+    """The start-up line of a budgeted run."""
+    how = (
+        f"the cosine LR schedule is fit to it once {FIT_AFTER} steps and {FIT_SHARE:.0%} of it have run: "
+        f"total_steps = the step the measured steps/s reaches when it ends (the step is recompiled in the "
+        f"background)"
+        if fit
+        else "the LR schedule is unchanged (constant LR, or an explicit optimizer.total_steps)"
+    )
+    return (
+        f"budget: max_minutes={max_minutes:g} of wall clock from start-up (set-up and compile included); then "
+        f"the run finishes the step, saves and stops (or at num_steps={num_steps}); {how}"
+    )
