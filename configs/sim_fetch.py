@@ -84,6 +84,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         shift=4,
         kp_action=True,
         minutes=0.0,
+        draws=1,
     )
     c = config_defaults.base_config()
     c.model = config_defaults.model_dict(
@@ -94,6 +95,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         action_mode="auto",
         real_action_dim=4,
         encoder=_encoder(arg),
+        flow_draws=arg.draws,
         transformer={
             "hidden_size": arg.hidden,
             "depth": arg.depth,

@@ -119,6 +119,9 @@ class XVLAConfig:
     # `idx_for_delta` subtraction. Only for absolute actions whose proprio is the pose in the action's layout
     # and scale (unnormalized, or proprio/action sharing stats); off = the reference.
     residual_proprio: bool = False
+    # Training only: flow-matching (noise, t) draws per encoded observation; the loss averages them. The VL
+    # encoder runs once per sample, the action transformer once per draw (more targets per image). 1 = the reference.
+    flow_draws: int = 1
 
     def __post_init__(self):
         if not isinstance(self.encoder, Mapping):
@@ -134,6 +137,8 @@ class XVLAConfig:
             raise ValueError(f"real_action_dim={self.real_action_dim} must be in 1..{self.transformer.dim_action}")
         if self.num_views < 1:
             raise ValueError(f"num_views={self.num_views} must be >= 1")
+        if self.flow_draws < 1:
+            raise ValueError(f"model.flow_draws={self.flow_draws} must be >= 1 (1 = one draw per sample)")
         if "kind" not in self.encoder:
             raise ValueError(f"encoder config needs a 'kind' key; got {dict(self.encoder)}")
 

@@ -146,16 +146,19 @@ class XVLA(nnx.Module):
         """Flow-matching loss per sample `[b]` and a dict of per-sample loss parts."""
         obs = batch.observation
         r_t, r_noise, r_enc, r_tf = jax.random.split(rng, 4)
-        actions = batch.actions.astype(jnp.float32)
+        vl, aux, state = self.encode_observation(obs, train=train, rng=r_enc if train else None, with_state=True)
+        k = self.cfg.flow_draws  # > 1: k (noise, t) draws per encoded sample, sample-major (training/recipe option)
+        rep = (lambda x: x) if k == 1 else (lambda x: None if x is None else jnp.repeat(x, k, axis=0))
+        obs, vl, aux, state = jax.tree.map(rep, obs), rep(vl), jax.tree.map(rep, aux), rep(state)
+        actions, mask = rep(batch.actions.astype(jnp.float32)), rep(batch.action_mask)
         b = actions.shape[0]
         t = flow.stratified_time(r_t, b)
         noise = jax.random.normal(r_noise, actions.shape, jnp.float32)
         x_t = flow.interpolate(actions, noise, t)
-        vl, aux, state = self.encode_observation(obs, train=train, rng=r_enc if train else None, with_state=True)
         pred = self.denoise(obs, vl, aux, x_t, t, state=state, train=train, rng=r_tf if train else None)
-        loss, parts = action_space.loss(
-            self.cfg.action_mode, pred, actions, batch.action_mask, real_dim=self.cfg.real_action_dim
-        )
+        loss, parts = action_space.loss(self.cfg.action_mode, pred, actions, mask, real_dim=self.cfg.real_action_dim)
+        if k > 1:  # per sample: the mean over its draws
+            loss, parts = jax.tree.map(lambda x: x.reshape(-1, k, *x.shape[1:]).mean(1), (loss, parts))
         return loss, parts
 
     def sample_actions(
