@@ -35,3 +35,13 @@ def test_random_shift_is_off_by_default_and_must_be_below_the_image_size():
     assert config.DataConfig(domains=(dom,), tokenizer_path="", image_size=16).random_shift == 0
     with pytest.raises(ValueError, match="random_shift"):
         config.DataConfig(domains=(dom,), tokenizer_path="", image_size=16, random_shift=16)
+
+
+def test_every_shift_equals_edge_padding_then_cropping():
+    img = np.random.default_rng(0).integers(0, 256, (10, 7, 3), dtype=np.uint8)
+    pad = 3
+    padded = np.pad(img, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
+    for dy in range(2 * pad + 1):
+        for dx in range(2 * pad + 1):
+            out = images.shifted(img, dy - pad, dx - pad)
+            np.testing.assert_array_equal(out, padded[dy : dy + 10, dx : dx + 7], err_msg=f"offset {(dy, dx)}")
