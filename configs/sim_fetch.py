@@ -50,8 +50,9 @@ def _encoder(arg) -> dict:
             "keypoints": arg.keypoints,
             "map_grid": arg.grid,
             "keypoints_to_action": bool(arg.kp_action and arg.keypoints),  # keypoints=0: nothing to feed
+            "activation": arg.act,
             "output_dim": arg.hidden,
-            "text_depth": 1,
+            "text_depth": arg.tdepth,
             "text_heads": 2,
             "vocab_size": 256,
         }
@@ -85,6 +86,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         kp_action=True,
         minutes=0.0,
         draws=1,
+        act="gelu",
+        tdepth=1,
     )
     c = config_defaults.base_config()
     c.model = config_defaults.model_dict(

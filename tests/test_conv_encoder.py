@@ -79,6 +79,20 @@ def test_config_errors_name_the_field():
         )
 
 
+def test_relu_stem_is_nonnegative_and_unknown_activation_is_refused():
+    with pytest.raises(ValueError, match="activation"):
+        conv_encoder.config_from_dict({"activation": "swish"})
+    with nnx.use_eager_sharding(False):
+        enc = conv_encoder.Encoder(
+            conv_encoder.ConvTextConfig(channels=(8,), strides=(2,), activation="relu"),
+            image_size=16,
+            text_len=4,
+            rngs=nnx.Rngs(0),
+        )
+    f = enc.feature_map(jax.random.normal(jax.random.key(0), (2, 16, 16, 3)))
+    assert float(jnp.min(f)) == 0.0 and float(jnp.max(f)) > 0.0  # GELU would give negatives
+
+
 def test_spatial_softmax_reads_coordinates():
     logits = jnp.full((1, 4, 5, 1), -1e4).at[0, 3, 1, 0].set(0.0)  # all mass at row 3 (bottom), column 1
     xy, f = conv_encoder.spatial_softmax(logits, jnp.arange(20.0).reshape(1, 4, 5, 1))

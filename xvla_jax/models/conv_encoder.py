@@ -35,6 +35,8 @@ from flax import nnx
 from xvla_jax import config_keys
 from xvla_jax.models import layers, text_tower
 
+ACTIVATIONS = {"gelu": jax.nn.gelu, "relu": jax.nn.relu}
+
 
 @dataclasses.dataclass(frozen=True)
 class ConvTextConfig:
@@ -50,6 +52,7 @@ class ConvTextConfig:
     vocab_size: int = 256
     dropout: float = 0.0
     keypoints_to_action: bool = False  # also feed the main view's keypoint (x, y) to the action tokens (see top)
+    activation: str = "gelu"  # of the conv stem: "gelu" (tanh form) or "relu" (the CNN baseline's; cheaper on CPU)
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -64,6 +67,8 @@ class ConvTextConfig:
             raise ValueError(f"{where}: keypoints={self.keypoints}, map_grid={self.map_grid}: need >= 0, not both 0")
         if self.keypoints_to_action and not self.keypoints:
             raise ValueError(f"{where}: keypoints_to_action=True needs keypoints > 0")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"{where}: activation={self.activation!r}; expected one of {sorted(ACTIVATIONS)}")
         if self.output_dim % self.text_heads:
             raise ValueError(f"{where}: output_dim={self.output_dim} not divisible by text_heads={self.text_heads}")
 
@@ -179,9 +184,9 @@ class Encoder(text_tower.JointTextEncoder):
 
     def feature_map(self, images: jax.Array) -> jax.Array:
         """`[n h w 3]` normalized images -> conv stem features `[n h' w' c]`."""
-        x = images
+        x, act = images, ACTIVATIONS[self.cfg.activation]
         for i in range(len(self.cfg.channels)):
-            x = jax.nn.gelu(getattr(self, f"norm{i}")(getattr(self, f"conv{i}")(x)))
+            x = act(getattr(self, f"norm{i}")(getattr(self, f"conv{i}")(x)))
         return x
 
     def image_tokens(self, images: jax.Array) -> jax.Array:
