@@ -11,8 +11,11 @@ predicted = `model.transformer.num_actions`), `image` (model input size), `hidde
 `lr`, `batch`, `jitter` (color jitter), `shift` (random-shift pixels, DrQ; 0 = off), `encoder`: `conv` (default:
 `conv_text`, a conv stem with `convs` channels / `strides`, `keypoints` spatial-softmax keypoint tokens and
 `grid`² pooled feature-map tokens; `kp_action` (default on): the keypoints' (x, y) also go to the action tokens
-beside the proprio) or `patch` (the patch ViT, `patch` / `width`; it does not localize when
-trained from scratch here). EMA: `--config.ema.decay=0.995`.
+beside the proprio; `act` the stem's activation, gelu | relu; `tdepth` the joint image+text blocks, 0 = none)
+or `patch` (the patch ViT, `patch` / `width`; it does not localize when trained from scratch here). `minutes`:
+a wall-clock budget (`config.max_minutes`, set-up and compile included; the cosine schedule is fit to the
+measured steps/s, `steps` stays the upper bound). `draws`: flow-matching draws per encoded sample
+(`model.flow_draws`). EMA: `--config.ema.decay=0.995`.
 """
 
 from __future__ import annotations
