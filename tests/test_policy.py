@@ -236,3 +236,23 @@ def test_compile_cache_is_bounded_lru(tiny_ckpt, tiny_policy, monkeypatch):
     assert list(pol.sampler._compiled) == [(1, 1), (3, 1)]
     with pytest.raises(_policy.PolicyInputError, match="num_steps must be >= 1"):
         pol.compiled(0)
+
+
+def test_noise_scale_multiplies_the_reference_noise_and_zero_is_deterministic(tiny_ckpt):
+    path, model = tiny_ckpt
+    ob = observation(2)
+    half = _policy.Policy.from_checkpoint(path, noise_scale=0.5)
+    obs, _ = half.preprocess([ob])
+    tc = model.cfg.transformer
+    noise = 0.5 * jax.random.normal(jax.random.key(3), (1, tc.num_actions, tc.dim_action), jnp.float32)
+    ref = jax.jit(lambda o, n: model.sample_actions(jax.random.key(3), o, num_steps=10, noise=n))
+    want = np.asarray(ref(jax.tree.map(jnp.asarray, obs), noise))[0]
+    np.testing.assert_allclose(half.predict(ob, seed=3), want, rtol=1e-5, atol=1e-5)
+    # the per-request (keyed) path of the batching server draws the same scaled noise
+    keyed = half.sample_keyed(obs, jax.random.key(3)[None])
+    np.testing.assert_allclose(half.postprocess(keyed, half.preprocess([ob])[1])[0], want, rtol=1e-5, atol=1e-5)
+    zero = _policy.Policy.from_checkpoint(path, noise_scale=0.0)
+    np.testing.assert_array_equal(zero.predict(ob, seed=0), zero.predict(ob, seed=1))
+    assert not np.allclose(zero.predict(ob, seed=0), half.predict(ob, seed=0))
+    with pytest.raises(ValueError, match="noise_scale=-1.0"):
+        _policy.Policy.from_checkpoint(path, noise_scale=-1.0)

@@ -55,9 +55,10 @@ class Policy:
         *,
         mesh: jax.sharding.Mesh | None = None,
         seed: int = 0,
+        noise_scale: float = 1.0,
     ):
         self.cfg, self.meta, self.tokenizer, self.mesh = cfg, dict(meta), tokenizer, mesh
-        self.sampler = Sampler(graphdef, params, cfg, mesh=mesh)
+        self.sampler = Sampler(graphdef, params, cfg, mesh=mesh, noise_scale=noise_scale)
         self._rng = jax.random.key(seed)
         self.domains = Registry.from_meta(self.meta, cfg)
         self.vocab_size = _transforms.vocab_rows(params)
@@ -83,6 +84,7 @@ class Policy:
         dtype: str | None = None,
         tokenizer: str | None = None,
         seed: int = 0,
+        noise_scale: float = 1.0,
     ) -> Policy:
         """Restore `<workdir>/checkpoints/<step>` (default: the newest step that restores; see `loading.load`).
 
@@ -90,21 +92,35 @@ class Policy:
           mesh: place the params by the default logical rules on this mesh (default: the first device).
           dtype: "float32" / "bfloat16" compute dtype (bfloat16 also stores the params in bf16); None: as trained.
           tokenizer: tokenizer path overriding meta["tokenizer"] (needed when the checkpoint has none).
+          noise_scale: the sampler's noise multiplier (1 = the reference; 0 = deterministic; `Sampler`).
         """
         loaded = _loading.load(path, step, mesh=mesh, dtype=dtype)
         where = "mesh " + str(dict(mesh.shape)) if mesh is not None else jax.devices()[0]
         log.info("policy: restored %s step %s (%s, %s)", loaded.workdir, loaded.step, loaded.cfg.dtype, where)
         return cls(
-            loaded.cfg, loaded.graphdef, loaded.state, loaded.meta, loaded.tokenizer(tokenizer), mesh=mesh, seed=seed
+            loaded.cfg,
+            loaded.graphdef,
+            loaded.state,
+            loaded.meta,
+            loaded.tokenizer(tokenizer),
+            mesh=mesh,
+            seed=seed,
+            noise_scale=noise_scale,
         )
 
     @classmethod
     def from_model(
-        cls, model: _xvla.XVLA, meta: Mapping[str, Any], tokenizer: _tokenizer.Tokenizer, *, seed: int = 0
+        cls,
+        model: _xvla.XVLA,
+        meta: Mapping[str, Any],
+        tokenizer: _tokenizer.Tokenizer,
+        *,
+        seed: int = 0,
+        noise_scale: float = 1.0,
     ) -> Policy:
         """Wrap an in-memory model (tests, notebooks); `meta` as in a checkpoint (only "domains" is read)."""
         graphdef, params = nnx.split(model, nnx.Param)
-        return cls(model.cfg, graphdef, params, meta, tokenizer, seed=seed)
+        return cls(model.cfg, graphdef, params, meta, tokenizer, seed=seed, noise_scale=noise_scale)
 
     def domain(self, domain: str | int) -> Domain:
         """Registry entry by name or id; `UnknownDomainError` lists the known ones."""

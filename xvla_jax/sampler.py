@@ -32,28 +32,47 @@ log = logging.getLogger(__name__)
 MAX_COMPILED = 16  # cached (num_steps, batch_size) executables; older ones are dropped and recompiled on demand
 
 
-def _sample(graphdef, params, rng, obs: _batch.Observation, *, num_steps: int) -> jax.Array:
+def _sample(graphdef, params, rng, obs: _batch.Observation, *, num_steps: int, noise_scale: float) -> jax.Array:
     model = nnx.merge(graphdef, params)
-    return model.sample_actions(rng, obs, num_steps=num_steps)
+    if noise_scale == 1.0:  # the reference sampler, bit for bit
+        return model.sample_actions(rng, obs, num_steps=num_steps)
+    tc = model.cfg.transformer
+    noise = noise_scale * jax.random.normal(rng, (obs.batch_size, tc.num_actions, tc.dim_action), jnp.float32)
+    return model.sample_actions(rng, obs, num_steps=num_steps, noise=noise)
 
 
-def _sample_keyed(graphdef, params, keys, obs: _batch.Observation, *, num_steps: int) -> jax.Array:
+def _sample_keyed(graphdef, params, keys, obs: _batch.Observation, *, num_steps: int, noise_scale: float) -> jax.Array:
     """Per-sample noise: sample i draws exactly what a batch-1 `_sample` with rng `keys[i]` draws."""
     model = nnx.merge(graphdef, params)
     tc = model.cfg.transformer
     noise = jax.vmap(lambda k: jax.random.normal(k, (1, tc.num_actions, tc.dim_action), jnp.float32)[0])(keys)
-    return model.sample_actions(keys[0], obs, num_steps=num_steps, noise=noise)
+    return model.sample_actions(keys[0], obs, num_steps=num_steps, noise=noise_scale * noise)
 
 
 class Sampler:
     """Params + the cache of compiled sampling executables; see the module docstring. Not thread-safe."""
 
-    def __init__(self, graphdef, params, cfg: _config.XVLAConfig, *, mesh: jax.sharding.Mesh | None = None):
-        self.cfg, self.params = cfg, params
+    def __init__(
+        self,
+        graphdef,
+        params,
+        cfg: _config.XVLAConfig,
+        *,
+        mesh: jax.sharding.Mesh | None = None,
+        noise_scale: float = 1.0,
+    ):
+        """`noise_scale` multiplies the sampler's Gaussian noise: 1 = the reference; 0 = deterministic (the chunk
+        the flow integrates to from the prior's mean), which can suit unimodal demonstrations."""
+        if not (noise_scale >= 0.0 and np.isfinite(noise_scale)):
+            raise ValueError(f"noise_scale={noise_scale!r}: expected a finite number >= 0 (1 = the reference)")
+        self.cfg, self.params, self.noise_scale = cfg, params, float(noise_scale)
         # (num_steps, batch_size[, "keyed"]) → compiled sampler, least recently used first
         self._compiled: collections.OrderedDict[tuple, Any] = collections.OrderedDict()
-        self._jitted = jax.jit(functools.partial(_sample, graphdef), static_argnames=("num_steps",))
-        self._jitted_keyed = jax.jit(functools.partial(_sample_keyed, graphdef), static_argnames=("num_steps",))
+        scaled = dict(noise_scale=self.noise_scale)
+        self._jitted = jax.jit(functools.partial(_sample, graphdef, **scaled), static_argnames=("num_steps",))
+        self._jitted_keyed = jax.jit(
+            functools.partial(_sample_keyed, graphdef, **scaled), static_argnames=("num_steps",)
+        )
         self.in_sharding = (
             _sharding.replicated(mesh) if mesh is not None else jax.sharding.SingleDeviceSharding(jax.devices()[0])
         )

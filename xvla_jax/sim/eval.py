@@ -266,14 +266,18 @@ def main(argv=None) -> dict:
     p.add_argument("--domain", default=None, help="domain name or id (default: the checkpoint's lowest id)")
     p.add_argument("--gifs", type=int, default=2, help="episodes per task written as GIFs (0: none)")
     p.add_argument("--seed", type=int, default=0, help="policy noise seed")
+    p.add_argument(
+        "--noise-scale", type=float, default=1.0, help="sampler noise multiplier (1 = the reference, 0 = deterministic)"
+    )
     p.add_argument("--json", action="store_true", help="print the result as a JSON last line")
     a = p.parse_args(argv)
     from xvla_jax import policy as _policy
 
-    pol = _policy.Policy.from_checkpoint(a.workdir, a.step, seed=a.seed)
+    pol = _policy.Policy.from_checkpoint(a.workdir, a.step, seed=a.seed, noise_scale=a.noise_scale)
     step = pol.meta.get("step")
     actor = PolicyActor(pol, a.domain, num_steps=a.num_steps, batch_size=a.episodes)
     tag = f"step_{step}" + (f"_{a.executor}" if a.executor != "none" else "")
+    tag += f"_noise{a.noise_scale:g}" if a.noise_scale != 1.0 else ""
     gif_dir = os.path.join(os.path.abspath(a.workdir), "sim_eval", tag) if a.gifs > 0 else None
     res = run_episodes(
         actor,
@@ -286,12 +290,12 @@ def main(argv=None) -> dict:
         gif_dir=gif_dir,
         gifs=a.gifs,
     )
-    res["step"] = step
+    res["step"], res["noise_scale"] = step, a.noise_scale
     for k, v in res["success"].items():
         print(f"step {step} success {k}: {v:.3f}")
     print(
         f"step {step} success mean: {res['mean']:.3f} ({a.episodes} episodes per task, exec {a.exec_steps}, "
-        f"executor {a.executor})"
+        f"executor {a.executor}, noise scale {a.noise_scale:g})"
     )
     if gif_dir:
         print(f"GIFs: {gif_dir}")
