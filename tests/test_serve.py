@@ -301,11 +301,14 @@ def test_serve_cli_writes_the_info_file_and_batches_by_default(tiny_ckpt, tmp_pa
                 str(info),
                 "--log-level",
                 "warning",
+                "--noise-scale",
+                "0.5",
             ]
         )
         == 0
     )
     ((app, host, port),) = calls
+    assert app.state.batcher.policy.sampler.noise_scale == 0.5
     assert (host, port) == ("127.0.0.1", 8123)
     assert json.loads(info.read_text()) == {"host": "127.0.0.1", "port": 8123}
     assert {r.path for r in app.routes} >= {"/act", "/health", "/metadata"}

@@ -36,6 +36,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default=None, help="compute dtype (default: as trained)")
     p.add_argument("--tokenizer", default=None, help="tokenizer path overriding the checkpoint's")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling noise stream")
+    p.add_argument(
+        "--noise-scale", type=float, default=1.0, help="sampler noise multiplier (1 = the reference, 0 = deterministic)"
+    )
     p.add_argument("--warmup-steps", type=int, nargs="*", default=[10], help="step counts compiled at start-up")
     p.add_argument("--max-steps", type=int, default=100, help="largest accepted `steps`")
     p.add_argument(
@@ -105,7 +108,14 @@ def main(argv=None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    pol = load_policy(args.checkpoint, args.step, dtype=args.dtype, tokenizer=args.tokenizer, seed=args.seed)
+    pol = load_policy(
+        args.checkpoint,
+        args.step,
+        dtype=args.dtype,
+        tokenizer=args.tokenizer,
+        seed=args.seed,
+        noise_scale=args.noise_scale,
+    )
     limits = _server.Limits(max_steps=args.max_steps)
     batching = batch_config(args)
     print(f"xvla_jax.serve: {describe_batching(batching)}", file=sys.stderr, flush=True)
