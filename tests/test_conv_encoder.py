@@ -93,6 +93,17 @@ def test_relu_stem_is_nonnegative_and_unknown_activation_is_refused():
     assert float(jnp.min(f)) == 0.0 and float(jnp.max(f)) > 0.0  # GELU would give negatives
 
 
+def test_text_depth_zero_has_no_text_blocks_and_no_empty_params():
+    # zero-size stacked blocks cannot be checkpointed (Orbax: "Cannot save arrays with zero size")
+    model = xvla.abstract(_model_cfg(text_depth=0))
+    leaves = jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.Param).to_pure_dict())
+    assert all(int(np.prod(v.shape)) > 0 for _, v in leaves)
+    assert not any("'text'" in jax.tree_util.keystr(k) for k, _ in leaves)
+    obs = fake_data.make_batch(_model_cfg(text_depth=0), 1).observation
+    vl, _ = nnx.eval_shape(lambda m: m.encode_observation(obs), model)
+    assert vl.shape[1] == conv_encoder.tokens_per_image(model.encoder.cfg, 16) + 8
+
+
 def test_spatial_softmax_reads_coordinates():
     logits = jnp.full((1, 4, 5, 1), -1e4).at[0, 3, 1, 0].set(0.0)  # all mass at row 3 (bottom), column 1
     xy, f = conv_encoder.spatial_softmax(logits, jnp.arange(20.0).reshape(1, 4, 5, 1))

@@ -28,10 +28,15 @@ class JointTextEncoder(nnx.Module):
         normal = nnx.initializers.normal(0.02)
         self.token_embed = layers.param(rngs, normal, (vocab_size, d), ("vocab", "embed"))
         self.text_pos = layers.param(rngs, normal, (self.tokens_per_image + text_len, d), (None, "embed"))
-        self.text = layers.StackedBlocks(
-            lambda r: layers.PreLNBlock(d, heads, 4 * d, dropout_rate=dropout, dtype=dtype, rngs=r),
-            depth,
-            rngs=rngs,
+        # depth 0: no blocks (the action transformer attends to the unmixed tokens); zero-size stacks cannot be saved
+        self.text = (
+            layers.StackedBlocks(
+                lambda r: layers.PreLNBlock(d, heads, 4 * d, dropout_rate=dropout, dtype=dtype, rngs=r),
+                depth,
+                rngs=rngs,
+            )
+            if depth
+            else None
         )
         self.text_norm = layers.LayerNorm(d, dtype=dtype, rngs=rngs)
 
@@ -39,7 +44,7 @@ class JointTextEncoder(nnx.Module):
         """Main-view tokens `[b n d]` + text ids `[b l]` → `[b n+l d]` VL tokens."""
         txt = jnp.take(self.token_embed[...], text_ids, axis=0).astype(self.dtype)
         x = jnp.concatenate([image_tokens, txt], axis=1) + self.text_pos[...].astype(self.dtype)
-        return self.text_norm(self.text(x, train=train, rng=rng))
+        return self.text_norm(x if self.text is None else self.text(x, train=train, rng=rng))
 
     def encode_aux(self, aux_images, aux_mask, *, train: bool = False, rng=None) -> jax.Array:
         """Aux views `[b v h w 3]` → their image tokens side by side `[b v*n d]` (no text)."""
