@@ -11,11 +11,11 @@ predicted = `model.transformer.num_actions`), `image` (model input size), `hidde
 `lr`, `batch`, `jitter` (color jitter), `shift` (random-shift pixels, DrQ; 0 = off), `encoder`: `conv` (default:
 `conv_text`, a conv stem with `convs` channels / `strides`, `keypoints` spatial-softmax keypoint tokens and
 `grid`² pooled feature-map tokens; `kp_action` (default on): the keypoints' (x, y) also go to the action tokens
-beside the proprio; `act` the stem's activation, gelu | relu; `tdepth` the joint image+text blocks, 0 = none)
-or `patch` (the patch ViT, `patch` / `width`; it does not localize when trained from scratch here). `minutes`:
-a wall-clock budget (`config.max_minutes`, set-up and compile included; the cosine schedule is fit to the
-measured steps/s, `steps` stays the upper bound). `draws`: flow-matching draws per encoded sample
-(`model.flow_draws`). EMA: `--config.ema.decay=0.995`.
+beside the proprio; `act` the stem's activation, relu (default) | gelu; `tdepth` the joint image+text blocks,
+default 0 = none) or `patch` (the patch ViT, `patch` / `width`; it does not localize when trained from scratch
+here). `minutes` (default 12): a wall-clock budget (`config.max_minutes`, set-up and compile included; the
+cosine schedule is fit to the measured steps/s; `steps` stays the upper bound; `minutes=0` trains `steps`).
+`draws`: flow-matching draws per encoded sample (`model.flow_draws`). EMA: `--config.ema.decay=0.995`.
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     arg = config_defaults.parse_arg(
         arg,
         data="",
-        steps=1200,
+        steps=100000,  # an upper bound: `minutes` ends the run
         chunk=8,
         image=64,
         hidden=64,
@@ -76,8 +76,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         heads=2,
         patch=16,
         width=64,
-        lr=1e-3,
-        batch=32,
+        lr=2e-3,
+        batch=64,
         jitter=False,
         warmup=100,
         encoder="conv",
@@ -87,10 +87,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         grid=4,
         shift=4,
         kp_action=True,
-        minutes=0.0,
+        minutes=12.0,  # the wall-clock budget (0 = train `steps`)
         draws=1,
-        act="gelu",
-        tdepth=1,
+        act="relu",
+        tdepth=0,
     )
     c = config_defaults.base_config()
     c.model = config_defaults.model_dict(
