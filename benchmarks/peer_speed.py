@@ -93,7 +93,7 @@ class Ours:
         self.flops = float(cost.get("flops", 0.0))
         self.batch = step.put_batch(self.s, host_batch(cfg, batch))
         self._samplers = {}
-        self.step()  # warm-up
+        # no warm-up step here: the caller first drops its host copy of the params (0.9B: 3.5 GB of 24)
 
     def step(self):
         import jax
@@ -193,6 +193,8 @@ def compare(
         gc.collect()
     ours = Ours(cfg, params, batch)
     del params
+    gc.collect()
+    ours.step()  # warm-up
     ours_flops, ours_compile = ours.flops, ours.compile_s
     sides = {"ours": ours}
     if alternate:
