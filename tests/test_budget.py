@@ -4,9 +4,8 @@ over num_steps is fit to the measured steps/s."""
 import json
 import os
 
-import jax
 import pytest
-from training_fixtures import train_config
+from training_fixtures import persistent_compile_cache, train_config
 
 from xvla_jax import checkpoint, train
 from xvla_jax.training import budget, data_setup, experiment, schedule
@@ -15,12 +14,8 @@ from xvla_jax.training import budget, data_setup, experiment, schedule
 @pytest.fixture(scope="module", autouse=True)
 def _compile_cache(tmp_path_factory):
     # the first train step is the same in both runs: compiled once (persistent cache, this module only)
-    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-    yield
-    jax.config.update("jax_compilation_cache_dir", old[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
+    with persistent_compile_cache(tmp_path_factory.mktemp("jax_cache")):
+        yield
 
 
 def test_fit_steps_is_the_rate_times_the_time_left_within_num_steps():

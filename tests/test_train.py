@@ -8,7 +8,7 @@ import sys
 import jax
 import numpy as np
 import pytest
-from training_fixtures import micro_config, train_config
+from training_fixtures import micro_config, persistent_compile_cache, train_config
 
 from xvla_jax import checkpoint, train
 from xvla_jax.data import synthetic
@@ -20,12 +20,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.fixture(scope="module", autouse=True)
 def _compile_cache(tmp_path_factory):
     # identical train steps across main() calls are compiled once (persistent cache, this module only)
-    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
-    yield
-    jax.config.update("jax_compilation_cache_dir", old[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
+    with persistent_compile_cache(tmp_path_factory.mktemp("jax_cache")):
+        yield
 
 
 @pytest.fixture(scope="module")

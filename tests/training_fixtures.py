@@ -6,6 +6,8 @@ micro model on fake data (the CLI runs of `test_reliability_slow.py`).
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 
 from xvla_jax import config_defaults, sharding
@@ -64,3 +66,16 @@ def get_config(arg: str | None = None):
     """The CLI config: `train_config` with `steps` training steps and a checkpoint every `every` (`:steps=8,every=2`)."""
     a = config_defaults.parse_arg(arg, steps=8, every=2)
     return train_config(num_steps=a.steps, **{"checkpoint.every": a.every})
+
+
+@contextlib.contextmanager
+def persistent_compile_cache(path):
+    """A persistent compilation cache in `path` for the block (identical train steps compile once), then the old one."""
+    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old[0])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
