@@ -34,9 +34,8 @@ MAX_COMPILED = 16  # cached (num_steps, batch_size) executables; older ones are 
 
 def _sample(graphdef, params, rng, obs: _batch.Observation, *, num_steps: int, noise_scale: float) -> jax.Array:
     model = nnx.merge(graphdef, params)
-    if noise_scale == 1.0:  # the reference sampler, bit for bit
-        return model.sample_actions(rng, obs, num_steps=num_steps)
     tc = model.cfg.transformer
+    # the draw `sample_actions` makes itself from `rng`; scale 1 is the reference sampler bit for bit
     noise = noise_scale * jax.random.normal(rng, (obs.batch_size, tc.num_actions, tc.dim_action), jnp.float32)
     return model.sample_actions(rng, obs, num_steps=num_steps, noise=noise)
 
