@@ -49,10 +49,11 @@ class _Ticking:
     """The trainer's data iterator with a fake clock that advances `dt` per batch (the budget's clock)."""
 
     def __init__(self, it, clock, dt):
-        self._it, self._clock, self._dt = it, clock, dt
+        self._it, self._clock, self._dt, self._n = it, clock, dt, 0
 
     def __next__(self):
-        self._clock["t"] += self._dt
+        self._n += 1
+        self._clock["t"] += self._dt(self._n) if callable(self._dt) else self._dt
         return next(self._it)
 
     def __getattr__(self, name):
@@ -64,7 +65,7 @@ def test_cosine_schedule_is_fit_to_the_measured_rate_and_the_run_ends_with_it(tm
     monkeypatch.setattr(budget, "clock", lambda: clock["t"])
     monkeypatch.setattr(budget, "FIT_SKIP", 2)
     monkeypatch.setattr(budget, "FIT_AFTER", 10)
-    monkeypatch.setattr(budget, "FIT_SHARE", 0.0)
+    monkeypatch.setattr(budget, "FIT_SHARES", (0.0, 0.2))  # the second fit: same rate, total kept
     monkeypatch.setattr(budget, "COMPILE_IN_BACKGROUND", False)  # swap at the fit step (deterministic)
     orig = data_setup.train_iterator
     monkeypatch.setattr(data_setup, "train_iterator", lambda *a, **k: _Ticking(orig(*a, **k), clock, 0.1))
@@ -82,3 +83,33 @@ def test_cosine_schedule_is_fit_to_the_measured_rate_and_the_run_ends_with_it(tm
     assert last["step"] == 30 and last["train/lr/core"] == pytest.approx(window_mean(fitted), rel=1e-5)
     unfitted = schedule.ScheduleConfig(lr=1e-3, warmup_steps=2, use_cosine_decay=True, total_steps=1000)
     assert window_mean(fitted) < 0.5 * window_mean(unfitted)  # the fit changed the LR
+
+
+def test_a_later_fit_follows_a_change_of_speed(tmp_path, monkeypatch):
+    clock = {"t": 0.0}
+    monkeypatch.setattr(budget, "clock", lambda: clock["t"])
+    monkeypatch.setattr(budget, "FIT_SKIP", 2)
+    monkeypatch.setattr(budget, "FIT_AFTER", 10)
+    monkeypatch.setattr(budget, "FIT_SHARES", (0.0, 0.5))
+    monkeypatch.setattr(budget, "COMPILE_IN_BACKGROUND", False)
+    orig = data_setup.train_iterator
+    # 1/8 s per batch for the first 10 batches, then twice as fast (the other jobs on the machine ended); binary
+    # fractions, so the fake clock adds up exactly
+    dt = lambda n: 0.125 if n <= 10 else 0.0625
+    monkeypatch.setattr(data_setup, "train_iterator", lambda *a, **k: _Ticking(orig(*a, **k), clock, dt))
+    wd = str(tmp_path)
+    # fit 1 at step 10 (t = 1.25): 8 steps/s, 2.75 s left -> total 32; fit 2 at step 22 (t = 2.0, half the
+    # budget): 16 steps/s since step 10, 2.0 s left -> total 54, and the run ends there with the budget
+    out = train.main(train_config(num_steps=1000, max_minutes=4.0 / 60, **_COSINE), wd)
+    assert out["step"] == 54 and checkpoint.latest_step(wd) == 54
+    rows = [json.loads(line) for line in open(os.path.join(wd, "metrics.jsonl"))]
+    last = [r for r in rows if "train/lr/core" in r][-1]
+    refit = schedule.ScheduleConfig(lr=1e-3, warmup_steps=2, use_cosine_decay=True, total_steps=54)
+    mean = sum(float(schedule.group_lrs(s, refit)["core"]) for s in range(50, 54)) / 4  # the window 51..54
+    assert last["step"] == 54 and last["train/lr/core"] == pytest.approx(mean, rel=1e-5)
+
+
+def test_refit_tolerance():
+    assert budget.worth_refit(True, 1000, 1000)  # the first fit always applies
+    assert not budget.worth_refit(False, 1000, 1080)
+    assert budget.worth_refit(False, 1000, 1200) and budget.worth_refit(False, 1000, 700)

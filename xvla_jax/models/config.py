@@ -122,6 +122,11 @@ class XVLAConfig:
     # Training only: flow-matching (noise, t) draws per encoded observation; the loss averages them. The VL
     # encoder runs once per sample, the action transformer once per draw (more targets per image). 1 = the reference.
     flow_draws: int = 1
+    # Training only: shift the flow times toward the noise end, t' = s·t / (1 + (s − 1)·t) (the timestep shift of
+    # Esser et al. 2024, "Scaling Rectified Flow Transformers"), applied to the stratified draws. s > 1 spends more
+    # of each batch where x_t carries little of the chunk, i.e. where the prediction must come from the
+    # observation. 1 = the reference.
+    flow_time_shift: float = 1.0
 
     def __post_init__(self):
         if not isinstance(self.encoder, Mapping):
@@ -139,6 +144,8 @@ class XVLAConfig:
             raise ValueError(f"num_views={self.num_views} must be >= 1")
         if self.flow_draws < 1:
             raise ValueError(f"model.flow_draws={self.flow_draws} must be >= 1 (1 = one draw per sample)")
+        if not self.flow_time_shift > 0:
+            raise ValueError(f"model.flow_time_shift={self.flow_time_shift} must be > 0 (1 = the reference's times)")
         if "kind" not in self.encoder:
             raise ValueError(f"encoder config needs a 'kind' key; got {dict(self.encoder)}")
 

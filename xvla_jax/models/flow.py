@@ -3,6 +3,7 @@
 - Interpolation `x_t = t·ε + (1−t)·A`: t = 1 is noise, t = 0 data (paper: `(1−t)A⁰ + tA`, t = 1 data).
 - The network predicts the clean chunk Â (x0-prediction) and is trained against A (paper: velocity A − A⁰).
 - t is stratified: one u ~ U(0, 1) per batch, `t_i = (u + i/b) mod (1 − 1e-5)` (paper: t ~ U(0, 1)).
+  (Our option `model.flow_time_shift` maps those through `shift_time`; off by default.)
 - Sampler: one x1 ~ N(0, I), Â = 0; for i = steps..1: t = i/steps, x_t = t·x1 + (1−t)·Â, Â = f(x_t, t).
   The same x1 is reused at every step (a re-interpolation, not an Euler step on a re-estimated noise).
 """
@@ -21,6 +22,13 @@ def stratified_time(rng: jax.Array, batch_size: int) -> jax.Array:
     """`[b]` flow times covering [0, 1) evenly with one shared random offset."""
     u = jax.random.uniform(rng, ())
     return jnp.mod(u + jnp.arange(batch_size, dtype=jnp.float32) / batch_size, T_MAX)
+
+
+def shift_time(t: jax.Array, shift: float) -> jax.Array:
+    """Monotone map of [0, 1] onto itself, t' = s·t / (1 + (s − 1)·t); s > 1 moves times toward 1 (noise)."""
+    if shift == 1.0:
+        return t
+    return shift * t / (1.0 + (shift - 1.0) * t)
 
 
 def interpolate(actions: jax.Array, noise: jax.Array, t: jax.Array) -> jax.Array:

@@ -152,7 +152,7 @@ class XVLA(nnx.Module):
         obs, vl, aux, state = jax.tree.map(rep, obs), rep(vl), jax.tree.map(rep, aux), rep(state)
         actions, mask = rep(batch.actions.astype(jnp.float32)), rep(batch.action_mask)
         b = actions.shape[0]
-        t = flow.stratified_time(r_t, b)
+        t = flow.shift_time(flow.stratified_time(r_t, b), self.cfg.flow_time_shift)
         noise = jax.random.normal(r_noise, actions.shape, jnp.float32)
         x_t = flow.interpolate(actions, noise, t)
         pred = self.denoise(obs, vl, aux, x_t, t, state=state, train=train, rng=r_tf if train else None)

@@ -110,14 +110,18 @@ def set_aside_damaged(mgr: _checkpoint.Manager, damaged, restored: int) -> None:
 def start_fit(budget: _budget.Budget, exp, setup: _state.Setup, step: int, num_steps: int):
     """Fit the LR schedule to the budget (`training/budget.py`; every process agrees on the smallest total) and
     compile the step with it: (total, a future of (setup, train_fn, compile seconds)), in a background thread when
-    one process trains, else at once (all processes must swap at the same step)."""
+    one process trains, else at once (all processes must swap at the same step). A later fit that moves the
+    total by less than `REFIT_TOLERANCE` keeps the running step: (total, None)."""
+    first = budget.first_fit
     total, rate = budget.fit_total(step, num_steps)
     if jax.process_count() > 1:
         total = int(np.min(multihost_utils.process_allgather(np.asarray([total], np.int64))))
-    say(
-        f"budget: {rate:.2f} steps/s over steps {budget.start_step + _budget.FIT_SKIP}-{step}, {budget.left():.0f}s "
-        f"left -> LR schedule total_steps={total} (was {setup.schedule.total_steps}); compiling the step with it"
-    )
+    old = setup.schedule.total_steps
+    head = f"budget: {rate:.2f} steps/s over the steps to {step}, {budget.left():.0f}s left -> LR schedule total_steps={total}"
+    if not _budget.worth_refit(first, old, total):
+        say(f"{head} (now {old}: within {_budget.REFIT_TOLERANCE:.0%}, kept)")
+        return old, None
+    say(f"{head} (was {old}); compiling the step with it")
 
     def build():
         t0 = time.time()
@@ -260,7 +264,7 @@ def run(exp: _experiment.Experiment, workdir: str, info: Any, guard: _startup_gu
                 n_log += 1
                 acc.add(step, m)
                 budget.tick(step)
-                if budget.fit_due(step):
+                if refit is None and budget.fit_due(step):  # not while a refit compiles
                     total, refit = start_fit(budget, exp, setup, step, num_steps)
                 if refit is not None and refit.done():  # the budget-fit schedule's step is compiled: swap it in
                     setup, train_fn, secs = refit.result()
