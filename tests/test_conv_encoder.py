@@ -9,7 +9,7 @@ from flax import nnx
 
 from xvla_jax import sharding
 from xvla_jax.models import config as _config
-from xvla_jax.models import conv_encoder, encoders, xvla
+from xvla_jax.models import conv_encoder, encoders, layers, xvla
 from xvla_jax.training import fake_data
 
 ENC = {"kind": "conv_text", "channels": (8, 16), "strides": (2, 2), "keypoints": 4, "map_grid": 2, "output_dim": 32}
@@ -140,3 +140,42 @@ def test_learns_where_a_dot_is():
     for _ in range(100):
         last = float(step(models, opt))
     assert last < 0.1 * float(jnp.var(target)) and last < first / 10, (first, last)
+
+
+@pytest.mark.parametrize(("size", "kernel", "stride"), [(16, 3, 2), (15, 3, 2), (9, 3, 1), (12, 5, 3)])
+def test_conv_im2col_and_xla_give_the_same_values_and_gradients(size, kernel, stride):
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(2, size, size, 3)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(kernel, kernel, 3, 5)) * 0.3, jnp.float32)
+    ct = jnp.asarray(rng.normal(size=(2, -(-size // stride), -(-size // stride), 5)), jnp.float32)
+
+    def run(impl):
+        f = lambda x, k: conv_encoder.conv2d(x, k, stride, impl)
+        return jax.jit(f)(x, k), jax.jit(jax.grad(lambda x, k: jnp.sum(f(x, k) * ct), argnums=(0, 1)))(x, k)
+
+    (y_col, g_col), (y_xla, g_xla) = run("im2col"), run("xla")
+    assert y_col.shape == y_xla.shape == ct.shape
+    np.testing.assert_allclose(np.asarray(y_col), np.asarray(y_xla), rtol=1e-5, atol=1e-5)
+    for a, b in zip(g_col, g_xla):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="conv2d impl"):
+        conv_encoder.conv2d(x, k, stride, "fft")
+
+
+def test_group_norm_matches_the_textbook_formula_and_its_autodiff():
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(2, 6, 5, 8)) * 3 + 1, jnp.float32)
+    scale, bias = (jnp.asarray(rng.normal(size=(8,)), jnp.float32) for _ in range(2))
+    ct = jnp.asarray(rng.normal(size=x.shape), jnp.float32)
+
+    def textbook(x, scale, bias):  # statistics over (h, w, the 2 channels of each of 4 groups)
+        g = x.reshape(2, 6, 5, 4, 2)
+        mean = jnp.mean(g, axis=(1, 2, 4), keepdims=True)
+        var = jnp.mean(jnp.square(g - mean), axis=(1, 2, 4), keepdims=True)
+        return ((g - mean) / jnp.sqrt(var + 1e-5)).reshape(x.shape) * scale + bias
+
+    ours = lambda x, s, b: layers.group_norm(x, s, b, 4, 1e-5)
+    np.testing.assert_allclose(np.asarray(ours(x, scale, bias)), np.asarray(textbook(x, scale, bias)), atol=2e-6)
+    grads = [jax.grad(lambda *a, f=f: jnp.sum(f(*a) * ct), argnums=(0, 1, 2))(x, scale, bias) for f in (ours, textbook)]
+    for a, b in zip(*grads):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)

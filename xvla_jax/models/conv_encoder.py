@@ -110,6 +110,48 @@ def fourier(xy: jax.Array, bands: int) -> jax.Array:
     return jnp.concatenate([xy, enc], axis=-1)
 
 
+def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
+    """TF/XLA "SAME" padding of one spatial dim: output ceil(size / stride), the odd pixel at the end."""
+    total = max((-(-size // stride) - 1) * stride + kernel - size, 0)
+    return total // 2, total - total // 2
+
+
+def _conv_xla(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
+    return jax.lax.conv_general_dilated(
+        x, kernel, window_strides=(stride, stride), padding="SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+
+
+def _conv_im2col(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
+    """The same convolution as one matmul over the k² strided views of the padded map, concatenated on channels."""
+    kh, kw, cin, cout = kernel.shape
+    (pt, pb), (pl, pr) = same_padding(x.shape[1], kh, stride), same_padding(x.shape[2], kw, stride)
+    xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
+    h, w = (xp.shape[1] - kh) // stride + 1, (xp.shape[2] - kw) // stride + 1
+    views = [
+        xp[:, i : i + stride * (h - 1) + 1 : stride, j : j + stride * (w - 1) + 1 : stride, :]
+        for i in range(kh)
+        for j in range(kw)
+    ]
+    patches = jnp.concatenate(views, axis=-1).reshape(-1, kh * kw * cin)  # (i, j, c) order = the kernel's
+    return jnp.dot(patches, kernel.reshape(kh * kw * cin, cout)).reshape(x.shape[0], h, w, cout)
+
+
+# XLA:CPU's convolution kernels (and above all their weight gradients, computed through transposed copies of the
+# activations) run this stem's small-channel convs at 5-30 GFLOP/s; as one matmul per conv the train step is
+# faster. Accelerators run convolutions natively. Both compute the same sums; "auto" picks by backend at trace time.
+CONV_IMPLS = {"im2col": _conv_im2col, "xla": _conv_xla}
+
+
+def conv2d(x: jax.Array, kernel: jax.Array, stride: int, impl: str = "auto") -> jax.Array:
+    """NHWC convolution with "SAME" padding, kernel `[k, k, in, out]`."""
+    if impl == "auto":
+        impl = "im2col" if jax.default_backend() == "cpu" and kernel.shape[0] > 1 else "xla"
+    if impl not in CONV_IMPLS:
+        raise ValueError(f"conv2d impl={impl!r}; expected 'auto' or one of {sorted(CONV_IMPLS)}")
+    return CONV_IMPLS[impl](x, kernel, stride)
+
+
 class Conv(nnx.Module):
     """3x3 (or k x k) NHWC convolution, "SAME" padding, kernel `[k k in out]`."""
 
@@ -120,18 +162,12 @@ class Conv(nnx.Module):
         self.stride, self.dtype = stride, dtype
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = jax.lax.conv_general_dilated(
-            x.astype(self.dtype),
-            self.kernel[...].astype(self.dtype),
-            window_strides=(self.stride, self.stride),
-            padding="SAME",
-            dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        )
+        y = conv2d(x.astype(self.dtype), self.kernel[...].astype(self.dtype), self.stride)
         return y + self.bias[...].astype(self.dtype)
 
 
 class GroupNorm(nnx.Module):
-    """GroupNorm over (h, w, channels of a group), statistics in float32, eps 1e-5."""
+    """GroupNorm over (h, w, channels of a group), statistics in float32, eps 1e-5 (`layers.group_norm`)."""
 
     def __init__(self, channels: int, groups: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
         self.scale = layers.param(rngs, nnx.initializers.ones_init(), (channels,), ("embed",))
@@ -139,12 +175,7 @@ class GroupNorm(nnx.Module):
         self.groups, self.dtype = groups, dtype
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        b, h, w, c = x.shape
-        g = x.astype(jnp.float32).reshape(b, h, w, self.groups, c // self.groups)
-        mean = jnp.mean(g, axis=(1, 2, 4), keepdims=True)
-        var = jnp.mean(jnp.square(g - mean), axis=(1, 2, 4), keepdims=True)
-        y = ((g - mean) * jax.lax.rsqrt(var + 1e-5)).reshape(b, h, w, c)
-        return (y * self.scale[...] + self.bias[...]).astype(self.dtype)
+        return layers.group_norm(x, self.scale[...], self.bias[...], self.groups, 1e-5).astype(self.dtype)
 
 
 class Encoder(text_tower.JointTextEncoder):

@@ -214,6 +214,47 @@ def _layer_norm_bwd(eps, res, g):
 layer_norm.defvjp(_layer_norm_fwd, _layer_norm_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def group_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float) -> jax.Array:
+    """float32 GroupNorm of NHWC `x` over (h, w, the channels of each group), with the closed-form backward.
+
+    Statistics go through per-channel sums over the positions first (`[b, c]`), then over the channels of a
+    group: XLA:CPU reduces the `[b, hw, groups, c/groups]` view (axes 1 and 3) far slower, and autodiff of the
+    two-moment forward costs several more passes. Same numbers either way (tests/test_conv_encoder.py).
+    """
+    return _group_norm_fwd(x, scale, bias, groups, eps)[0]
+
+
+def _group_mean(v: jax.Array, groups: int) -> jax.Array:
+    """`[b, n, c]` -> the mean over positions and the channels of each group, per channel `[b, 1, c]`."""
+    b, n, c = v.shape
+    m = jnp.mean(jnp.sum(v, axis=1).reshape(b, groups, c // groups), axis=-1, keepdims=True) / n
+    return jnp.broadcast_to(m, (b, groups, c // groups)).reshape(b, 1, c)
+
+
+def _group_norm_fwd(x, scale, bias, groups, eps):
+    b, h, w, c = x.shape
+    v = x.astype(jnp.float32).reshape(b, h * w, c)
+    mean = _group_mean(v, groups)
+    rstd = jax.lax.rsqrt(_group_mean(jnp.square(v - mean), groups) + eps)
+    y = ((v - mean) * rstd).reshape(x.shape) * scale + bias
+    return y, (x, mean, rstd, scale)
+
+
+def _group_norm_bwd(groups, eps, res, g):
+    x, mean, rstd, scale = res
+    b, h, w, c = x.shape
+    xhat = (x.astype(jnp.float32).reshape(b, h * w, c) - mean) * rstd
+    g32 = g.astype(jnp.float32)
+    gs = (g32 * scale).reshape(xhat.shape)
+    dx = rstd * (gs - _group_mean(gs, groups) - xhat * _group_mean(gs * xhat, groups))
+    g_flat = g32.reshape(xhat.shape)
+    return dx.reshape(x.shape).astype(x.dtype), jnp.sum(g_flat * xhat, axis=(0, 1)), jnp.sum(g_flat, axis=(0, 1))
+
+
+group_norm.defvjp(_group_norm_fwd, _group_norm_bwd)
+
+
 def dot_product_attention(q, k, v, *, dropout_rate: float, train: bool, rng) -> jax.Array:
     """softmax(q k^T / sqrt(h)) v over `[b s n h]` tensors, fp32 softmax, no mask (as X-VLA)."""
     scale = 1.0 / math.sqrt(q.shape[-1])
