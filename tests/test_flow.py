@@ -26,7 +26,8 @@ def test_interpolation_is_noise_at_t1_and_data_at_t0():
     np.testing.assert_array_equal(np.asarray(x[1]), 1.0)
 
 
-def test_sampler_equals_a_plain_python_loop_of_the_recursion():
+@pytest.mark.parametrize("shift", [1.0, 4.0])
+def test_sampler_equals_a_plain_python_loop_of_the_recursion(shift):
     noise = jax.random.normal(jax.random.key(0), (2, 3, 4))
     w = jax.random.normal(jax.random.key(1), (4, 4))
 
@@ -34,10 +35,10 @@ def test_sampler_equals_a_plain_python_loop_of_the_recursion():
         return jnp.tanh(x_t @ w) * (1 + t[:, None, None])
 
     steps = 7
-    got = np.asarray(jax.jit(lambda n: flow.sample(f, n, steps))(noise))
+    got = np.asarray(jax.jit(lambda n: flow.sample(f, n, steps, shift))(noise))
     a_hat = jnp.zeros_like(noise)
     for i in range(steps, 0, -1):
-        t = i / steps
+        t = shift * (i / steps) / (1 + (shift - 1) * (i / steps))  # shift 1: i / steps, the reference's times
         a_hat = f(t * noise + (1 - t) * a_hat, jnp.full((2,), t))
     np.testing.assert_allclose(got, np.asarray(a_hat), rtol=1e-5, atol=1e-6)
 

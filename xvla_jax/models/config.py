@@ -122,10 +122,10 @@ class XVLAConfig:
     # Training only: flow-matching (noise, t) draws per encoded observation; the loss averages them. The VL
     # encoder runs once per sample, the action transformer once per draw (more targets per image). 1 = the reference.
     flow_draws: int = 1
-    # Training only: shift the flow times toward the noise end, t' = s·t / (1 + (s − 1)·t) (the timestep shift of
+    # Shift the flow times toward the noise end, t' = s·t / (1 + (s − 1)·t) (the timestep shift of
     # Esser et al. 2024, "Scaling Rectified Flow Transformers"), applied to the stratified draws. s > 1 spends more
     # of each batch where x_t carries little of the chunk, i.e. where the prediction must come from the
-    # observation. 1 = the reference.
+    # observation. The sampler's times are shifted the same way (models/flow.py). 1 = the reference.
     flow_time_shift: float = 1.0
 
     def __post_init__(self):

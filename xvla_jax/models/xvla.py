@@ -169,7 +169,8 @@ class XVLA(nnx.Module):
         if noise is None:
             noise = jax.random.normal(rng, (obs.batch_size, tc.num_actions, tc.dim_action), jnp.float32)
         vl, aux, state = self.encode_observation(obs, train=False, with_state=True)
-        out = flow.sample(lambda x_t, t: self.denoise(obs, vl, aux, x_t, t, state=state, train=False), noise, num_steps)
+        denoise = lambda x_t, t: self.denoise(obs, vl, aux, x_t, t, state=state, train=False)
+        out = flow.sample(denoise, noise, num_steps, self.cfg.flow_time_shift)
         return action_space.postprocess(self.cfg.action_mode, out)
 
 
