@@ -1,6 +1,7 @@
 """Baseline: a plain image-CNN behaviour-cloning policy in JAX, trained on the same RLDS demos, scored by the same eval.
 
-    python benchmarks/cnn_bc.py --data DATA_DIR --workdir W --minutes 4 --episodes 20 --exec 4 --json
+    python benchmarks/cnn_bc.py --data DATA_DIR --workdir W --minutes 12 --episodes 20 --size 64 --exec 4 --json
+    python benchmarks/cnn_bc.py --data DATA_DIR --workdir W --eval-only --size 64 --executor ensemble --exec 1 --json
 
 Same inputs as the X-VLA policy (the main camera resized by `xvla_jax.data.images`, the domain's normalized
 proprio, the instruction's token ids from the same auto-built word-level tokenizer) and the same targets (the
@@ -8,8 +9,10 @@ normalized action chunk of `chunk` steps, padded steps masked) from the same Gra
 layers (32-32-64-64 channels, stride 2, GroupNorm, ReLU) -> spatial softmax keypoints, concatenated with the
 proprio and a mean-of-token-embeddings instruction vector -> MLP (256, 256) -> chunk x action dim; MSE, AdamW,
 random-shift augmentation (pad 4 px, random crop). Trains for a wall-clock budget, then runs
-`xvla_jax.sim.eval.run_episodes` on seeds 10000+. The last line with `--json` is
-`{"success": {...}, "mean": x, "train_steps": n, "samples_per_s": x, ...}`.
+`xvla_jax.sim.eval.run_episodes` on seeds 10000+ with the flags of `python -m xvla_jax.sim.eval` (`--size`,
+`--exec`, `--executor`: score an X-VLA checkpoint with the same ones). The trained weights are kept in
+`W/cnn_params.npz` (with `W/cnn_train.json`); `--eval-only` scores them again, e.g. under another executor. The
+last line with `--json` is `{"success": {...}, "mean": x, "train_steps": n, "samples_per_s": x, ...}`.
 """
 
 from __future__ import annotations
@@ -112,16 +115,21 @@ def data_config(data_dir: str, workdir: str, *, image_size: int, chunk: int) -> 
     return cfg
 
 
-def train(cfg: _data_config.DataConfig, *, minutes: float, batch_size: int, lr: float, shift: int, seed: int = 0):
+def build(cfg: _data_config.DataConfig, seed: int = 0) -> CNNPolicy:
     spec = cfg.domains[0]
     vocab = _tokenizer.load(cfg.tokenizer_path, cfg.text_len).vocab_size
-    model = CNNPolicy(
+    return CNNPolicy(
         vocab=vocab,
         proprio_dim=proprio_width(spec),
         chunk=cfg.chunk_len,
         action_dim=spec.real_action_dim,
         rngs=nnx.Rngs(seed),
     )
+
+
+def train(cfg: _data_config.DataConfig, *, minutes: float, batch_size: int, lr: float, shift: int, seed: int = 0):
+    spec = cfg.domains[0]
+    model = build(cfg, seed)
     opt = nnx.Optimizer(model, optax.adamw(lr, weight_decay=1e-4), wrt=nnx.Param)
     a_dim = spec.real_action_dim
 
@@ -174,6 +182,36 @@ def train(cfg: _data_config.DataConfig, *, minutes: float, batch_size: int, lr: 
     }
 
 
+PARAMS_FILE, TRAIN_FILE = "cnn_params.npz", "cnn_train.json"
+
+
+def save(model: CNNPolicy, info: dict, workdir: str) -> None:
+    """The weights (leaves of the param state, in tree order) and the training figures, each written whole."""
+    leaves = [np.asarray(x) for x in jax.tree.leaves(nnx.state(model, nnx.Param))]
+    tmp = os.path.join(workdir, PARAMS_FILE + ".tmp.npz")
+    np.savez(tmp, *leaves)
+    os.replace(tmp, os.path.join(workdir, PARAMS_FILE))
+    with open(os.path.join(workdir, TRAIN_FILE), "w") as f:
+        json.dump(info, f)
+
+
+def load(model: CNNPolicy, workdir: str) -> dict:
+    """Restore `save`'s weights into a freshly built `model` (same data config and flags); its training figures."""
+    path = os.path.join(workdir, PARAMS_FILE)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no trained CNN here (train without --eval-only first)")
+    state = nnx.state(model, nnx.Param)
+    leaves, treedef = jax.tree.flatten(state)
+    with np.load(path) as z:
+        saved = [z[f"arr_{i}"] for i in range(len(z.files))]
+    shapes = [x.shape for x in leaves]
+    if [x.shape for x in saved] != shapes:
+        raise ValueError(f"{path}: {len(saved)} arrays {[x.shape for x in saved]} do not fit the model's {shapes}")
+    nnx.update(model, jax.tree.unflatten(treedef, [jnp.asarray(x) for x in saved]))
+    with open(os.path.join(workdir, TRAIN_FILE)) as f:
+        return json.load(f)
+
+
 class CNNActor:
     """`xvla_jax.sim.eval.ActFn` for the CNN: the policy's preprocessing, un-normalized chunks out."""
 
@@ -212,7 +250,10 @@ def main(argv=None) -> dict:
     p.add_argument("--shift", type=int, default=4, help="random-shift augmentation in pixels (0: off)")
     p.add_argument("--tasks", default="reach,push,pick_and_place")
     p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--exec", type=int, default=4, dest="exec_steps")
+    p.add_argument("--exec", type=int, default=4, dest="exec_steps", help="re-plan every this many env steps")
+    p.add_argument("--executor", default="none", help="how chunks become env actions (as sim.eval's --executor)")
+    p.add_argument("--size", type=int, default=128, help="rendered image size, as sim.eval's (the policy resizes)")
+    p.add_argument("--eval-only", action="store_true", help="score the weights a previous run kept in --workdir")
     p.add_argument("--gifs", type=int, default=1)
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
@@ -220,12 +261,21 @@ def main(argv=None) -> dict:
 
     os.makedirs(a.workdir, exist_ok=True)
     cfg = data_config(a.data, a.workdir, image_size=a.image_size, chunk=a.chunk)
-    model, info = train(cfg, minutes=a.minutes, batch_size=a.batch_size, lr=a.lr, shift=a.shift)
+    if a.executor not in _sim_eval.EXECUTORS:
+        p.error(f"--executor {a.executor!r}: expected one of {_sim_eval.EXECUTORS}")
+    if a.eval_only:
+        model = build(cfg)
+        info = load(model, a.workdir)
+    else:
+        model, info = train(cfg, minutes=a.minutes, batch_size=a.batch_size, lr=a.lr, shift=a.shift)
+        save(model, info, a.workdir)
     res = _sim_eval.run_episodes(
         CNNActor(model, cfg),
         a.tasks,
         a.episodes,
         exec_steps=a.exec_steps,
+        executor=a.executor,
+        image_size=a.size,
         gif_dir=os.path.join(a.workdir, "sim_eval") if a.gifs else None,
         gifs=a.gifs,
     )

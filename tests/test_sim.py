@@ -70,3 +70,27 @@ def test_demos_are_plain_rlds_and_train_with_the_delta_spec(tmp_path):
     np.testing.assert_allclose(read.traj[:, :4], np.stack([s["action"] for s in ep["steps"]]), atol=1e-6)
     np.testing.assert_allclose(read.proprio[:, :4], np.stack([s["observation"]["state"][:4] for s in ep["steps"]]))
     assert read.text == _fetch.TASKS["reach"].instruction
+
+
+@pytest.mark.slow  # ~20 s: a short training and three evals
+def test_cnn_baseline_keeps_its_weights_and_eval_only_scores_them_again(tmp_path):
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "cnn_bc.py")
+    spec = importlib.util.spec_from_file_location("cnn_bc", path)
+    cnn_bc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cnn_bc)
+    data, wd = str(tmp_path / "demos"), str(tmp_path / "cnn")
+    _demos.write_demos(data, ["reach"], episodes=2, val_episodes=1, size=SIZE, hold=1)
+    common = ["--data", data, "--workdir", wd, "--image-size", str(SIZE), "--size", str(SIZE), "--tasks", "reach"]
+    common += ["--episodes", "2", "--gifs", "0", "--batch-size", "8"]
+    with pytest.raises(FileNotFoundError, match="cnn_params.npz"):
+        cnn_bc.main(common + ["--eval-only"])
+    trained = cnn_bc.main(common + ["--minutes", "0.05"])
+    assert trained["train_steps"] > 0 and os.path.exists(os.path.join(wd, "cnn_params.npz"))
+    again = cnn_bc.main(common + ["--eval-only"])  # same weights, same seeds: the same episodes
+    assert again["details"] == trained["details"] and again["train_steps"] == trained["train_steps"]
+    ensemble = cnn_bc.main(common + ["--eval-only", "--executor", "ensemble", "--exec", "1"])
+    assert set(ensemble["success"]) == {"reach"}
+    with pytest.raises(SystemExit):
+        cnn_bc.main(common + ["--eval-only", "--executor", "smooth"])
