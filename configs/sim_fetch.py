@@ -15,8 +15,8 @@ beside the proprio; `act` the stem's activation, relu (default) | gelu; `tdepth`
 default 0 = none) or `patch` (the patch ViT, `patch` / `width`; it does not localize when trained from scratch
 here). `minutes` (default 12): a wall-clock budget (`config.max_minutes`, set-up and compile included; the
 cosine schedule is fit to the measured steps/s; `steps` stays the upper bound; `minutes=0` trains `steps`).
-`draws`: flow-matching draws per encoded sample (`model.flow_draws`). `tshift`: flow times shifted
-toward noise (`model.flow_time_shift`). EMA: `--config.ema.decay=0.995`.
+`draws`: flow-matching draws per encoded sample (`model.flow_draws`). `tshift` (default 5): flow
+times shifted toward noise (`model.flow_time_shift`; 1 = the reference's uniform times). EMA: `--config.ema.decay=0.995`.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         kp_action=True,
         minutes=12.0,  # the wall-clock budget (0 = train `steps`)
         draws=1,
-        tshift=1.0,
+        tshift=5.0,  # flow times toward noise (model.flow_time_shift): +8 to +30 points in paired runs
         act="relu",
         tdepth=0,
     )
