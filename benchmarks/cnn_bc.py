@@ -1,6 +1,6 @@
 """Baseline: a plain image-CNN behaviour-cloning policy in JAX, trained on the same RLDS demos, scored by the same eval.
 
-    python benchmarks/cnn_bc.py --data DATA_DIR --workdir W --minutes 12 --episodes 20 --size 64 --exec 4 --json
+    python benchmarks/cnn_bc.py --data DATA_DIR --workdir W --minutes 15 --episodes 50 --size 64 --exec 4 --json
     python benchmarks/cnn_bc.py --data DATA_DIR --workdir W --eval-only --size 64 --executor ensemble --exec 1 --json
 
 Same inputs as the X-VLA policy (the main camera resized by `xvla_jax.data.images`, the domain's normalized

@@ -13,7 +13,7 @@ predicted = `model.transformer.num_actions`), `image` (model input size), `hidde
 `grid`² pooled feature-map tokens; `kp_action` (default on): the keypoints' (x, y) also go to the action tokens
 beside the proprio; `act` the stem's activation, relu (default) | gelu; `tdepth` the joint image+text blocks,
 default 0 = none) or `patch` (the patch ViT, `patch` / `width`; it does not localize when trained from scratch
-here). `minutes` (default 12): a wall-clock budget (`config.max_minutes`, set-up and compile included; the
+here). `minutes` (default 15): a wall-clock budget (`config.max_minutes`, set-up and compile included; the
 cosine schedule is fit to the measured steps/s; `steps` stays the upper bound; `minutes=0` trains `steps`).
 `draws`: flow-matching draws per encoded sample (`model.flow_draws`). `tshift` (default 5): flow
 times shifted toward noise (`model.flow_time_shift`; 1 = the reference's uniform times). EMA: `--config.ema.decay=0.995`.
@@ -88,9 +88,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         grid=4,
         shift=4,
         kp_action=True,
-        minutes=12.0,  # the wall-clock budget (0 = train `steps`)
+        minutes=15.0,  # the wall-clock budget (0 = train `steps`): issue 11's 15 minutes
         draws=1,
-        tshift=5.0,  # flow times toward noise (model.flow_time_shift): +8 to +30 points in paired runs
+        tshift=5.0,  # flow times toward noise (model.flow_time_shift): +8 to +30 points in paired runs (docs/closed_loop.md)
         act="relu",
         tdepth=0,
     )
