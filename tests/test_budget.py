@@ -60,15 +60,21 @@ class _Ticking:
         return getattr(self._it, name)
 
 
-def test_cosine_schedule_is_fit_to_the_measured_rate_and_the_run_ends_with_it(tmp_path, monkeypatch):
+def _fake_clock(monkeypatch, shares, dt) -> None:
+    """The budget's clock advances `dt` (seconds, or a function of the batch number) per batch; fits at `shares`
+    of the budget, 2 steps skipped, 10 before the first fit, the refit step compiled in the foreground."""
     clock = {"t": 0.0}
     monkeypatch.setattr(budget, "clock", lambda: clock["t"])
     monkeypatch.setattr(budget, "FIT_SKIP", 2)
     monkeypatch.setattr(budget, "FIT_AFTER", 10)
-    monkeypatch.setattr(budget, "FIT_SHARES", (0.0, 0.2))  # the second fit: same rate, total kept
+    monkeypatch.setattr(budget, "FIT_SHARES", shares)
     monkeypatch.setattr(budget, "COMPILE_IN_BACKGROUND", False)  # swap at the fit step (deterministic)
     orig = data_setup.train_iterator
-    monkeypatch.setattr(data_setup, "train_iterator", lambda *a, **k: _Ticking(orig(*a, **k), clock, 0.1))
+    monkeypatch.setattr(data_setup, "train_iterator", lambda *a, **k: _Ticking(orig(*a, **k), clock, dt))
+
+
+def test_cosine_schedule_is_fit_to_the_measured_rate_and_the_run_ends_with_it(tmp_path, monkeypatch):
+    _fake_clock(monkeypatch, (0.0, 0.2), 0.1)  # the second fit: same rate, total kept
     wd = str(tmp_path)
     # 10 steps/s (0.1 s per batch); fit at step 10 (t = 1.0 s): 2.0 s left -> 20 more steps -> total 30
     out = train.main(train_config(num_steps=1000, max_minutes=3.0 / 60, **_COSINE), wd)
@@ -86,17 +92,9 @@ def test_cosine_schedule_is_fit_to_the_measured_rate_and_the_run_ends_with_it(tm
 
 
 def test_a_later_fit_follows_a_change_of_speed(tmp_path, monkeypatch):
-    clock = {"t": 0.0}
-    monkeypatch.setattr(budget, "clock", lambda: clock["t"])
-    monkeypatch.setattr(budget, "FIT_SKIP", 2)
-    monkeypatch.setattr(budget, "FIT_AFTER", 10)
-    monkeypatch.setattr(budget, "FIT_SHARES", (0.0, 0.5))
-    monkeypatch.setattr(budget, "COMPILE_IN_BACKGROUND", False)
-    orig = data_setup.train_iterator
     # 1/8 s per batch for the first 10 batches, then twice as fast (the other jobs on the machine ended); binary
     # fractions, so the fake clock adds up exactly
-    dt = lambda n: 0.125 if n <= 10 else 0.0625
-    monkeypatch.setattr(data_setup, "train_iterator", lambda *a, **k: _Ticking(orig(*a, **k), clock, dt))
+    _fake_clock(monkeypatch, (0.0, 0.5), lambda n: 0.125 if n <= 10 else 0.0625)
     wd = str(tmp_path)
     # fit 1 at step 10 (t = 1.25): 8 steps/s, 2.75 s left -> total 32; fit 2 at step 22 (t = 2.0, half the
     # budget): 16 steps/s since step 10, 2.0 s left -> total 54, and the run ends there with the budget

@@ -1,28 +1,18 @@
 """`model.flow_draws`: k flow-matching (noise, t) draws per encoded observation; the loss is their mean."""
 
 import jax
+import model_fixtures
 import numpy as np
 import pytest
 from flax import nnx
 
-from xvla_jax.models import config as _config
 from xvla_jax.models import xvla
 from xvla_jax.training import fake_data
 
-ENC = {"kind": "conv_text", "channels": (8,), "strides": (2,), "keypoints": 4, "map_grid": 2, "output_dim": 32}
-
 
 def _cfg(draws: int):
-    return _config.variant(
-        "tiny",
-        num_views=1,
-        image_size=16,
-        text_len=8,
-        action_mode="auto",
-        real_action_dim=4,
-        encoder=dict(ENC, keypoints_to_action=True),
-        transformer=dict(depth=1, max_len_seq=64, dropout=0.0),
-        flow_draws=draws,
+    return model_fixtures.tiny_conv_config(
+        {"keypoints_to_action": True}, action_mode="auto", real_action_dim=4, flow_draws=draws
     )
 
 

@@ -2,29 +2,17 @@
 
 import jax
 import jax.numpy as jnp
+import model_fixtures
 import numpy as np
 import pytest
 from flax import nnx
 
 from xvla_jax.models import action_space, flow, xvla
-from xvla_jax.models import config as _config
 from xvla_jax.training import fake_data
-
-ENC = {"kind": "conv_text", "channels": (8,), "strides": (2,), "keypoints": 4, "map_grid": 2, "output_dim": 32}
 
 
 def _cfg(shift: float):
-    return _config.variant(
-        "tiny",
-        num_views=1,
-        image_size=16,
-        text_len=8,
-        action_mode="auto",
-        real_action_dim=4,
-        encoder=ENC,
-        transformer=dict(depth=1, max_len_seq=64, dropout=0.0),
-        flow_time_shift=shift,
-    )
+    return model_fixtures.tiny_conv_config(action_mode="auto", real_action_dim=4, flow_time_shift=shift)
 
 
 def test_shift_maps_the_unit_interval_onto_itself_monotonically_toward_noise():

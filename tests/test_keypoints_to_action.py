@@ -2,26 +2,19 @@
 
 import jax
 import jax.numpy as jnp
+import model_fixtures
 import numpy as np
 import pytest
 from flax import nnx
 
-from xvla_jax.models import config as _config
 from xvla_jax.models import conv_encoder, xvla
 from xvla_jax.training import fake_data
 
-ENC = {"kind": "conv_text", "channels": (8, 16), "strides": (2, 2), "keypoints": 4, "map_grid": 2, "output_dim": 32}
+ENC = dict(model_fixtures.CONV_ENCODER, channels=(8, 16), strides=(2, 2))
 
 
 def _cfg(on: bool):
-    return _config.variant(
-        "tiny",
-        num_views=1,
-        image_size=16,
-        text_len=8,
-        encoder=dict(ENC, keypoints_to_action=on),
-        transformer=dict(depth=1, max_len_seq=64, dropout=0.0),
-    )
+    return model_fixtures.tiny_conv_config(dict(ENC, keypoints_to_action=on))
 
 
 def _param_shapes(model) -> dict[str, tuple[int, ...]]:
