@@ -73,22 +73,26 @@ def _fake_clock(monkeypatch, shares, dt) -> None:
     monkeypatch.setattr(data_setup, "train_iterator", lambda *a, **k: _Ticking(orig(*a, **k), clock, dt))
 
 
+def _last_lr_row(wd: str) -> dict:
+    rows = [json.loads(line) for line in open(os.path.join(wd, "metrics.jsonl"))]
+    return [r for r in rows if "train/lr/core" in r][-1]
+
+
+def _mean_lr(total_steps: int, steps: range) -> float:
+    """The core LR of a cosine over `total_steps` averaged over `steps` (the logged LR is a window's mean)."""
+    c = schedule.ScheduleConfig(lr=1e-3, warmup_steps=2, use_cosine_decay=True, total_steps=total_steps)
+    return sum(float(schedule.group_lrs(s, c)["core"]) for s in steps) / len(steps)
+
+
 def test_cosine_schedule_is_fit_to_the_measured_rate_and_the_run_ends_with_it(tmp_path, monkeypatch):
     _fake_clock(monkeypatch, (0.0, 0.2), 0.1)  # the second fit: same rate, total kept
     wd = str(tmp_path)
     # 10 steps/s (0.1 s per batch); fit at step 10 (t = 1.0 s): 2.0 s left -> 20 more steps -> total 30
     out = train.main(train_config(num_steps=1000, max_minutes=3.0 / 60, **_COSINE), wd)
     assert out["step"] == 30 and checkpoint.latest_step(wd) == 30
-    rows = [json.loads(line) for line in open(os.path.join(wd, "metrics.jsonl"))]
-    last = [r for r in rows if "train/lr/core" in r][-1]
-    fitted = schedule.ScheduleConfig(lr=1e-3, warmup_steps=2, use_cosine_decay=True, total_steps=30)
-
-    def window_mean(c):  # the logged LR is the mean over the window's steps (state.step 25..29)
-        return sum(float(schedule.group_lrs(s, c)["core"]) for s in range(25, 30)) / 5
-
-    assert last["step"] == 30 and last["train/lr/core"] == pytest.approx(window_mean(fitted), rel=1e-5)
-    unfitted = schedule.ScheduleConfig(lr=1e-3, warmup_steps=2, use_cosine_decay=True, total_steps=1000)
-    assert window_mean(fitted) < 0.5 * window_mean(unfitted)  # the fit changed the LR
+    last, window = _last_lr_row(wd), range(25, 30)  # the window's steps: state.step 25..29
+    assert last["step"] == 30 and last["train/lr/core"] == pytest.approx(_mean_lr(30, window), rel=1e-5)
+    assert _mean_lr(30, window) < 0.5 * _mean_lr(1000, window)  # the fit changed the LR
 
 
 def test_a_later_fit_follows_a_change_of_speed(tmp_path, monkeypatch):
@@ -100,11 +104,8 @@ def test_a_later_fit_follows_a_change_of_speed(tmp_path, monkeypatch):
     # budget): 16 steps/s since step 10, 2.0 s left -> total 54, and the run ends there with the budget
     out = train.main(train_config(num_steps=1000, max_minutes=4.0 / 60, **_COSINE), wd)
     assert out["step"] == 54 and checkpoint.latest_step(wd) == 54
-    rows = [json.loads(line) for line in open(os.path.join(wd, "metrics.jsonl"))]
-    last = [r for r in rows if "train/lr/core" in r][-1]
-    refit = schedule.ScheduleConfig(lr=1e-3, warmup_steps=2, use_cosine_decay=True, total_steps=54)
-    mean = sum(float(schedule.group_lrs(s, refit)["core"]) for s in range(50, 54)) / 4  # the window 51..54
-    assert last["step"] == 54 and last["train/lr/core"] == pytest.approx(mean, rel=1e-5)
+    last = _last_lr_row(wd)
+    assert last["step"] == 54 and last["train/lr/core"] == pytest.approx(_mean_lr(54, range(50, 54)), rel=1e-5)
 
 
 def test_refit_tolerance():
