@@ -15,8 +15,8 @@ beside the proprio; `act` the stem's activation, relu (default) | gelu; `tdepth`
 default 0 = none) or `patch` (the patch ViT, `patch` / `width`; it does not localize when trained from scratch
 here). `minutes` (default 15): a wall-clock budget (`config.max_minutes`, set-up and compile included; the
 cosine schedule is fit to the measured steps/s; `steps` stays the upper bound; `minutes=0` trains `steps`).
-`draws`: flow-matching draws per encoded sample (`model.flow_draws`). `tshift` (default 5): flow
-times shifted toward noise (`model.flow_time_shift`; 1 = the reference's uniform times). EMA: `--config.ema.decay=0.995`.
+`draws`: flow-matching draws per encoded sample (`model.flow_draws`). `tshift` (default 5): flow times shifted
+toward noise (`model.flow_time_shift`; 1 = the reference's uniform times). EMA: `--config.ema.decay=0.995`.
 """
 
 from __future__ import annotations
@@ -88,9 +88,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         grid=4,
         shift=4,
         kp_action=True,
-        minutes=15.0,  # the wall-clock budget (0 = train `steps`): issue 11's 15 minutes
+        minutes=15.0,  # the wall-clock budget (0 = train `steps`) of the paired CNN comparison
         draws=1,
-        tshift=5.0,  # flow times toward noise (model.flow_time_shift): +8 to +30 points in paired runs (docs/closed_loop.md)
+        tshift=5.0,  # flow times toward noise: +8 to +30 points in paired runs (docs/closed_loop.md)
         act="relu",
         tdepth=0,
     )

@@ -1,13 +1,12 @@
 """`config.max_minutes` (training/budget.py): the run stops cleanly when the budget is spent, and a cosine schedule
 over num_steps is fit to the measured steps/s."""
 
-import json
 import os
 
 import pytest
 from training_fixtures import persistent_compile_cache, train_config
 
-from xvla_jax import checkpoint, train
+from xvla_jax import checkpoint, plot, train
 from xvla_jax.training import budget, data_setup, experiment, schedule
 
 
@@ -74,8 +73,7 @@ def _fake_clock(monkeypatch, shares, dt) -> None:
 
 
 def _last_lr_row(wd: str) -> dict:
-    rows = [json.loads(line) for line in open(os.path.join(wd, "metrics.jsonl"))]
-    return [r for r in rows if "train/lr/core" in r][-1]
+    return [r for r in plot.read_metrics(os.path.join(wd, "metrics.jsonl")) if "train/lr/core" in r][-1]
 
 
 def _mean_lr(total_steps: int, steps: range) -> float:
