@@ -2,13 +2,16 @@
 
     python benchmarks/cnn_bc.py --data DATA_DIR --workdir W --minutes 15 --episodes 50 --size 64 --exec 4 --json
     python benchmarks/cnn_bc.py --data DATA_DIR --workdir W --eval-only --size 64 --executor ensemble --exec 1 --json
+    python benchmarks/cnn_bc.py --data DATA_DIR ... --views all   # every camera of the demos, one tower each
 
 Same inputs as the X-VLA policy (the main camera resized by `xvla_jax.data.images`, the domain's normalized
 proprio, the instruction's token ids from the same auto-built word-level tokenizer) and the same targets (the
 normalized action chunk of `chunk` steps, padded steps masked) from the same Grain pipeline. The network: 4 conv
 layers (32-32-64-64 channels, stride 2, GroupNorm, ReLU) -> spatial softmax keypoints, concatenated with the
 proprio and a mean-of-token-embeddings instruction vector -> MLP (256, 256) -> chunk x action dim; MSE, AdamW,
-random-shift augmentation (pad 4 px, random crop). Trains for a wall-clock budget, then runs
+random-shift augmentation (pad 4 px, random crop). `--views all` gives it every camera the demos recorded
+(robomimic's layout: a conv tower per camera, the keypoints of all of them concatenated); the default is the
+main camera alone, the plain baseline. Trains for a wall-clock budget, then runs
 `xvla_jax.sim.eval.run_episodes` on seeds 10000+ with the flags of `python -m xvla_jax.sim.eval` (`--size`,
 `--exec`, `--executor`: score an X-VLA checkpoint with the same ones). The trained weights are kept in
 `W/cnn_params.npz` (with `W/cnn_train.json`); `--eval-only` scores them again, e.g. under another executor. The
@@ -52,9 +55,10 @@ class SpatialSoftmax(nnx.Module):
         return jnp.concatenate([ex, ey], axis=-1)
 
 
-class CNNPolicy(nnx.Module):
-    def __init__(self, *, vocab: int, proprio_dim: int, chunk: int, action_dim: int, rngs: nnx.Rngs):
-        chans = (32, 32, 64, 64)
+class ConvTower(nnx.Module):
+    """One camera's 4 stride-2 convs (GroupNorm, ReLU) read out as spatial-softmax keypoints `[b 2c]`."""
+
+    def __init__(self, chans: tuple[int, ...], rngs: nnx.Rngs):
         self.convs, self.norms = nnx.List(), nnx.List()
         c_in = 3
         for c in chans:
@@ -62,17 +66,31 @@ class CNNPolicy(nnx.Module):
             self.norms.append(nnx.GroupNorm(c, num_groups=8, rngs=rngs))
             c_in = c
         self.keypoints = SpatialSoftmax()
+
+    def __call__(self, x):
+        for conv, norm in zip(self.convs, self.norms):
+            x = jax.nn.relu(norm(conv(x)))
+        return self.keypoints(x)
+
+
+class CNNPolicy(nnx.Module):
+    """`images [b v h w 3]` (v = `num_views` cameras, one tower each), proprio, token ids -> a chunk."""
+
+    def __init__(
+        self, *, vocab: int, proprio_dim: int, chunk: int, action_dim: int, rngs: nnx.Rngs, num_views: int = 1
+    ):
+        chans = (32, 32, 64, 64)
+        self.towers = nnx.List([ConvTower(chans, rngs) for _ in range(num_views)])
         self.embed = nnx.Embed(vocab, 32, rngs=rngs)
-        d = 2 * chans[-1] + proprio_dim + 32
+        d = 2 * chans[-1] * num_views + proprio_dim + 32
         self.mlp = nnx.List([nnx.Linear(d, 256, rngs=rngs), nnx.Linear(256, 256, rngs=rngs)])
         self.head = nnx.Linear(256, chunk * action_dim, rngs=rngs)
         self.chunk, self.action_dim = chunk, action_dim
 
     def __call__(self, images, proprio, text_ids):
         x = (images.astype(jnp.float32) / 255.0 - MEAN) / STD
-        for conv, norm in zip(self.convs, self.norms):
-            x = jax.nn.relu(norm(conv(x)))
-        feats = [self.keypoints(x), proprio, jnp.mean(self.embed(text_ids), axis=1)]
+        feats = [tower(x[:, v]) for v, tower in enumerate(self.towers)]
+        feats += [proprio, jnp.mean(self.embed(text_ids), axis=1)]
         h = jnp.concatenate(feats, axis=-1)
         for lin in self.mlp:
             h = jax.nn.relu(lin(h))
@@ -85,18 +103,24 @@ def proprio_width(spec) -> int:
 
 
 def random_shift(rng: np.random.Generator, images: np.ndarray, pad: int = 4) -> np.ndarray:
-    """DrQ-style augmentation: edge-pad by `pad` pixels and crop back at a random offset per image."""
-    b, h, w, _ = images.shape
-    padded = np.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    """DrQ-style augmentation: edge-pad by `pad` pixels and crop back at a random offset per image `[b v h w 3]`."""
+    b, v, h, w, _ = images.shape
+    padded = np.pad(images, ((0, 0), (0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
     out = np.empty_like(images)
-    for i, (dy, dx) in enumerate(rng.integers(0, 2 * pad + 1, size=(b, 2))):
-        out[i] = padded[i, dy : dy + h, dx : dx + w]
+    for i, (dy, dx) in enumerate(rng.integers(0, 2 * pad + 1, size=(b * v, 2))):
+        out[i // v, i % v] = padded[i // v, i % v, dy : dy + h, dx : dx + w]
     return out
 
 
-def data_config(data_dir: str, workdir: str, *, image_size: int, chunk: int) -> _data_config.DataConfig:
+def data_config(
+    data_dir: str, workdir: str, *, image_size: int, chunk: int, all_views: bool = False
+) -> _data_config.DataConfig:
+    """The demos' domain as X-VLA reads it; without `all_views` the main camera only (its aux cameras dropped)."""
     with open(os.path.join(data_dir, "data_config.json")) as f:
         d = json.load(f)
+    if not all_views:
+        d["domains"] = [dict(dom, aux_cameras=[]) for dom in d["domains"]]
+    views = max(1 + len(dom.get("aux_cameras") or ()) for dom in d["domains"])
     tok = os.path.join(workdir, "auto_tokenizer")
     cfg = _data_config.DataConfig.from_dict(
         {
@@ -104,7 +128,7 @@ def data_config(data_dir: str, workdir: str, *, image_size: int, chunk: int) -> 
             "tokenizer_path": tok,
             "image_size": image_size,
             "text_len": 16,
-            "num_views": 1,
+            "num_views": views,
             "chunk_len": chunk,
             "frames_per_episode": 4,
             "shuffle_window": 1024,
@@ -124,6 +148,7 @@ def build(cfg: _data_config.DataConfig, seed: int = 0) -> CNNPolicy:
         chunk=cfg.chunk_len,
         action_dim=spec.real_action_dim,
         rngs=nnx.Rngs(seed),
+        num_views=cfg.num_views,
     )
 
 
@@ -150,7 +175,7 @@ def train(cfg: _data_config.DataConfig, *, minutes: float, batch_size: int, lr: 
     try:
         while time.time() - t0 < 60.0 * minutes:
             b = next(it)
-            imgs = b.observation.images[:, 0]
+            imgs = b.observation.images
             if shift:
                 imgs = random_shift(rng, imgs, shift)
             loss = float(
@@ -222,10 +247,12 @@ class CNNActor:
         self.proprio_mask = _normalize.proprio_mask(self.spec)
         self.tok = _tokenizer.load(cfg.tokenizer_path, cfg.text_len)
         self.fn = nnx.jit(lambda m, i, p, t: m(i, p, t))
+        self.views = self.spec.cameras  # the cameras `sim.eval` renders for it
 
     def __call__(self, observations):
         a = self.spec.real_action_dim
-        imgs = np.stack([_images.preprocess(o["image"], self.cfg.image_size) for o in observations])
+        size = self.cfg.image_size
+        imgs = np.stack([[_images.preprocess(o[v], size) for v in self.views] for o in observations])
         prop = np.stack([_rlds.standardize_proprio(self.spec, o["state"]) for o in observations])
         if self.spec.normalize:
             prop = _normalize.normalize(prop, self.stats["proprio"], self.proprio_mask, self.spec.normalize_mode)
@@ -253,6 +280,9 @@ def main(argv=None) -> dict:
     p.add_argument("--exec", type=int, default=4, dest="exec_steps", help="re-plan every this many env steps")
     p.add_argument("--executor", default="none", help="how chunks become env actions (as sim.eval's --executor)")
     p.add_argument("--size", type=int, default=128, help="rendered image size, as sim.eval's (the policy resizes)")
+    p.add_argument(
+        "--views", choices=("main", "all"), default="main", help="the main camera only, or every camera of the demos"
+    )
     p.add_argument("--eval-only", action="store_true", help="score the weights a previous run kept in --workdir")
     p.add_argument("--gifs", type=int, default=1)
     p.add_argument("--json", action="store_true")
@@ -260,7 +290,7 @@ def main(argv=None) -> dict:
     from xvla_jax.sim import eval as _sim_eval
 
     os.makedirs(a.workdir, exist_ok=True)
-    cfg = data_config(a.data, a.workdir, image_size=a.image_size, chunk=a.chunk)
+    cfg = data_config(a.data, a.workdir, image_size=a.image_size, chunk=a.chunk, all_views=a.views == "all")
     if a.executor not in _sim_eval.EXECUTORS:
         p.error(f"--executor {a.executor!r}: expected one of {_sim_eval.EXECUTORS}")
     if a.eval_only:

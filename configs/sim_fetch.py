@@ -5,7 +5,8 @@
     python -m xvla_jax.sim.eval --workdir /runs/fetch --episodes 20 --exec 4 --json
 
 `data` is the demos' output directory (its `data_config.json` holds the domain: 4-d delta commands, proprio =
-hand xyz + gripper = `state[0:4]`, normalized). No tokenizer is named, so the trainer builds a word-level one
+hand xyz + gripper = `state[0:4]`, normalized, and the cameras: the model takes one view per camera, so demos
+written with `--views image,image_side` train a two-view policy whose second camera is an aux view). No tokenizer is named, so the trainer builds a word-level one
 from the instructions. Arguments (`configs/sim_fetch.py:data=DIR,steps=3000,chunk=8`): `steps`, `chunk` (actions
 predicted = `model.transformer.num_actions`), `image` (model input size), `hidden`/`depth` (action transformer),
 `lr`, `batch`, `jitter` (color jitter), `shift` (random-shift pixels, DrQ; 0 = off), `encoder`: `conv` (default:
@@ -94,10 +95,16 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         act="relu",
         tdepth=0,
     )
+    domains = []
+    if arg.data:
+        with open(os.path.join(arg.data, "data_config.json")) as f:
+            domains = json.load(f)["domains"]
+    # One model view per camera the demos recorded (`sim.demos --views`): the main one, then aux views.
+    views = max([1] + [1 + len(d.get("aux_cameras") or ()) for d in domains])
     c = config_defaults.base_config()
     c.model = config_defaults.model_dict(
         "tiny",
-        num_views=1,
+        num_views=views,
         image_size=arg.image,
         text_len=16,
         action_mode="auto",
@@ -123,9 +130,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.optimizer.learning_coef = 1.0  # from scratch: the encoder learns at the full LR
     c.optimizer.warmup_steps = arg.warmup
     c.optimizer.use_cosine_decay = True
-    if arg.data:
-        with open(os.path.join(arg.data, "data_config.json")) as f:
-            c.data.domains = json.load(f)["domains"]
+    if domains:
+        c.data.domains = domains
     c.data.tokenizer_path = ""  # built from the instructions into <workdir>/auto_tokenizer
     c.data.frames_per_episode = 4
     c.data.shuffle_window = 1024

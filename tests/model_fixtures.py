@@ -8,12 +8,11 @@ CONV_ENCODER = {"kind": "conv_text", "channels": (8,), "strides": (2,), "keypoin
 
 
 def tiny_conv_config(encoder: dict | None = None, **fields) -> _config.XVLAConfig:
-    """16-px single view, 8 text tokens, one transformer block; `encoder` overrides `CONV_ENCODER` keys."""
+    """16-px single view, 8 text tokens, one transformer block; `encoder` overrides `CONV_ENCODER` keys, `fields`
+    the other model fields (`num_views=2`: an aux view)."""
+    fields = {"num_views": 1, "image_size": 16, "text_len": 8, **fields}
     return _config.variant(
         "tiny",
-        num_views=1,
-        image_size=16,
-        text_len=8,
         encoder=dict(CONV_ENCODER, **(encoder or {})),
         transformer=dict(depth=1, max_len_seq=64, dropout=0.0),
         **fields,

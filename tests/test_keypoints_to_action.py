@@ -1,4 +1,4 @@
-"""conv_text `keypoints_to_action`: the main view's keypoint (x, y) reach the action tokens beside the proprio."""
+"""conv_text `keypoints_to_action`: every view's keypoint (x, y) reach the action tokens beside the proprio."""
 
 import jax
 import jax.numpy as jnp
@@ -55,3 +55,30 @@ def test_keypoints_reach_the_action_tokens_only_when_switched_on():
     with pytest.raises(ValueError, match="keypoints_to_action=True needs keypoints > 0"):
         fields = {k: v for k, v in ENC.items() if k != "kind"}
         conv_encoder.config_from_dict(dict(fields, keypoints=0, keypoints_to_action=True))
+
+
+@nnx.jit
+def _two_view_state(model, obs):
+    _, _, state = model.encode_observation(obs, with_state=True)
+    per_view = [model.encoder.image_tokens_and_keypoints(xvla.normalize_images(obs.images[:, v]))[1] for v in (0, 1)]
+    return state, jnp.concatenate([xy.reshape(xy.shape[0], -1) for xy in per_view], axis=-1)
+
+
+def test_two_views_hand_both_views_keypoints_to_the_action_tokens():
+    cfg = model_fixtures.tiny_conv_config(dict(ENC, keypoints_to_action=True), num_views=2)
+    model = xvla.create(cfg)
+    kernel = model.transformer.action_encoder.kernel
+    one_view = xvla.create(_cfg(True)).transformer.action_encoder.kernel
+    assert kernel.shape[1] == one_view.shape[1] + 2 * ENC["keypoints"]  # a second view's (x, y) more
+    obs = fake_data.make_batch(cfg, 3, vocab=8).observation
+    state, expected = _two_view_state(model, obs)
+    assert state.shape == (3, 2 * 2 * ENC["keypoints"])
+    np.testing.assert_allclose(np.asarray(state), np.asarray(expected), atol=1e-6)  # main view's, then the aux's
+
+    mask = np.array(obs.image_mask)
+    mask[:, 1] = False  # a missing aux view: zeros, not its keypoints
+    state, _ = _two_view_state(model, obs.replace(image_mask=mask))
+    assert float(jnp.max(jnp.abs(state[:, 2 * ENC["keypoints"] :]))) == 0.0
+    assert float(jnp.max(jnp.abs(state[:, : 2 * ENC["keypoints"]]))) > 0.0
+    loss, _ = model.compute_loss(jax.random.key(0), fake_data.make_batch(cfg, 3, vocab=8))
+    assert np.all(np.isfinite(np.asarray(loss)))

@@ -72,7 +72,47 @@ def test_demos_are_plain_rlds_and_train_with_the_delta_spec(tmp_path):
     assert read.text == _fetch.TASKS["reach"].instruction
 
 
-@pytest.mark.slow  # ~20 s: a short training and three evals
+def test_a_second_camera_renders_its_own_view_and_demos_record_it_as_an_aux_view(tmp_path):
+    import tensorflow_datasets as tfds
+
+    from xvla_jax.data import config as _config
+    from xvla_jax.data import images as _images
+    from xvla_jax.data import rlds as _rlds
+
+    views = ("image", "image_side")
+    with _fetch.FetchEnv("push", image_size=SIZE, views=views) as env:
+        obs = env.reset(seed=3)
+        assert obs["image_side"].shape == obs["image"].shape and obs["image_side"].dtype == np.uint8
+        assert np.abs(obs["image_side"].astype(int) - obs["image"]).mean() > 10  # another camera, not a copy
+    with _fetch.FetchEnv("push", image_size=SIZE) as env:
+        np.testing.assert_array_equal(env.reset(seed=3)["image"], obs["image"])  # the main view is unchanged
+        assert "image_side" not in env.reset(seed=3)
+    for bad, match in ((("image_side",), "'image' first"), (("image", "wrist"), "unknown Fetch views")):
+        with pytest.raises(ValueError, match=match):
+            _fetch.parse_views(bad)
+
+    _demos.write_demos(str(tmp_path), ["reach"], episodes=1, val_episodes=1, size=SIZE, hold=1, views=views)
+    ep = tfds.builder_from_directory(str(tmp_path / "fetch" / "1.0.0")).as_data_source("train")[0]
+    with open(tmp_path / "data_config.json") as f:
+        spec = _config.DomainSpec.from_dict(json.load(f)["domains"][0])
+    assert spec.cameras == views
+    read = _rlds.DomainReader(spec).read(0)
+    assert set(read.images) == set(views)
+    for v in views:  # each camera's frames, stored as rendered
+        np.testing.assert_array_equal(np.asarray(_images.decode(read.images[v][0])), ep["steps"][0]["observation"][v])
+
+    seen = []
+
+    def two_view_fn(observations):  # an ActFn that names its cameras gets them rendered
+        seen.append(sorted(k for k in observations[0] if k.startswith("image")))
+        return [np.zeros((4, 4))] * len(observations)
+
+    two_view_fn.views = views
+    _eval.run_episodes(two_view_fn, ["reach"], 1, exec_steps=4, image_size=SIZE, progress=False)
+    assert seen and all(s == list(views) for s in seen)
+
+
+@pytest.mark.slow  # ~40 s: two short trainings and four evals
 def test_cnn_baseline_keeps_its_weights_and_eval_only_scores_them_again(tmp_path):
     import importlib.util
 
@@ -92,5 +132,14 @@ def test_cnn_baseline_keeps_its_weights_and_eval_only_scores_them_again(tmp_path
     assert again["details"] == trained["details"] and again["train_steps"] == trained["train_steps"]
     ensemble = cnn_bc.main(common + ["--eval-only", "--executor", "ensemble", "--exec", "1"])
     assert set(ensemble["success"]) == {"reach"}
+    two = str(tmp_path / "demos2")  # every camera: a tower per view, both rendered at eval
+    _demos.write_demos(two, ["reach"], episodes=2, val_episodes=1, size=SIZE, hold=1, views=("image", "image_side"))
+    wd2 = str(tmp_path / "cnn2")
+    args2 = [{data: two, wd: wd2}.get(a, a) for a in common] + ["--views", "all", "--minutes", "0.05"]
+    both = cnn_bc.main(args2)
+    assert both["train_steps"] > 0 and set(both["success"]) == {"reach"}
+    cfg2 = cnn_bc.data_config(two, wd2, image_size=SIZE, chunk=8, all_views=True)
+    assert cfg2.num_views == 2 and len(cnn_bc.build(cfg2).towers) == 2
+    assert cnn_bc.data_config(two, wd2, image_size=SIZE, chunk=8).num_views == 1  # the plain baseline: main only
     with pytest.raises(SystemExit):
         cnn_bc.main(common + ["--eval-only", "--executor", "smooth"])

@@ -15,10 +15,11 @@ Per image the encoder emits (same interface as `patch_text_encoder`; see models/
 then the main view's tokens are prepended to the instruction's token embeddings and both run through
 `text_depth` joint pre-LN blocks (`text_tower`, shared with patch_text; like BART over [image | text]).
 
-`keypoints_to_action`: the main view's keypoint (x, y) also go, flattened (`action_state_dim = 2 * keypoints`),
-into the action tokens' input beside the proprio (XVLA widens the action encoder's input for them), the way a
-robomimic-style CNN policy maps keypoints + proprio straight to its actions: the positions then need not be
-read back out of the VL tokens through attention.
+`keypoints_to_action`: every view's keypoint (x, y) also go, flattened (`action_state_dim = 2 * keypoints` per
+view; zeros for a missing view), into the action tokens' input beside the proprio (XVLA widens the action
+encoder's input for them), the way a robomimic-style CNN policy maps keypoints + proprio straight to its
+actions: the positions then need not be read back out of the VL tokens through attention. With two cameras the
+two views' keypoints together fix a point in 3-D, which one oblique view cannot.
 """
 
 from __future__ import annotations
@@ -188,7 +189,7 @@ class Encoder(text_tower.JointTextEncoder):
         self.cfg = cfg
         self.output_dim = d = cfg.output_dim
         self.tokens_per_image = tokens_per_image(cfg, image_size)
-        # Width of the per-sample state this encoder hands to the action tokens (read by XVLA; 0 = none).
+        # Width of the per-sample, per-view state this encoder hands to the action tokens (XVLA: x num_views).
         self.action_state_dim = 2 * cfg.keypoints if cfg.keypoints_to_action else 0
         # Named attributes (conv0, norm0, ...), not an nnx.List: a list's integer keys come back from Orbax as
         # strings, and the checkpoint then no longer matches the model's param tree.
@@ -265,3 +266,15 @@ class Encoder(text_tower.JointTextEncoder):
         img = jnp.where(main_mask[:, None, None], tokens, 0.0).astype(self.dtype)
         state = jnp.where(main_mask[:, None], xy.reshape(xy.shape[0], -1), 0.0)
         return self.encode_joint(img, text_ids, train=train, rng=rng), state
+
+    def encode_aux_with_state(self, aux_images, aux_mask, *, train: bool = False, rng=None):
+        """`encode_aux` plus the aux views' keypoint (x, y) `[b v * action_state_dim]` (zeros where missing)."""
+        del train, rng  # no dropout in the stem
+        if not self.action_state_dim:
+            raise ValueError("model.encoder (conv_text): encode_aux_with_state needs keypoints_to_action=True")
+        b, v = aux_images.shape[:2]
+        tokens, xy = self.image_tokens_and_keypoints(aux_images.reshape(b * v, *aux_images.shape[2:]))
+        tokens = tokens.reshape(b, v, self.tokens_per_image, self.output_dim)
+        tokens = jnp.where(aux_mask[:, :, None, None], tokens, 0.0).astype(self.dtype)
+        state = jnp.where(aux_mask[:, :, None], xy.reshape(b, v, -1), 0.0)
+        return tokens.reshape(b, v * self.tokens_per_image, self.output_dim), state.reshape(b, -1)

@@ -65,9 +65,9 @@ class XVLA(nnx.Module):
             raise ValueError(
                 f"encoder emits {self.encoder.output_dim}-d tokens but transformer.vl_dim={cfg.transformer.vl_dim}"
             )
-        # An encoder may hand the action tokens a per-sample state beside the proprio (conv_text's
+        # An encoder may hand the action tokens a per-sample state of every view beside the proprio (conv_text's
         # `keypoints_to_action`); the action encoder's input widens by it. 0 for every other encoder.
-        self.action_state_dim = getattr(self.encoder, "action_state_dim", 0)
+        self.action_state_dim = getattr(self.encoder, "action_state_dim", 0) * cfg.num_views
         tcfg = cfg.transformer
         if self.action_state_dim:
             tcfg = dataclasses.replace(tcfg, dim_proprio=tcfg.dim_proprio + self.action_state_dim)
@@ -107,7 +107,10 @@ class XVLA(nnx.Module):
             vl, state = self.encoder.encode_with_state(images[:, 0], obs.text_ids, mask[:, 0], train=train, rng=r1)
         else:
             vl = self.encoder.encode(images[:, 0], obs.text_ids, mask[:, 0], train=train, rng=r1)
-        if self.cfg.num_views > 1:
+        if self.cfg.num_views > 1 and self.action_state_dim:
+            aux, aux_state = self.encoder.encode_aux_with_state(images[:, 1:], mask[:, 1:], train=train, rng=r2)
+            state = jnp.concatenate([state, aux_state], axis=-1)
+        elif self.cfg.num_views > 1:
             aux = self.encoder.encode_aux(images[:, 1:], mask[:, 1:], train=train, rng=r2)
         else:
             aux = jnp.zeros((images.shape[0], 0, self.encoder.output_dim), vl.dtype)

@@ -1,11 +1,12 @@
 """Scripted Fetch demonstrations written as a standard RLDS dataset (TFDS array_record), like any user's data.
 
     python -m xvla_jax.sim.demos --tasks reach,push,pick_and_place --episodes 50 --size 128 --out DATA_DIR
+    python -m xvla_jax.sim.demos ... --views image,image_side   # a second camera, an aux view of the domain
 
 writes `DATA_DIR/fetch/1.0.0/` (splits `train`: seeds 0.., `val`: seeds 5000..; eval seeds are 10000+) that
 plain `tfds.builder_from_directory(...)` reads, and `DATA_DIR/data_config.json` with the `DomainSpec` of the
 dataset (commands at step t: `action_kind="delta"`; proprio = hand xyz + gripper = `state[0:4]`, normalized).
-Each step holds `observation/image` (PNG), `observation/state` [13] (`fetch.STATE_FIELDS`), `action` [4],
+Each step holds `observation/image` (PNG; with `--views`, one PNG per view under its name), `observation/state` [13] (`fetch.STATE_FIELDS`), `action` [4],
 `language_instruction` (one per task) and the RLDS flags; `episode_metadata` holds the seed and the task.
 Episodes run the expert until success and then `--hold` more steps (so the policy learns to stay); seeds whose
 expert fails are skipped and counted, and the next seed is tried until `--episodes` demos per task exist.
@@ -29,8 +30,11 @@ VAL_SEED0 = 5000
 MAX_TRIES = 4  # seeds tried per requested demo before giving up
 
 
-def domain_spec(data_dir: str, *, domain_id: int = 0, name: str = DATASET) -> dict:
-    """The `DomainSpec` dict of a dataset written by `write_demos`."""
+def domain_spec(
+    data_dir: str, *, domain_id: int = 0, name: str = DATASET, views: tuple[str, ...] = (_fetch.MAIN_VIEW,)
+) -> dict:
+    """The `DomainSpec` dict of a dataset written by `write_demos` (views after the first are aux cameras)."""
+    views = _fetch.parse_views(views)
     return {
         "name": name,
         "tfds_name": DATASET,
@@ -46,6 +50,8 @@ def domain_spec(data_dir: str, *, domain_id: int = 0, name: str = DATASET) -> di
         "proprio_key": "state",
         "proprio_dims": [0, 1, 2, 3],
         "normalize": True,
+        "main_camera": views[0],
+        "aux_cameras": list(views[1:]),
     }
 
 
@@ -62,7 +68,10 @@ def run_expert(env: _fetch.FetchEnv, seed: int, *, hold: int = 5, record: bool =
         if record:
             steps.append(
                 {
-                    "observation": {"image": _images.encode(obs["image"], "png"), "state": obs["state"]},
+                    "observation": {
+                        **{v: _images.encode(obs[v], "png") for v in env.views},
+                        "state": obs["state"],
+                    },
                     "action": act,
                     "language_instruction": env.task.instruction,
                 }
@@ -77,9 +86,9 @@ def run_expert(env: _fetch.FetchEnv, seed: int, *, hold: int = 5, record: bool =
     return (steps if record else None), success
 
 
-def _episodes(tasks, n: int, seed0: int, size: int, hold: int, report: dict):
+def _episodes(tasks, n: int, seed0: int, size: int, hold: int, report: dict, views=(_fetch.MAIN_VIEW,)):
     """Yields (key, episode) for `n` successful demos per task, round-robin over tasks."""
-    envs = {t: _fetch.FetchEnv(t, image_size=size) for t in tasks}
+    envs = {t: _fetch.FetchEnv(t, image_size=size, views=views) for t in tasks}
     try:
         next_seed = {t: seed0 for t in tasks}
         for _episode in range(n):
@@ -105,12 +114,12 @@ def _episodes(tasks, n: int, seed0: int, size: int, hold: int, report: dict):
             e.close()
 
 
-def features(size: int):
+def features(size: int, views: tuple[str, ...] = (_fetch.MAIN_VIEW,)):
     import tensorflow_datasets as tfds
 
     from xvla_jax.data import synthetic as _synthetic
 
-    base = _synthetic.rlds_features(("image",), _fetch.ACTION_DIM, size, "png", state_dim=_fetch.STATE_DIM)
+    base = _synthetic.rlds_features(tuple(views), _fetch.ACTION_DIM, size, "png", state_dim=_fetch.STATE_DIM)
     d = dict(base.items())
     F = tfds.features
     d["episode_metadata"] = F.FeaturesDict(
@@ -127,24 +136,26 @@ def write_demos(
     val_episodes: int | None = None,
     size: int = 128,
     hold: int = 5,
+    views=(_fetch.MAIN_VIEW,),
 ) -> dict:
     """Writes the dataset + `data_config.json`; returns {"data_config": dict, "report": {split: {task: ...}}}."""
     from xvla_jax.data import synthetic as _synthetic
 
     tasks = _fetch.parse_tasks(tasks)
+    views = _fetch.parse_views(views)
     val_episodes = max(2, episodes // 10) if val_episodes is None else val_episodes
     report = {"train": {}, "val": {}}
     os.makedirs(out_dir, exist_ok=True)
     _synthetic.write_rlds(
         out_dir,
         DATASET,
-        features(size),
+        features(size, views),
         {
-            "train": lambda: _episodes(tasks, episodes, 0, size, hold, report["train"]),
-            "val": lambda: _episodes(tasks, val_episodes, VAL_SEED0, size, hold, report["val"]),
+            "train": lambda: _episodes(tasks, episodes, 0, size, hold, report["train"], views),
+            "val": lambda: _episodes(tasks, val_episodes, VAL_SEED0, size, hold, report["val"], views),
         },
     )
-    cfg = {"domains": [domain_spec(out_dir)], "tokenizer_path": ""}
+    cfg = {"domains": [domain_spec(out_dir, views=views)], "tokenizer_path": ""}
     with open(os.path.join(out_dir, "data_config.json"), "w") as f:
         json.dump(cfg, f, indent=1)
     return {"data_config": cfg, "report": report, "tasks": list(tasks)}
@@ -158,9 +169,20 @@ def main(argv=None):
     p.add_argument("--val-episodes", type=int, default=None, help="held-out demos per task (default episodes/10)")
     p.add_argument("--size", type=int, default=128, help="stored image size (pixels)")
     p.add_argument("--hold", type=int, default=5, help="expert steps recorded after success")
+    p.add_argument(
+        "--views", default=_fetch.MAIN_VIEW, help=f"cameras to record, main first (of {sorted(_fetch.VIEWS)})"
+    )
     a = p.parse_args(argv)
     t = time.time()
-    res = write_demos(a.out, a.tasks, episodes=a.episodes, val_episodes=a.val_episodes, size=a.size, hold=a.hold)
+    res = write_demos(
+        a.out,
+        a.tasks,
+        episodes=a.episodes,
+        val_episodes=a.val_episodes,
+        size=a.size,
+        hold=a.hold,
+        views=_fetch.parse_views(a.views),
+    )
     for split, rep in res["report"].items():
         for task, r in rep.items():
             print(

@@ -30,8 +30,19 @@ from xvla_jax.sim import fetch as _fetch
 
 EVAL_SEED0 = 10_000
 
-# act_fn(observations) -> one action chunk [n, 4] per observation ({"image", "state", "instruction"} dicts)
+# act_fn(observations) -> one action chunk [n, 4] per observation ({"image", "state", "instruction"} dicts, plus
+# the other cameras it names in an optional `views` attribute, e.g. ("image", "image_side"); default the main one)
 ActFn = Callable[[Sequence[dict]], Sequence[np.ndarray]]
+
+
+def actor_views(act_fn: ActFn) -> tuple[str, ...]:
+    """The cameras `act_fn` reads (its `views` attribute; the main view when it has none)."""
+    return _fetch.parse_views(getattr(act_fn, "views", (_fetch.MAIN_VIEW,)))
+
+
+def _frame(obs: dict, views: tuple[str, ...]) -> np.ndarray:
+    """A GIF frame: the views side by side."""
+    return np.concatenate([obs[v] for v in views], axis=1)
 
 
 def _write_gif(path: str, frames: list[np.ndarray], fps: float = 12.5) -> None:
@@ -91,11 +102,12 @@ def run_task(
         raise ValueError(f"executor={executor!r}; expected one of {EXECUTORS}")
     if exec_steps < 1:
         raise ValueError(f"exec_steps={exec_steps} must be >= 1")
-    envs = [_fetch.FetchEnv(task_name, image_size=image_size) for _ in range(episodes)]
+    views = actor_views(act_fn)
+    envs = [_fetch.FetchEnv(task_name, image_size=image_size, views=views) for _ in range(episodes)]
     seeds = [seed0 + i for i in range(episodes)]
     try:
         obs = [e.reset(s) for e, s in zip(envs, seeds)]
-        frames = [[o["image"]] if i < record else None for i, o in enumerate(obs)]
+        frames = [[_frame(o, views)] if i < record else None for i, o in enumerate(obs)]
         done = [False] * episodes
         success = [False] * episodes
         exs: list[_executor.ChunkExecutor] = []
@@ -117,7 +129,7 @@ def run_task(
                     continue
                 obs[i], ok = env.step(exs[i].command(tick).astype(dtype))
                 if frames[i] is not None:
-                    frames[i].append(obs[i]["image"])
+                    frames[i].append(_frame(obs[i], views))
                 if ok or env.done:
                     success[i], done[i] = ok, True
                     if on_done is not None:
@@ -223,6 +235,7 @@ class PolicyActor:
         if dom.name not in specs:
             raise ValueError(f"checkpoint meta has no data spec for domain {dom.name!r}; cannot build its proprio")
         self.spec = _data_config.DomainSpec.from_dict(specs[dom.name])
+        self.views = _fetch.parse_views(self.spec.cameras)  # the cameras the domain was trained on
 
     def proprio(self, state: np.ndarray) -> np.ndarray:
         from xvla_jax.data import rlds as _rlds
@@ -232,7 +245,7 @@ class PolicyActor:
     def __call__(self, observations: Sequence[dict]) -> list[np.ndarray]:
         obs = [
             {
-                "images": [o["image"]],
+                "images": [o[v] for v in self.views],
                 "instruction": o["instruction"],
                 "proprio": self.proprio(o["state"]),
                 "domain": self.domain,

@@ -1,6 +1,6 @@
 """Fetch manipulation tasks (gymnasium-robotics 1.4.2 on mujoco 3.3.7) seen through a close-up camera.
 
-    env = FetchEnv("push", image_size=128)
+    env = FetchEnv("push", image_size=128)  # views=("image", "image_side"): a second camera too
     obs = env.reset(seed=10000)        # {"image": uint8 [s, s, 3], "state": float32 [13], "instruction": str}
     obs, success = env.step(action)    # action float [4]: dx, dy, dz in [-1, 1] (x 5 cm), gripper (+1 opens)
 
@@ -9,7 +9,10 @@ object minus hand (3), goal xyz (3); the object entries are zero for Reach. A po
 `state[0:4]` (hand + gripper) as its proprio; the rest is for scripted experts and the state-MLP reference.
 
 Fetch's default camera is too far away to see the block, so frames come from our own free camera looking at
-the table from the side (the robot does not hide the block), with the goal marker enlarged. Rendering uses the
+the table from the side (the robot does not hide the block), with the goal marker enlarged. `VIEWS` names the
+cameras a task can render: `image` (that one, the main view) and `image_side`, 60° around and lower, so that two
+views fix the 3-D positions one oblique view leaves ambiguous (the goal of pick-and-place floats in the air).
+Rendering uses the
 `MUJOCO_GL` backend (set to `egl` here unless the user chose one); a 128-px frame renders in about 10 ms.
 """
 
@@ -80,10 +83,39 @@ class Camera:
     elevation: float = -50.0
 
 
-class FetchEnv:
-    """One Fetch task with an image + state observation; `close()` (or `with`) frees the renderer."""
+MAIN_VIEW = "image"
+VIEWS: dict[str, Camera] = {
+    MAIN_VIEW: Camera(),
+    "image_side": Camera(azimuth=90.0, elevation=-30.0, distance=1.0),
+}
 
-    def __init__(self, task_name: str, *, image_size: int = 128, camera: Camera = Camera(), goal_marker_size=0.035):
+
+def parse_views(spec: str | list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    """ "image,image_side" or a list -> validated view names, the main view first."""
+    names = tuple(s.strip() for s in spec.split(",") if s.strip()) if isinstance(spec, str) else tuple(spec)
+    unknown = [n for n in names if n not in VIEWS]
+    if unknown:
+        raise ValueError(f"unknown Fetch views {unknown}; known: {sorted(VIEWS)}")
+    if not names or names[0] != MAIN_VIEW or len(set(names)) != len(names):
+        raise ValueError(f"Fetch views {list(names)}: expected {MAIN_VIEW!r} first, each view once")
+    return names
+
+
+class FetchEnv:
+    """One Fetch task with image(s) + state observation; `close()` (or `with`) frees the renderer.
+
+    `views`: the `VIEWS` rendered into each observation under their names; `camera` overrides the main one.
+    """
+
+    def __init__(
+        self,
+        task_name: str,
+        *,
+        image_size: int = 128,
+        camera: Camera | None = None,
+        views: tuple[str, ...] = (MAIN_VIEW,),
+        goal_marker_size=0.035,
+    ):
         import gymnasium as gym
         import gymnasium_robotics
         import mujoco
@@ -98,10 +130,15 @@ class FetchEnv:
         if target >= 0:
             model.site_size[target] = goal_marker_size  # 2 cm by default: a few pixels at 128 px
         self._renderer = mujoco.Renderer(model, self.image_size, self.image_size)
-        self._cam = mujoco.MjvCamera()
-        self._cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        self._cam.lookat[:] = camera.lookat
-        self._cam.distance, self._cam.azimuth, self._cam.elevation = camera.distance, camera.azimuth, camera.elevation
+        self.views = parse_views(views)
+        self._cams = {}
+        for name in self.views:
+            spec = camera if (camera is not None and name == MAIN_VIEW) else VIEWS[name]
+            cam = mujoco.MjvCamera()
+            cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+            cam.lookat[:] = spec.lookat
+            cam.distance, cam.azimuth, cam.elevation = spec.distance, spec.azimuth, spec.elevation
+            self._cams[name] = cam
         self._obs = None
         self.steps = 0
 
@@ -117,11 +154,11 @@ class FetchEnv:
             self._renderer = None
             self._env.close()
 
-    def render(self) -> np.ndarray:
+    def render(self, view: str = MAIN_VIEW) -> np.ndarray:
         # Fetch moves the goal marker to the episode's goal only in its own render path: do it for ours too,
         # or every frame shows the marker at its model default (on the robot base) and the goal is invisible.
         self._u._render_callback()
-        self._renderer.update_scene(self._u.data, camera=self._cam)
+        self._renderer.update_scene(self._u.data, camera=self._cams[view])
         return self._renderer.render().copy()
 
     def _state(self, obs: dict) -> np.ndarray:
@@ -137,7 +174,9 @@ class FetchEnv:
         return s
 
     def _observation(self, obs: dict) -> dict:
-        return {"image": self.render(), "state": self._state(obs), "instruction": self.task.instruction}
+        out = {v: self.render(v) for v in self.views}
+        out.update(state=self._state(obs), instruction=self.task.instruction)
+        return out
 
     def reset(self, seed: int) -> dict:
         obs, _ = self._env.reset(seed=int(seed))

@@ -1,0 +1,100 @@
+"""One paired closed-loop comparison: X-VLA (configs/sim_fetch.py) and the CNN baseline on the same demos.
+
+    python benchmarks/sim_pair.py --data DATA_DIR --out RUNS/pair1 --minutes 15 --episodes 50 --size 64 --json
+    python benchmarks/sim_pair.py ... --xvla-args "keypoints=32" --cnn-args "--views all"
+
+Both policies train at the same time, each in its own process, for the same wall-clock budget (set-up and
+compile included), so on a shared machine they see the same load; then both are scored by `xvla_jax.sim.eval`
+on the same unseen seeds (10000+) with the same `--exec` / `--executor`. Logs go to `OUT/{xvla,cnn}.*.log`, the
+checkpoint to `OUT/xvla`, the CNN's weights to `OUT/cnn`. Prints a table row per policy; with `--json` the last
+line is `{"xvla": {...}, "cnn": {...}, "gap": x}` (gap = X-VLA's mean success minus the CNN's).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _last_json(path: str) -> dict:
+    with open(path) as f:
+        rows = [line for line in f if line.startswith("{")]
+    if not rows:
+        raise RuntimeError(f"{path}: no JSON result line (see the log)")
+    return json.loads(rows[-1])
+
+
+def _run_all(cmds: dict[str, list[str]], out: str, stage: str, env: dict) -> None:
+    """Starts every command at once, waits for all; a failure names its log."""
+    procs = {}
+    for name, cmd in cmds.items():
+        log = open(os.path.join(out, f"{name}.{stage}.log"), "w")
+        procs[name] = (subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env), log)
+    failed = []
+    for name, (p, log) in procs.items():
+        if p.wait() != 0:
+            failed.append(f"{name} (exit {p.returncode}, {log.name})")
+        log.close()
+    if failed:
+        raise RuntimeError(f"sim_pair {stage}: failed: {', '.join(failed)}")
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True, help="the demos' data_dir (python -m xvla_jax.sim.demos --out)")
+    p.add_argument("--out", required=True, help="a directory for both runs and their logs")
+    p.add_argument("--minutes", type=float, default=15.0, help="wall-clock training budget of each policy")
+    p.add_argument("--episodes", type=int, default=50, help="eval episodes per task")
+    p.add_argument("--size", type=int, default=64, help="rendered image size at eval")
+    p.add_argument("--exec", type=int, default=4, dest="exec_steps")
+    p.add_argument("--executor", default="none")
+    p.add_argument("--tasks", default="reach,push,pick_and_place")
+    p.add_argument("--xvla-args", default="", help="extra configs/sim_fetch.py arguments, e.g. 'keypoints=32'")
+    p.add_argument("--cnn-args", default="", help="extra benchmarks/cnn_bc.py flags, e.g. '--views all'")
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    out = os.path.abspath(a.out)
+    os.makedirs(out, exist_ok=True)
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    py = sys.executable
+    cfg = f"configs/sim_fetch.py:data={os.path.abspath(a.data)},minutes={a.minutes:g}"
+    cfg += f",{a.xvla_args}" if a.xvla_args else ""
+    scoring = ["--episodes", str(a.episodes), "--size", str(a.size), "--exec", str(a.exec_steps)]
+    scoring += ["--executor", a.executor, "--tasks", a.tasks, "--json"]
+    cnn = [py, "benchmarks/cnn_bc.py", "--data", os.path.abspath(a.data), "--workdir", os.path.join(out, "cnn")]
+    cnn += ["--minutes", f"{a.minutes:g}", "--gifs", "0", *a.cnn_args.split()]
+    train = {"xvla": [py, "-m", "xvla_jax.train", "--config", cfg, "--workdir", os.path.join(out, "xvla")]}
+    train["cnn"] = cnn
+    print(f"sim_pair: training both for {a.minutes:g} min -> {out}", file=sys.stderr, flush=True)
+    _run_all(train, out, "train", env)
+    score = {"xvla": [py, "-m", "xvla_jax.sim.eval", "--workdir", os.path.join(out, "xvla"), "--gifs", "1"] + scoring}
+    score["cnn"] = cnn + ["--eval-only"] + scoring
+    print(f"sim_pair: scoring both on {a.episodes} episodes per task", file=sys.stderr, flush=True)
+    _run_all(score, out, "eval", env)
+    res = {name: _last_json(os.path.join(out, f"{name}.eval.log")) for name in score}
+    res["xvla"]["train_steps"] = res["xvla"].get("step")
+    res["cnn"]["train_steps"] = _last_json_file(os.path.join(out, "cnn", "cnn_train.json"))["train_steps"]
+    res["gap"] = round(res["xvla"]["mean"] - res["cnn"]["mean"], 4)
+    for name in ("cnn", "xvla"):
+        r = res[name]
+        per_task = " / ".join(f"{r['success'][t]:.2f}" for t in r["success"])
+        print(f"{name:5s} {per_task}  mean {r['mean']:.3f}  ({r['train_steps']} steps)")
+    print(f"gap (X-VLA - CNN): {res['gap']:+.3f}")
+    if a.json:
+        keep = ("success", "mean", "train_steps")
+        print(json.dumps({**{n: {k: res[n][k] for k in keep} for n in ("xvla", "cnn")}, "gap": res["gap"]}))
+    return res
+
+
+def _last_json_file(path: str) -> dict:
+    with open(path) as f:
+        return json.load(f)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
