@@ -77,23 +77,19 @@ def main(argv=None) -> dict:
     print(f"sim_pair: scoring both on {a.episodes} episodes per task", file=sys.stderr, flush=True)
     _run_all(score, out, "eval", env)
     res = {name: _last_json(os.path.join(out, f"{name}.eval.log")) for name in score}
-    res["xvla"]["train_steps"] = res["xvla"].get("step")
-    res["cnn"]["train_steps"] = _last_json_file(os.path.join(out, "cnn", "cnn_train.json"))["train_steps"]
+    res["xvla"]["train_steps"] = res["xvla"].get("step")  # the scored checkpoint: the last one
+    with open(os.path.join(out, "cnn", "cnn_train.json")) as f:
+        res["cnn"]["train_steps"] = json.load(f)["train_steps"]
     res["gap"] = round(res["xvla"]["mean"] - res["cnn"]["mean"], 4)
     for name in ("cnn", "xvla"):
         r = res[name]
         per_task = " / ".join(f"{r['success'][t]:.2f}" for t in r["success"])
-        print(f"{name:5s} {per_task}  mean {r['mean']:.3f}  ({r['train_steps']} steps)")
+        print(f"{name:5s} {per_task}  mean {r['mean']:.3f}  ({r['train_steps']} steps, views {r['views']})")
     print(f"gap (X-VLA - CNN): {res['gap']:+.3f}")
     if a.json:
-        keep = ("success", "mean", "train_steps")
+        keep = ("success", "mean", "train_steps", "views")
         print(json.dumps({**{n: {k: res[n][k] for k in keep} for n in ("xvla", "cnn")}, "gap": res["gap"]}))
     return res
-
-
-def _last_json_file(path: str) -> dict:
-    with open(path) as f:
-        return json.load(f)
 
 
 if __name__ == "__main__":

@@ -1,23 +1,26 @@
 """The closed-loop recipe: one multi-task X-VLA policy on scripted Fetch demos, scored in the simulator.
 
-    python -m xvla_jax.sim.demos --tasks reach,push,pick_and_place --episodes 50 --size 128 --out /data/fetch
+    python -m xvla_jax.sim.demos --tasks reach,push,pick_and_place --episodes 50 --size 64 \
+        --views image,image_side --out /data/fetch
     python -m xvla_jax.train --config configs/sim_fetch.py:data=/data/fetch --workdir /runs/fetch
-    python -m xvla_jax.sim.eval --workdir /runs/fetch --episodes 20 --exec 4 --json
+    python -m xvla_jax.sim.eval --workdir /runs/fetch --episodes 50 --size 64 --exec 4 --json
 
 `data` is the demos' output directory (its `data_config.json` holds the domain: 4-d delta commands, proprio =
-hand xyz + gripper = `state[0:4]`, normalized, and the cameras: the model takes one view per camera, so demos
-written with `--views image,image_side` train a two-view policy whose second camera is an aux view). No tokenizer is named, so the trainer builds a word-level one
-from the instructions. Arguments (`configs/sim_fetch.py:data=DIR,steps=3000,chunk=8`): `steps`, `chunk` (actions
-predicted = `model.transformer.num_actions`), `image` (model input size), `hidden`/`depth` (action transformer),
-`lr`, `batch`, `jitter` (color jitter), `shift` (random-shift pixels, DrQ; 0 = off), `encoder`: `conv` (default:
-`conv_text`, a conv stem with `convs` channels / `strides`, `keypoints` spatial-softmax keypoint tokens and
-`grid`² pooled feature-map tokens; `kp_action` (default on): the keypoints' (x, y) also go to the action tokens
-beside the proprio; `act` the stem's activation, relu (default) | gelu; `tdepth` the joint image+text blocks,
-default 0 = none) or `patch` (the patch ViT, `patch` / `width`; it does not localize when trained from scratch
-here). `minutes` (default 15): a wall-clock budget (`config.max_minutes`, set-up and compile included; the
-cosine schedule is fit to the measured steps/s; `steps` stays the upper bound; `minutes=0` trains `steps`).
-`draws`: flow-matching draws per encoded sample (`model.flow_draws`). `tshift` (default 5): flow times shifted
-toward noise (`model.flow_time_shift`; 1 = the reference's uniform times). EMA: `--config.ema.decay=0.995`.
+hand xyz + gripper = `state[0:4]`, normalized, and the cameras). The model takes one view per recorded camera:
+demos written with `--views image,image_side` train a two-view policy whose second camera is an aux view. No
+tokenizer is named, so the trainer builds a word-level one from the instructions. Arguments
+(`configs/sim_fetch.py:data=DIR,steps=3000,chunk=8`): `steps`, `chunk` (actions predicted =
+`model.transformer.num_actions`), `image` (model input size), `hidden`/`depth` (action transformer), `lr`,
+`batch`, `jitter` (color jitter), `shift` (random-shift pixels, DrQ; 0 = off), `encoder`: `conv` (default:
+`conv_text`, a conv stem per view with `convs` channels / `strides`, `keypoints` spatial-softmax keypoint tokens
+and `grid`² pooled feature-map tokens (default 0: none); `kp_action` (default on): every view's keypoint (x, y)
+also go to the action tokens beside the proprio; `act` the stem's activation, relu (default) | gelu; `tdepth`
+the joint image+text blocks, default 0 = none) or `patch` (the patch ViT, `patch` / `width`; it does not
+localize when trained from scratch here). `minutes` (default 15): a wall-clock budget (`config.max_minutes`,
+set-up and compile included; the cosine schedule is fit to the measured steps/s; `steps` stays the upper bound;
+`minutes=0` trains `steps`). `draws`: flow-matching draws per encoded sample (`model.flow_draws`). `tshift`
+(default 5): flow times shifted toward noise (`model.flow_time_shift`; 1 = the reference's uniform times).
+EMA: `--config.ema.decay=0.995`.
 """
 
 from __future__ import annotations
@@ -65,8 +68,8 @@ def _encoder(arg) -> dict:
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    # Sized by measured throughput on 2 shared CPU cores: 64 px with 16-px patches (16 image tokens) and a
-    # 64-wide, 2-block transformer trains at ~300 samples/s; 8-px patches or 128-wide x 4 blocks are 5-20x slower.
+    # Sized by measured throughput on 2 shared CPU cores: 64 px through a 16-32-64 conv stem per view and a
+    # 64-wide, 2-block transformer; a 128-wide transformer or a 16x16 feature map halved the steps per minute.
     arg = config_defaults.parse_arg(
         arg,
         data="",
@@ -83,10 +86,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         jitter=False,
         warmup=100,
         encoder="conv",
-        convs="32-32-64",
+        convs="16-32-64",  # vs 32-32-64: a 30 % faster step with two views (192 vs 276 ms, same process)
         strides="2-2-2",
         keypoints=16,
-        grid=4,
+        grid=0,  # no pooled map tokens (4: 16 per view, 9 % slower): the keypoints carry the geometry
         shift=4,
         kp_action=True,
         minutes=15.0,  # the wall-clock budget (0 = train `steps`) of the paired CNN comparison

@@ -143,3 +143,24 @@ def test_cnn_baseline_keeps_its_weights_and_eval_only_scores_them_again(tmp_path
     assert cnn_bc.data_config(two, wd2, image_size=SIZE, chunk=8).num_views == 1  # the plain baseline: main only
     with pytest.raises(SystemExit):
         cnn_bc.main(common + ["--eval-only", "--executor", "smooth"])
+
+
+@pytest.mark.slow  # ~60 s: two short trainings in subprocesses, then two evals
+def test_sim_pair_trains_and_scores_both_policies_side_by_side(tmp_path):
+    import importlib.util
+
+    path = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "sim_pair.py")
+    spec = importlib.util.spec_from_file_location("sim_pair", path)
+    sim_pair = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sim_pair)
+    data = str(tmp_path / "demos")
+    _demos.write_demos(data, ["reach"], episodes=2, val_episodes=1, size=SIZE, hold=1, views=("image", "image_side"))
+    res = sim_pair.main(
+        ["--data", data, "--out", str(tmp_path / "pair"), "--minutes", "0.4", "--episodes", "1", "--size", str(SIZE)]
+        + ["--tasks", "reach", "--xvla-args", f"image={SIZE},grid=2,batch=8"]
+        + ["--cnn-args", f"--views all --image-size {SIZE} --batch-size 8"]
+    )
+    for name in ("xvla", "cnn"):
+        assert set(res[name]["success"]) == {"reach"} and res[name]["train_steps"] > 0
+    assert res["gap"] == pytest.approx(res["xvla"]["mean"] - res["cnn"]["mean"], abs=1e-4)
+    assert res["xvla"]["views"] == ["image", "image_side"]  # X-VLA was scored on both cameras

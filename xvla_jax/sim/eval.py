@@ -214,6 +214,7 @@ def run_episodes(
         "episodes": episodes,
         "exec": exec_steps,
         "executor": executor,
+        "views": list(actor_views(act_fn)),
         "seconds": round(time.time() - t0, 1),
         "details": details,
     }
