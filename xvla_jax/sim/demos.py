@@ -174,15 +174,8 @@ def main(argv=None):
     )
     a = p.parse_args(argv)
     t = time.time()
-    res = write_demos(
-        a.out,
-        a.tasks,
-        episodes=a.episodes,
-        val_episodes=a.val_episodes,
-        size=a.size,
-        hold=a.hold,
-        views=_fetch.parse_views(a.views),
-    )
+    opts = {k: getattr(a, k) for k in ("episodes", "val_episodes", "size", "hold")}
+    res = write_demos(a.out, a.tasks, views=_fetch.parse_views(a.views), **opts)
     for split, rep in res["report"].items():
         for task, r in rep.items():
             print(
