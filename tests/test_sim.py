@@ -87,6 +87,8 @@ def test_a_second_camera_renders_its_own_view_and_demos_record_it_as_an_aux_view
     with _fetch.FetchEnv("push", image_size=SIZE) as env:
         np.testing.assert_array_equal(env.reset(seed=3)["image"], obs["image"])  # the main view is unchanged
         assert "image_side" not in env.reset(seed=3)
+        with pytest.raises(ValueError, match="not rendered by this env"):
+            env.render("image_side")
     for bad, match in ((("image_side",), "'image' first"), (("image", "wrist"), "unknown Fetch views")):
         with pytest.raises(ValueError, match=match):
             _fetch.parse_views(bad)

@@ -6,8 +6,9 @@
 writes `DATA_DIR/fetch/1.0.0/` (splits `train`: seeds 0.., `val`: seeds 5000..; eval seeds are 10000+) that
 plain `tfds.builder_from_directory(...)` reads, and `DATA_DIR/data_config.json` with the `DomainSpec` of the
 dataset (commands at step t: `action_kind="delta"`; proprio = hand xyz + gripper = `state[0:4]`, normalized).
-Each step holds `observation/image` (PNG; with `--views`, one PNG per view under its name), `observation/state` [13] (`fetch.STATE_FIELDS`), `action` [4],
-`language_instruction` (one per task) and the RLDS flags; `episode_metadata` holds the seed and the task.
+Each step holds `observation/image` (PNG; with `--views`, one PNG per view under its name), `observation/state`
+[13] (`fetch.STATE_FIELDS`), `action` [4], `language_instruction` (one per task) and the RLDS flags;
+`episode_metadata` holds the seed and the task.
 Episodes run the expert until success and then `--hold` more steps (so the policy learns to stay); seeds whose
 expert fails are skipped and counted, and the next seed is tried until `--episodes` demos per task exist.
 """

@@ -12,8 +12,8 @@ Fetch's default camera is too far away to see the block, so frames come from our
 the table from the side (the robot does not hide the block), with the goal marker enlarged. `VIEWS` names the
 cameras a task can render: `image` (that one, the main view) and `image_side`, 60° around and lower, so that two
 views fix the 3-D positions one oblique view leaves ambiguous (the goal of pick-and-place floats in the air).
-Rendering uses the
-`MUJOCO_GL` backend (set to `egl` here unless the user chose one); a 128-px frame renders in about 10 ms.
+Rendering uses the `MUJOCO_GL` backend (set to `egl` here unless the user chose one); a 128-px frame renders in
+about 10 ms.
 """
 
 from __future__ import annotations
@@ -157,6 +157,8 @@ class FetchEnv:
     def render(self, view: str = MAIN_VIEW) -> np.ndarray:
         # Fetch moves the goal marker to the episode's goal only in its own render path: do it for ours too,
         # or every frame shows the marker at its model default (on the robot base) and the goal is invisible.
+        if view not in self._cams:
+            raise ValueError(f"view {view!r} is not rendered by this env; its views: {list(self._cams)}")
         self._u._render_callback()
         self._renderer.update_scene(self._u.data, camera=self._cams[view])
         return self._renderer.render().copy()
