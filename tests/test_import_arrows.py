@@ -21,7 +21,6 @@ KNOWN_LATE = {
     "xvla_jax.sim.demos": {"xvla_jax.data.images", "xvla_jax.data.synthetic"},
     "xvla_jax.sim.eval": {"xvla_jax.data.config", "xvla_jax.data.rlds", "xvla_jax.policy"},
     "xvla_jax.sim.libero": {"xvla_jax.policy", "xvla_jax.serving.batching", "xvla_jax.serving.server"},
-    "tests.test_sim": {"xvla_jax.data.config", "xvla_jax.data.rlds"},
     "tests.test_sim_executor": {"xvla_jax.sim.experts"},  # after pytest.importorskip("mujoco")
 }
 

@@ -12,10 +12,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # read when mujoco is first imported 
 pytest.importorskip("mujoco")
 pytest.importorskip("gymnasium_robotics")
 
+from configs import sim_fetch
+from xvla_jax.data import config as _data_config
+from xvla_jax.data import images as _images
+from xvla_jax.data import rlds as _rlds
 from xvla_jax.sim import demos as _demos
 from xvla_jax.sim import eval as _eval
 from xvla_jax.sim import experts as _experts
 from xvla_jax.sim import fetch as _fetch
+from xvla_jax.training import experiment
 
 SIZE = 16
 
@@ -55,16 +60,13 @@ def test_reach_expert_succeeds_and_eval_counts_it(tmp_path):
 def test_demos_are_plain_rlds_and_train_with_the_delta_spec(tmp_path):
     import tensorflow_datasets as tfds
 
-    from xvla_jax.data import config as _config
-    from xvla_jax.data import rlds as _rlds
-
     out = _demos.write_demos(str(tmp_path), ["reach"], episodes=1, val_episodes=1, size=SIZE, hold=1)
     assert out["report"]["train"]["reach"]["kept"] == 1
     src = tfds.builder_from_directory(str(tmp_path / "fetch" / "1.0.0")).as_data_source("train")
     ep = src[0]
     assert ep["episode_metadata"]["seed"] == 0 and ep["steps"][0]["observation"]["image"].shape == (SIZE, SIZE, 3)
     with open(tmp_path / "data_config.json") as f:
-        spec = _config.DomainSpec.from_dict(json.load(f)["domains"][0])
+        spec = _data_config.DomainSpec.from_dict(json.load(f)["domains"][0])
     assert spec.action_kind == "delta" and spec.proprio_dims == (0, 1, 2, 3)
     read = _rlds.DomainReader(spec).read(0)
     np.testing.assert_allclose(read.traj[:, :4], np.stack([s["action"] for s in ep["steps"]]), atol=1e-6)
@@ -74,10 +76,6 @@ def test_demos_are_plain_rlds_and_train_with_the_delta_spec(tmp_path):
 
 def test_a_second_camera_renders_its_own_view_and_demos_record_it_as_an_aux_view(tmp_path):
     import tensorflow_datasets as tfds
-
-    from xvla_jax.data import config as _config
-    from xvla_jax.data import images as _images
-    from xvla_jax.data import rlds as _rlds
 
     views = ("image", "image_side")
     with _fetch.FetchEnv("push", image_size=SIZE, views=views) as env:
@@ -96,7 +94,7 @@ def test_a_second_camera_renders_its_own_view_and_demos_record_it_as_an_aux_view
     _demos.write_demos(str(tmp_path), ["reach"], episodes=1, val_episodes=1, size=SIZE, hold=1, views=views)
     ep = tfds.builder_from_directory(str(tmp_path / "fetch" / "1.0.0")).as_data_source("train")[0]
     with open(tmp_path / "data_config.json") as f:
-        spec = _config.DomainSpec.from_dict(json.load(f)["domains"][0])
+        spec = _data_config.DomainSpec.from_dict(json.load(f)["domains"][0])
     assert spec.cameras == views
     read = _rlds.DomainReader(spec).read(0)
     assert set(read.images) == set(views)
@@ -112,6 +110,11 @@ def test_a_second_camera_renders_its_own_view_and_demos_record_it_as_an_aux_view
     two_view_fn.views = views
     _eval.run_episodes(two_view_fn, ["reach"], 1, exec_steps=4, image_size=SIZE, progress=False)
     assert seen and all(s == list(views) for s in seen)
+
+    # configs/sim_fetch.py gives the model one view per recorded camera
+    exp = experiment.from_config(sim_fetch.get_config(f"data={tmp_path},image=32"))
+    cfg = _data_config.DataConfig.from_dict(exp.data.resolve_fields(exp.model, 0))
+    assert exp.model.num_views == cfg.num_views == 2 and cfg.domains[0].cameras == views
 
 
 @pytest.mark.slow  # ~40 s: two short trainings and four evals

@@ -18,7 +18,8 @@ class FakeEnv:
 
     sent: list[list[np.ndarray]] = []
 
-    def __init__(self, task_name, *, image_size):
+    def __init__(self, task_name, *, image_size, views=("image",)):
+        assert tuple(views) == ("image",)  # an actor without a `views` attribute gets the main camera only
         self.steps, self.actions = 0, []
         FakeEnv.sent.append(self.actions)
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -105,18 +104,6 @@ def test_sim_fetch_config_builds_the_delta_auto_experiment():
     assert (mcfg.transformer.num_actions, mcfg.action_mode, mcfg.real_action_dim, mcfg.image_size) == (4, "auto", 4, 32)
     assert c.data.tokenizer_path == "" and exp.optimizer.schedule.use_cosine_decay
     assert mcfg.num_views == 1  # no data: the main camera only
-
-
-def test_sim_fetch_gives_the_model_one_view_per_recorded_camera(tmp_path):
-    from xvla_jax.sim import demos
-
-    spec = demos.domain_spec(str(tmp_path), views=("image", "image_side"))
-    (tmp_path / "data_config.json").write_text(json.dumps({"domains": [spec], "tokenizer_path": ""}))
-    exp = experiment.from_config(sim_fetch.get_config(f"data={tmp_path},image=32"))
-    from xvla_jax.data import config as data_config
-
-    cfg = data_config.DataConfig.from_dict(exp.data.resolve_fields(exp.model, 0))
-    assert exp.model.num_views == cfg.num_views == 2 and cfg.domains[0].cameras == ("image", "image_side")
 
 
 @pytest.mark.slow
