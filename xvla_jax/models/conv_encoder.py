@@ -243,38 +243,40 @@ class Encoder(text_tower.JointTextEncoder):
             toks.append(self.map_proj(pooled) + pos.astype(self.dtype))
         return self.image_norm(jnp.concatenate(toks, axis=1)), xy
 
+    def _views(self, images: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """`[b v h w 3]` -> tokens `[b v n d]` and keypoint (x, y) `[b v 2*keypoints]`, both zero where mask is False."""
+        b, v = images.shape[:2]
+        tokens, xy = self.image_tokens_and_keypoints(images.reshape(b * v, *images.shape[2:]))
+        tokens = tokens.reshape(b, v, self.tokens_per_image, self.output_dim)
+        tokens = jnp.where(mask[:, :, None, None], tokens, 0.0).astype(self.dtype)
+        return tokens, jnp.where(mask[:, :, None], xy.reshape(b, v, -1), 0.0)
+
     def encode_images(self, images: jax.Array, mask: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
         """`[b v h w 3]` -> `[b v n d]`, zeros for views where mask is False."""
         del train, rng  # no dropout in the stem
-        b, v = images.shape[:2]
-        x = self.image_tokens(images.reshape(b * v, *images.shape[2:]))
-        x = x.reshape(b, v, self.tokens_per_image, self.output_dim)
-        return jnp.where(mask[:, :, None, None], x, 0.0).astype(self.dtype)
+        return self._views(images, mask)[0]
 
     def encode(self, main_image, text_ids, main_mask, *, train: bool = False, rng=None) -> jax.Array:
         img = self.encode_images(main_image[:, None], main_mask[:, None])[:, 0]
         return self.encode_joint(img, text_ids, train=train, rng=rng)
+
+    def _need_state(self, method: str) -> None:
+        if not self.action_state_dim:
+            raise ValueError(f"model.encoder (conv_text): {method} needs keypoints_to_action=True")
 
     def encode_with_state(
         self, main_image, text_ids, main_mask, *, train: bool = False, rng=None
     ) -> tuple[jax.Array, jax.Array]:
         """`encode` plus the action tokens' state `[b action_state_dim]`: the main view's keypoint (x, y),
         flattened, zeros where the view is missing (one conv stem pass for both)."""
-        if not self.action_state_dim:
-            raise ValueError("model.encoder (conv_text): encode_with_state needs keypoints_to_action=True")
-        tokens, xy = self.image_tokens_and_keypoints(main_image)
-        img = jnp.where(main_mask[:, None, None], tokens, 0.0).astype(self.dtype)
-        state = jnp.where(main_mask[:, None], xy.reshape(xy.shape[0], -1), 0.0)
-        return self.encode_joint(img, text_ids, train=train, rng=rng), state
+        self._need_state("encode_with_state")
+        tokens, xy = self._views(main_image[:, None], main_mask[:, None])
+        return self.encode_joint(tokens[:, 0], text_ids, train=train, rng=rng), xy[:, 0]
 
     def encode_aux_with_state(self, aux_images, aux_mask, *, train: bool = False, rng=None):
         """`encode_aux` plus the aux views' keypoint (x, y) `[b v * action_state_dim]` (zeros where missing)."""
         del train, rng  # no dropout in the stem
-        if not self.action_state_dim:
-            raise ValueError("model.encoder (conv_text): encode_aux_with_state needs keypoints_to_action=True")
+        self._need_state("encode_aux_with_state")
         b, v = aux_images.shape[:2]
-        tokens, xy = self.image_tokens_and_keypoints(aux_images.reshape(b * v, *aux_images.shape[2:]))
-        tokens = tokens.reshape(b, v, self.tokens_per_image, self.output_dim)
-        tokens = jnp.where(aux_mask[:, :, None, None], tokens, 0.0).astype(self.dtype)
-        state = jnp.where(aux_mask[:, :, None], xy.reshape(b, v, -1), 0.0)
-        return tokens.reshape(b, v * self.tokens_per_image, self.output_dim), state.reshape(b, -1)
+        tokens, xy = self._views(aux_images, aux_mask)
+        return tokens.reshape(b, v * self.tokens_per_image, self.output_dim), xy.reshape(b, -1)
