@@ -20,7 +20,8 @@ localize when trained from scratch here). `minutes` (default 15): a wall-clock b
 set-up and compile included; the cosine schedule is fit to the measured steps/s; `steps` stays the upper bound;
 `minutes=0` trains `steps`). `draws`: flow-matching draws per encoded sample (`model.flow_draws`). `tshift`
 (default 5): flow times shifted toward noise (`model.flow_time_shift`; 1 = the reference's uniform times).
-EMA: `--config.ema.decay=0.995`.
+`bylen`: frames per episode read in proportion to its length (`data.frames_by_length`), so the short Reach
+episodes stop filling a third of every batch. EMA: `--config.ema.decay=0.995`.
 """
 
 from __future__ import annotations
@@ -97,6 +98,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         tshift=5.0,  # flow times toward noise: +8 to +30 points in paired runs (docs/closed_loop.md)
         act="relu",
         tdepth=0,
+        bylen=False,
     )
     domains = []
     if arg.data:
@@ -137,6 +139,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.data.domains = domains
     c.data.tokenizer_path = ""  # built from the instructions into <workdir>/auto_tokenizer
     c.data.frames_per_episode = 4
+    c.data.frames_by_length = bool(arg.bylen)
     c.data.shuffle_window = 1024
     c.data.color_jitter = arg.jitter
     c.data.random_shift = arg.shift

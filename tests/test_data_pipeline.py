@@ -6,7 +6,7 @@ import json
 import grain
 import numpy as np
 import pytest
-from data_fixtures import IMAGE, make_cfg, many_episodes_dict, synthetic_dict
+from data_fixtures import IMAGE, make_cfg, many_episodes_dict, quat_actions, step, synthetic_dict, write_custom
 
 from xvla_jax import batch as _batch
 from xvla_jax import normalization, transforms
@@ -339,3 +339,18 @@ def test_tune_malloc_leaves_the_users_settings_alone(monkeypatch):
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_")
     if sys.platform.startswith("linux"):
         assert malloc.tune() is True and malloc.tune() is True
+
+
+def test_frames_by_length_makes_every_frame_about_equally_likely():
+    # Two episodes, 6 and 30 moving frames: per episode read K=4 frames each, or about 4 * n / 18 by length.
+    d = write_custom("lengths", [[step(a) for a in quat_actions(7)], [step(a) for a in quat_actions(31, x0=3.0)]])
+    spec = dict(name="lengths", tfds_name="lengths", data_dir=d, domain_id=0, standardize="ee_quat", eval_fraction=0.0)
+    counts = {}
+    for by_length in (False, True):
+        tok = synthetic_dict()["tokenizer_path"]
+        cfg = make_cfg({"domains": [spec], "tokenizer_path": tok}, frames_by_length=by_length, shuffle_window=1)
+        it = iter(pipeline.train_samples(cfg))
+        counts[by_length] = collections.Counter(int(next(it)["episode"]) for _ in range(2000))
+    plain, by_len = counts[False], counts[True]
+    assert plain[1] / plain[0] == pytest.approx(1.0, abs=0.1)  # per episode: both fill the stream alike
+    assert by_len[1] / by_len[0] == pytest.approx(30 / 6, rel=0.2)  # per frame: 5x the frames, 5x the samples

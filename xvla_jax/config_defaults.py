@@ -102,6 +102,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.domains_json = ""
     c.data.tokenizer_path = ""
     c.data.frames_per_episode = 8
+    c.data.frames_by_length = False  # K per episode read scales with its length (every frame equally likely)
     c.data.shuffle_window = 512
     c.data.balance_by_transitions = False
     c.data.mixture = ""  # name in data.config.MIXTURES ("" = per-domain weights)

@@ -140,6 +140,9 @@ class DataConfig:
     num_views: int = 3  # view 0 = main camera; missing aux views are zero images with mask False
     chunk_len: int = 30  # resampled action points after the current one (31 - 1)
     frames_per_episode: int = 8  # K: frames emitted per episode read (cross-trajectory sampling)
+    # K scales with the episode's length (K * n / the domain's mean n, stochastically rounded, at most 4 K): every
+    # frame is then about equally likely, instead of every episode (short episodes no longer fill the batches)
+    frames_by_length: bool = False
     shuffle_window: int = 512  # window shuffle across the mixed sample stream
     balance_by_transitions: bool = False  # multiply weights by each domain's number of transitions
     mixture: str | None = None  # name in MIXTURES overriding the domain weights

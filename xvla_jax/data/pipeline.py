@@ -85,6 +85,9 @@ def _norm_for(spec: _config.DomainSpec, stats: dict | None) -> dict | None:
     }
 
 
+BY_LENGTH_MAX = 4  # `frames_by_length`: an episode read emits at most this many times frames_per_episode
+
+
 class _EpisodeSamples:
     """episode index (+ rng) -> list of frame samples; bad episodes -> [] (counted)."""
 
@@ -95,11 +98,12 @@ class _EpisodeSamples:
         norm: dict | None,
         k: int,
         counter: _skips.SkipCounter | None = _skips.COUNTS,  # None: not counted (eval re-reads held-out data)
+        mean_frames: float | None = None,  # > 0: `random` emits about k * n / mean_frames of an episode's n frames
     ):
         self.counter = counter
         self.reader, self.spec = reader, reader.spec
         self.chunk_len, self.text_len, self.tok_path = cfg.chunk_len, cfg.text_len, cfg.tokenizer_path
-        self.norm, self.k = norm, k
+        self.norm, self.k, self.mean_frames = norm, k, mean_frames
         self._bad_in_a_row = 0
 
     def _episode(self, index: int):
@@ -135,7 +139,11 @@ class _EpisodeSamples:
         ep = self._episode(index)
         if ep is None or len(ep.frames) == 0:
             return []
-        frames = rng.choice(ep.frames, size=min(self.k, len(ep.frames)), replace=False)
+        k = self.k
+        if self.mean_frames:  # frame-uniform: the expected count is proportional to the episode's length
+            want = k * len(ep.frames) / self.mean_frames
+            k = min(int(want) + int(rng.random() < want - int(want)), BY_LENGTH_MAX * self.k)
+        frames = rng.choice(ep.frames, size=min(k, len(ep.frames)), replace=False)
         return self._samples(ep, frames)
 
     def fixed(self, index: int) -> list[dict]:
@@ -211,7 +219,7 @@ def train_samples(
 ) -> grain.IterDataset:
     """The infinite, mixed, window-shuffled stream of *undecoded* frame samples (dicts) of this process."""
     seed = cfg.seed if seed is None else seed
-    need_stats = cfg.balance_by_transitions or any(d.normalize for d in cfg.domains)
+    need_stats = cfg.balance_by_transitions or cfg.frames_by_length or any(d.normalize for d in cfg.domains)
     stats = domain_stats(cfg) if need_stats else None
     weights = _mixture_weights(cfg, stats)
     branches = {}
@@ -221,14 +229,20 @@ def train_samples(
         reader = _readers.open_reader(spec, spec.split)
         train_idx, _ = _rlds.split_indices(spec, len(reader))
         idx = _shard(train_idx, process_index, process_count, reader.where)
-        fn = _EpisodeSamples(reader, cfg, _norm_for(spec, stats and stats[spec.name]), cfg.frames_per_episode)
+        mean_frames = None
+        if cfg.frames_by_length:
+            st = stats[spec.name]
+            mean_frames = st["num_samples"] / max(st["num_episodes"], 1)
+        k = cfg.frames_per_episode
+        fn = _EpisodeSamples(reader, cfg, _norm_for(spec, stats and stats[spec.name]), k, mean_frames=mean_frames)
         ds = (
             grain.MapDataset.source(EpochShuffledIndices(idx, _domain_seed(seed, spec.name)))
             .seed(_domain_seed(seed, spec.name, 1))
             .random_map(lambda i, rng, fn=fn: fn.random(i, rng))
         )
         it = ds.to_iter_dataset(_read_options(cfg))
-        branches[spec.name] = grain.experimental.FlatMapIterDataset(it, _Flatten(cfg.frames_per_episode))
+        fan_out = k * (BY_LENGTH_MAX if mean_frames else 1)
+        branches[spec.name] = grain.experimental.FlatMapIterDataset(it, _Flatten(fan_out))
     mixed = grain.IterDataset.mix(branches, {n: weights[n] for n in branches})
     return _shuffle.WindowShuffleIterDataset(
         mixed, window_size=cfg.shuffle_window, seed=_domain_seed(seed, "window", process_index)
