@@ -38,6 +38,7 @@ from xvla_jax.data import normalize as _normalize
 from xvla_jax.data import pipeline as _pipeline
 from xvla_jax.data import rlds as _rlds
 from xvla_jax.data import tokenizer as _tokenizer
+from xvla_jax.models import conv_encoder, layers
 
 MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -69,7 +70,11 @@ class ConvTower(nnx.Module):
 
     def __call__(self, x):
         for conv, norm in zip(self.convs, self.norms):
-            x = jax.nn.relu(norm(conv(x)))
+            # The same sums as nnx.Conv / nnx.GroupNorm (same parameters, init, padding and eps) through the kernels
+            # the X-VLA stem uses: on XLA:CPU they make this step 1.2x (64 px) to 1.5x (96 px) faster, so the
+            # comparison is between the two policies, not between convolution kernels.
+            x = conv_encoder.conv2d(x, conv.kernel[...], conv.strides[0]) + conv.bias[...]
+            x = jax.nn.relu(layers.group_norm(x, norm.scale[...], norm.bias[...], norm.num_groups, norm.epsilon))
         return self.keypoints(x)
 
 

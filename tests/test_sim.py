@@ -117,14 +117,32 @@ def test_a_second_camera_renders_its_own_view_and_demos_record_it_as_an_aux_view
     assert exp.model.num_views == cfg.num_views == 2 and cfg.domains[0].cameras == views
 
 
-@pytest.mark.slow  # ~40 s: two short trainings and four evals
-def test_cnn_baseline_keeps_its_weights_and_eval_only_scores_them_again(tmp_path):
+def _cnn_bc():
     import importlib.util
 
     path = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "cnn_bc.py")
     spec = importlib.util.spec_from_file_location("cnn_bc", path)
     cnn_bc = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cnn_bc)
+    return cnn_bc
+
+
+def test_cnn_tower_computes_what_its_flax_conv_and_group_norm_compute():
+    # The baseline runs the X-VLA stem's kernels on nnx.Conv / nnx.GroupNorm parameters: the same numbers.
+    import jax
+    from flax import nnx
+
+    tower = _cnn_bc().ConvTower((8, 16), nnx.Rngs(0))
+    x = np.random.default_rng(0).normal(size=(2, 17, 17, 3)).astype(np.float32)  # odd size: SAME padding's end
+    ref = x
+    for conv, norm in zip(tower.convs, tower.norms):
+        ref = jax.nn.relu(norm(conv(ref)))
+    np.testing.assert_allclose(np.asarray(tower(x)), np.asarray(tower.keypoints(ref)), atol=1e-5)
+
+
+@pytest.mark.slow  # ~40 s: two short trainings and four evals
+def test_cnn_baseline_keeps_its_weights_and_eval_only_scores_them_again(tmp_path):
+    cnn_bc = _cnn_bc()
     data, wd = str(tmp_path / "demos"), str(tmp_path / "cnn")
     _demos.write_demos(data, ["reach"], episodes=2, val_episodes=1, size=SIZE, hold=1)
     common = ["--data", data, "--workdir", wd, "--image-size", str(SIZE), "--size", str(SIZE), "--tasks", "reach"]
