@@ -51,7 +51,7 @@ def main(argv=None) -> dict:
     p.add_argument("--minutes", type=float, default=15.0, help="wall-clock training budget of each policy")
     p.add_argument("--episodes", type=int, default=50, help="eval episodes per task")
     p.add_argument("--size", type=int, default=64, help="rendered image size at eval")
-    p.add_argument("--exec", type=int, default=4, dest="exec_steps")
+    p.add_argument("--exec", type=int, default=2, dest="exec_steps", help="re-plan every this many env steps")
     p.add_argument("--executor", default="none")
     p.add_argument("--tasks", default="reach,push,pick_and_place")
     p.add_argument("--xvla-args", default="", help="extra configs/sim_fetch.py arguments, e.g. 'keypoints=32'")

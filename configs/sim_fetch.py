@@ -3,7 +3,7 @@
     python -m xvla_jax.sim.demos --tasks reach,push,pick_and_place --episodes 50 --size 64 \
         --views image,image_side --out /data/fetch
     python -m xvla_jax.train --config configs/sim_fetch.py:data=/data/fetch --workdir /runs/fetch
-    python -m xvla_jax.sim.eval --workdir /runs/fetch --episodes 50 --size 64 --exec 4 --json
+    python -m xvla_jax.sim.eval --workdir /runs/fetch --episodes 50 --size 64 --exec 2 --json
 
 `data` is the demos' output directory (its `data_config.json` holds the domain: 4-d delta commands, proprio =
 hand xyz + gripper = `state[0:4]`, normalized, and the cameras). The model takes one view per recorded camera:
