@@ -21,7 +21,7 @@ set-up and compile included; the cosine schedule is fit to the measured steps/s;
 `minutes=0` trains `steps`). `draws`: flow-matching draws per encoded sample (`model.flow_draws`). `tshift`
 (default 5): flow times shifted toward noise (`model.flow_time_shift`; 1 = the reference's uniform times).
 `bylen`: frames per episode read in proportion to its length (`data.frames_by_length`), so the short Reach
-episodes stop filling a third of every batch. EMA: `--config.ema.decay=0.995`.
+episodes stop filling a third of every batch (no gain measured, docs/closed_loop.md row (32)). EMA: `--config.ema.decay=0.995`.
 """
 
 from __future__ import annotations
