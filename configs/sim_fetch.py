@@ -12,7 +12,7 @@ tokenizer is named, so the trainer builds a word-level one from the instructions
 (`configs/sim_fetch.py:data=DIR,steps=3000,chunk=8`): `steps`, `chunk` (actions predicted =
 `model.transformer.num_actions`), `image` (model input size), `hidden`/`depth` (action transformer), `lr`,
 `batch`, `jitter` (color jitter), `shift` (random-shift pixels, DrQ; 0 = off), `encoder`: `conv` (default:
-`conv_text`, a conv stem per view with `convs` channels / `strides`, `keypoints` spatial-softmax keypoint tokens
+`conv_text`, a conv stem per view with `convs` channels / `strides` / `kernels` (default 3x3), `keypoints` spatial-softmax keypoint tokens
 and `grid`² pooled feature-map tokens (default 0: none); `kp_action` (default on): every view's keypoint (x, y)
 also go to the action tokens beside the proprio; `act` the stem's activation, relu (default) | gelu; `tdepth`
 the joint image+text blocks, default 0 = none) or `patch` (the patch ViT, `patch` / `width`; it does not
@@ -56,6 +56,7 @@ def _encoder(arg) -> dict:
             "kind": "conv_text",
             "channels": _ints(arg.convs),
             "strides": _ints(arg.strides),
+            "kernels": _ints(arg.kernels) if arg.kernels else (),
             "keypoints": arg.keypoints,
             "map_grid": arg.grid,
             "keypoints_to_action": bool(arg.kp_action and arg.keypoints),  # keypoints=0: nothing to feed
@@ -89,6 +90,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         encoder="conv",
         convs="16-32-64",  # vs 32-32-64: a 30 % faster step with two views (192 vs 276 ms, same process)
         strides="2-2-2",
+        kernels="",  # per conv, e.g. 4-3-3 with strides 4-2-2: a patchify first conv for 128-px input; "": 3x3
         keypoints=16,
         grid=0,  # no pooled map tokens (4: 16 per view, 9 % slower): the keypoints carry the geometry
         shift=4,

@@ -79,6 +79,18 @@ def test_config_errors_name_the_field():
         )
 
 
+def test_kernels_set_each_convs_size_and_a_patchify_first_conv_keeps_the_map_size():
+    with pytest.raises(ValueError, match="kernels"):
+        conv_encoder.config_from_dict({"channels": (8, 16), "strides": (2, 2), "kernels": (4,)})
+    assert conv_encoder.config_from_dict({"channels": (8, 16), "strides": (2, 2)}).kernels == (3, 3)
+    cfg = conv_encoder.ConvTextConfig(channels=(8, 16), strides=(4, 2), kernels=(4, 3), map_grid=0)
+    with nnx.use_eager_sharding(False):
+        enc = conv_encoder.Encoder(cfg, image_size=32, text_len=4, rngs=nnx.Rngs(0))
+    assert enc.conv0.kernel.shape == (4, 4, 3, 8) and enc.conv1.kernel.shape == (3, 3, 8, 16)
+    f = enc.feature_map(jax.random.normal(jax.random.key(0), (2, 32, 32, 3)))
+    assert f.shape == (2, 4, 4, 16) == (2, conv_encoder.feature_size(cfg, 32), conv_encoder.feature_size(cfg, 32), 16)
+
+
 def test_relu_stem_is_nonnegative_and_unknown_activation_is_refused():
     with pytest.raises(ValueError, match="activation"):
         conv_encoder.config_from_dict({"activation": "swish"})
@@ -142,7 +154,9 @@ def test_learns_where_a_dot_is():
     assert last < 0.1 * float(jnp.var(target)) and last < first / 10, (first, last)
 
 
-@pytest.mark.parametrize(("size", "kernel", "stride"), [(16, 3, 2), (15, 3, 2), (9, 3, 1), (12, 5, 3)])
+@pytest.mark.parametrize(
+    ("size", "kernel", "stride"), [(16, 3, 2), (15, 3, 2), (9, 3, 1), (12, 5, 3), (16, 4, 4), (18, 4, 4)]
+)
 def test_conv_im2col_and_xla_give_the_same_values_and_gradients(size, kernel, stride):
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(2, size, size, 3)), jnp.float32)

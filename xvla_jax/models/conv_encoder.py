@@ -7,7 +7,9 @@ read out by a spatial softmax: each keypoint channel's expected (x, y) is an exp
 
 Per image the encoder emits (same interface as `patch_text_encoder`; see models/encoders.py):
   1 mean-pooled token | `keypoints` keypoint tokens | `map_grid`² feature-map tokens
-- conv stem: `len(channels)` 3x3 convs (stride per `strides`, GroupNorm, GELU) -> feature map `[h' w' c]`;
+- conv stem: `len(channels)` convs (3x3 unless `kernels` says otherwise, stride per `strides`, GroupNorm, GELU)
+  -> feature map `[h' w' c]`; a first conv with kernel = stride (e.g. 4 and 4) is a patchify layer, which
+  keeps a large image's detail at the cost of a smaller one's map;
 - keypoint tokens: a 1x1 conv gives `keypoints` logit maps; softmax over positions gives the expected (x, y) in
   [-1, 1] and the expected feature vector of each; token = id embedding + Linear(Fourier(x, y)) + Linear(feature);
 - map tokens: the feature map average-pooled to `map_grid x map_grid`, projected, plus a learned 2-D position
@@ -43,6 +45,7 @@ ACTIVATIONS = {"gelu": jax.nn.gelu, "relu": jax.nn.relu}
 class ConvTextConfig:
     channels: tuple[int, ...] = (32, 64, 64)  # conv stem widths
     strides: tuple[int, ...] = (2, 2, 1)  # one per conv
+    kernels: tuple[int, ...] = ()  # one per conv; empty: all 3x3
     group_norm_groups: int = 8
     keypoints: int = 16  # spatial-softmax keypoint tokens (0: none)
     fourier_bands: int = 4  # sin/cos frequencies per coordinate of a keypoint
@@ -58,9 +61,12 @@ class ConvTextConfig:
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
         object.__setattr__(self, "strides", tuple(int(s) for s in self.strides))
+        object.__setattr__(self, "kernels", tuple(int(k) for k in self.kernels) or (3,) * len(self.channels))
         where = "model.encoder (conv_text)"
         if not self.channels or len(self.channels) != len(self.strides):
             raise ValueError(f"{where}: channels {self.channels} and strides {self.strides} need one entry per conv")
+        if len(self.kernels) != len(self.channels) or min(self.kernels) < 1:
+            raise ValueError(f"{where}: kernels {self.kernels} need one size >= 1 per conv (channels {self.channels})")
         bad = [c for c in self.channels if c < 1 or c % self.group_norm_groups]
         if bad:
             raise ValueError(f"{where}: channels {bad} are not positive multiples of group_norm_groups")
@@ -129,6 +135,9 @@ def _conv_im2col(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
     (pt, pb), (pl, pr) = same_padding(x.shape[1], kh, stride), same_padding(x.shape[2], kw, stride)
     xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
     h, w = (xp.shape[1] - kh) // stride + 1, (xp.shape[2] - kw) // stride + 1
+    if kh == kw == stride and xp.shape[1] == h * kh and xp.shape[2] == w * kw:  # patchify: no overlap, a reshape
+        patches = xp.reshape(-1, h, kh, w, kw, cin).transpose(0, 1, 3, 2, 4, 5).reshape(-1, kh * kw * cin)
+        return jnp.dot(patches, kernel.reshape(kh * kw * cin, cout)).reshape(x.shape[0], h, w, cout)
     views = [
         xp[:, i : i + stride * (h - 1) + 1 : stride, j : j + stride * (w - 1) + 1 : stride, :]
         for i in range(kh)
@@ -194,8 +203,8 @@ class Encoder(text_tower.JointTextEncoder):
         # Named attributes (conv0, norm0, ...), not an nnx.List: a list's integer keys come back from Orbax as
         # strings, and the checkpoint then no longer matches the model's param tree.
         cin = 3
-        for i, (c, s) in enumerate(zip(cfg.channels, cfg.strides)):
-            setattr(self, f"conv{i}", Conv(cin, c, stride=s, dtype=dtype, rngs=rngs))
+        for i, (c, s, k) in enumerate(zip(cfg.channels, cfg.strides, cfg.kernels)):
+            setattr(self, f"conv{i}", Conv(cin, c, kernel=k, stride=s, dtype=dtype, rngs=rngs))
             setattr(self, f"norm{i}", GroupNorm(c, cfg.group_norm_groups, dtype=dtype, rngs=rngs))
             cin = c
         normal = nnx.initializers.normal(0.02)
