@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from xvla_jax import xla_compile
 from xvla_jax.models.florence import encoder as fenc
 
 
@@ -55,7 +56,7 @@ def main() -> None:
         np.random.default_rng(1).standard_normal((args.batch, args.image_size, args.image_size, 3), dtype=np.float32)
     )
     t0 = time.perf_counter()
-    compiled = fwd.lower(state, x).compile()
+    compiled = xla_compile.compile(fwd.lower(state, x))
     compile_s = time.perf_counter() - t0
     compiled(state, x).block_until_ready()  # warm-up
     times = []

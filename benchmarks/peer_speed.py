@@ -77,7 +77,7 @@ class Ours:
     def __init__(self, cfg, params, batch: int):
         import jax
 
-        from xvla_jax import sharding
+        from xvla_jax import sharding, xla_compile
         from xvla_jax.training import optimizer, state, step
 
         self.cfg = cfg
@@ -86,7 +86,7 @@ class Ours:
         self.state = state.create(self.s, jax.device_put(params, self.s.model_param_shardings), 0)
         t = time.perf_counter()
         lowered = step.lower_train_step(self.s, batch)
-        self.compiled = lowered.compile()
+        self.compiled = xla_compile.compile(lowered)
         self.compile_s = time.perf_counter() - t
         cost = self.compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -108,6 +108,7 @@ class Ours:
         import numpy as np
         from flax import nnx
 
+        from xvla_jax import xla_compile
         from xvla_jax.models import xvla
         from xvla_jax.training import state
 
@@ -119,7 +120,7 @@ class Ours:
             return nnx.merge(graphdef, p).sample_actions(key, o, num_steps=10)
 
         t = time.perf_counter()
-        fn = jax.jit(sample).lower(params, obs, jax.random.key(0)).compile()
+        fn = xla_compile.compile(jax.jit(sample).lower(params, obs, jax.random.key(0)))
         compile_s = time.perf_counter() - t
         key = jax.random.key(0)
         fn(params, obs, key).block_until_ready()

@@ -115,7 +115,7 @@ def plan(variant: str, fsdp: int, batch: int, dtype: str) -> dict:
     per_dev = sharding.bytes_per_device(s.abstract, s.shardings)
     repl = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(s.abstract))
     t0 = time.time()
-    compiled = step.lower_train_step(s, batch).compile()
+    compiled = step.compile_train_step(s, batch)
     ma = compiled.memory_analysis()
     return {
         "kind": "plan",

@@ -224,7 +224,7 @@ def test_from_model_wraps_an_in_memory_model(tiny_ckpt, tiny_policy):
 def test_compile_cache_is_bounded_lru(tiny_ckpt, tiny_policy, monkeypatch):
     class FakeJit:  # stands in for jax.jit(...).lower(...).compile(): the cache logic only
         def lower(self, *args, num_steps):
-            return type("Lowered", (), {"compile": lambda self: f"exe{num_steps}"})()
+            return type("Lowered", (), {"compile": lambda self, options=None: f"exe{num_steps}"})()
 
     pol = _policy.Policy.from_model(tiny_ckpt[1], {}, tiny_policy.tokenizer)
     pol.sampler._jitted = FakeJit()

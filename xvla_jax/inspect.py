@@ -58,7 +58,7 @@ def plan(config, mesh_axes, batch_size: int) -> dict:
     s, _ = _run_state.make_setup(exp, mesh)
     counts = _xvla.param_counts(_xvla.abstract(mcfg), depth=2)
     t0 = time.time()
-    compiled = _step.lower_train_step(s, batch_size).compile()
+    compiled = _step.compile_train_step(s, batch_size)
     compile_s = time.time() - t0
     ma = compiled.memory_analysis()
     args = int(ma.argument_size_in_bytes)

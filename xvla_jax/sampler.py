@@ -24,6 +24,7 @@ from flax import nnx
 
 from xvla_jax import batch as _batch
 from xvla_jax import sharding as _sharding
+from xvla_jax import xla_compile
 from xvla_jax.input_errors import PolicyInputError
 from xvla_jax.models import config as _config
 
@@ -88,7 +89,7 @@ class Sampler:
             one = jax.random.key(0)
             rng = jax.ShapeDtypeStruct((batch_size,) if keyed else one.shape, one.dtype, sharding=self.in_sharding)
             fn = self._jitted_keyed if keyed else self._jitted
-            self._compiled[key] = fn.lower(self.params, rng, obs, num_steps=key[0]).compile()
+            self._compiled[key] = xla_compile.compile(fn.lower(self.params, rng, obs, num_steps=key[0]))
             log.info(
                 "policy: compiled sampler for steps=%d batch=%d%s in %.1fs",
                 key[0],

@@ -16,6 +16,7 @@ from flax import nnx
 
 from xvla_jax import batch as _batch
 from xvla_jax import sharding as _sharding
+from xvla_jax import xla_compile
 from xvla_jax.training import ema as _ema
 from xvla_jax.training import schedule as _schedule
 from xvla_jax.training import state as _state
@@ -89,7 +90,7 @@ def lower_train_step(s: _state.Setup, batch_size: int):
 
 def compile_train_step(s: _state.Setup, batch_size: int):
     """AOT-compiled train step: calling it with other shapes/shardings fails instead of recompiling."""
-    return lower_train_step(s, batch_size).compile()
+    return xla_compile.compile(lower_train_step(s, batch_size))
 
 
 def compile_eval_step(s: _state.Setup, batch_size: int, *, num_steps: int = 10):
@@ -104,7 +105,7 @@ def compile_eval_step(s: _state.Setup, batch_size: int, *, num_steps: int = 10):
         fn, in_shardings=(s.model_param_shardings, jax.tree.map(lambda _: bsh, ab), rep), out_shardings=rep
     )
     with jax.set_mesh(s.mesh), nnx.logical_axis_rules(list(s.activation_rules)):
-        return jitted.lower(params, ab, jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=rep)).compile()
+        return xla_compile.compile(jitted.lower(params, ab, jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=rep)))
 
 
 def put_batch(s: _state.Setup, host_batch: _batch.Batch) -> _batch.Batch:

@@ -1,0 +1,28 @@
+"""How the project compiles a lowered program: the same XLA, with compiler options chosen by backend.
+
+On XLA:CPU the train step's time is spent in the matmul / convolution library kernels and in fusions that LLVM
+vectorizes at its level 1 as well, while compiling at XLA's default level 2 costs 10-15 % more time (measured on
+2 cores, separate processes, alternating: the 8.9M-parameter Florence-2 shape's train step compiled in 23.4 / 24.3 s
+at level 2 against 20.2 / 22.1 s at level 1, the two-view `sim_fetch` step in 8.1 / 7.9 s against 7.1 / 6.5 s,
+with the same step times). Accelerator backends keep their defaults. Entries of the persistent compilation cache
+are keyed by these options too, so changing them only misses the cache.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+
+CPU_OPTIONS: dict[str, Any] = {"xla_backend_optimization_level": 1}
+
+
+def options(backend: str | None = None) -> dict[str, Any] | None:
+    """Compiler options for `backend` (default: JAX's default backend); None = XLA's defaults."""
+    backend = backend or jax.default_backend()
+    return dict(CPU_OPTIONS) if backend == "cpu" else None
+
+
+def compile(lowered: jax.stages.Lowered) -> jax.stages.Compiled:
+    """`lowered.compile()` with `options()`: use it for every ahead-of-time compile of the project."""
+    return lowered.compile(options())
