@@ -14,6 +14,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import jax
@@ -156,6 +157,15 @@ def _wait_for_tmp_dir(ckpt_dir: str, proc: subprocess.Popen, since: float, timeo
     return False
 
 
+def _wait_for_new_step(wd: str, before: int | None, proc: subprocess.Popen, timeout: float) -> None:
+    """Polls until the workdir holds a checkpoint step newer than `before`, or the process ended."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        if os.path.isdir(os.path.join(wd, "checkpoints")) and (checkpoint.latest_step(wd) or -1) > (before or -1):
+            return
+        time.sleep(0.05)
+
+
 def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
     """10 kills: during start-up, restore, steps and async saves (a save every step); params at the end are
     bit-identical to an uninterrupted run."""
@@ -177,10 +187,13 @@ def test_sigkill_at_random_moments_then_exact_resume(tmp_path):
             moment = (
                 "during a save" if _wait_for_tmp_dir(os.path.join(wd, "checkpoints"), p, started, 60) else "after exit"
             )
-        else:  # in the loop, at a random moment after the compile
+        else:  # in the loop, at a random moment after the compile and this run's first finished save
             for line in p.stdout:
                 if "train step compiled" in line:
                     break
+            threading.Thread(target=p.stdout.read, daemon=True).start()  # keep the pipe drained
+            # a fixed delay after the compile is not enough: on a loaded machine the first save can take longer
+            _wait_for_new_step(wd, before, p, 120)
             time.sleep(rng.uniform(0.5, 4.0))
             moment = "loop"
         p.send_signal(signal.SIGKILL)
