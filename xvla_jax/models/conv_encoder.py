@@ -137,13 +137,13 @@ def _conv_im2col(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
     h, w = (xp.shape[1] - kh) // stride + 1, (xp.shape[2] - kw) // stride + 1
     if kh == kw == stride and xp.shape[1] == h * kh and xp.shape[2] == w * kw:  # patchify: no overlap, a reshape
         patches = xp.reshape(-1, h, kh, w, kw, cin).transpose(0, 1, 3, 2, 4, 5).reshape(-1, kh * kw * cin)
-        return jnp.dot(patches, kernel.reshape(kh * kw * cin, cout)).reshape(x.shape[0], h, w, cout)
-    views = [
-        xp[:, i : i + stride * (h - 1) + 1 : stride, j : j + stride * (w - 1) + 1 : stride, :]
-        for i in range(kh)
-        for j in range(kw)
-    ]
-    patches = jnp.concatenate(views, axis=-1).reshape(-1, kh * kw * cin)  # (i, j, c) order = the kernel's
+    else:
+        views = [
+            xp[:, i : i + stride * (h - 1) + 1 : stride, j : j + stride * (w - 1) + 1 : stride, :]
+            for i in range(kh)
+            for j in range(kw)
+        ]
+        patches = jnp.concatenate(views, axis=-1).reshape(-1, kh * kw * cin)  # (i, j, c) order = the kernel's
     return jnp.dot(patches, kernel.reshape(kh * kw * cin, cout)).reshape(x.shape[0], h, w, cout)
 
 
