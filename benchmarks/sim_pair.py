@@ -1,7 +1,8 @@
 """One paired closed-loop comparison: X-VLA (configs/sim_fetch.py) and the CNN baseline on the same demos.
 
-    python benchmarks/sim_pair.py --data DATA_DIR --out RUNS/pair1 --minutes 15 --episodes 50 --size 64 --json
-    python benchmarks/sim_pair.py ... --xvla-args "keypoints=32" --cnn-args "--views all"
+    python benchmarks/sim_pair.py --data DATA_DIR --out RUNS/pair1 --minutes 15 --episodes 50 --size 128 --json \
+        --cnn-args "--views all --image-size 64"
+    python benchmarks/sim_pair.py ... --xvla-args "keypoints=32"
 
 Both policies train at the same time, each in its own process, for the same wall-clock budget (set-up and
 compile included), so on a shared machine they see the same load; then both are scored by `xvla_jax.sim.eval`
@@ -50,7 +51,7 @@ def main(argv=None) -> dict:
     p.add_argument("--out", required=True, help="a directory for both runs and their logs")
     p.add_argument("--minutes", type=float, default=15.0, help="wall-clock training budget of each policy")
     p.add_argument("--episodes", type=int, default=50, help="eval episodes per task")
-    p.add_argument("--size", type=int, default=64, help="rendered image size at eval")
+    p.add_argument("--size", type=int, default=128, help="rendered image size at eval")
     p.add_argument("--exec", type=int, default=2, dest="exec_steps", help="re-plan every this many env steps")
     p.add_argument("--executor", default="none")
     p.add_argument("--tasks", default="reach,push,pick_and_place")

@@ -1,9 +1,9 @@
 """The closed-loop recipe: one multi-task X-VLA policy on scripted Fetch demos, scored in the simulator.
 
-    python -m xvla_jax.sim.demos --tasks reach,push,pick_and_place --episodes 50 --size 64 \
+    python -m xvla_jax.sim.demos --tasks reach,push,pick_and_place --episodes 50 --size 128 \
         --views image,image_side --out /data/fetch
     python -m xvla_jax.train --config configs/sim_fetch.py:data=/data/fetch --workdir /runs/fetch
-    python -m xvla_jax.sim.eval --workdir /runs/fetch --episodes 50 --size 64 --exec 2 --json
+    python -m xvla_jax.sim.eval --workdir /runs/fetch --episodes 50 --size 128 --exec 2 --json
 
 `data` is the demos' output directory (its `data_config.json` holds the domain: 4-d delta commands, proprio =
 hand xyz + gripper = `state[0:4]`, normalized, and the cameras). The model takes one view per recorded camera:
@@ -70,21 +70,21 @@ def _encoder(arg) -> dict:
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-    # Sized by measured throughput on 2 shared CPU cores: 64 px through a 16-32-64 conv stem per view and a
-    # 64-wide, 2-block transformer; a 128-wide transformer or a 16x16 feature map halved the steps per minute.
+    # Sized by measured throughput on 2 shared CPU cores: 128 px through a 16-32-64 conv stem per view (a 16x16
+    # map) and a 64-wide, 2-block transformer, at batch 32; a 128-wide transformer halved the steps per minute.
     arg = config_defaults.parse_arg(
         arg,
         data="",
         steps=100000,  # an upper bound: `minutes` ends the run
         chunk=8,
-        image=64,
+        image=128,  # the block is 5 px wide (2-3 at 64 px): docs/closed_loop.md rows (38)-(45)
         hidden=64,
         depth=2,
         heads=2,
         patch=16,
         width=64,
         lr=2e-3,
-        batch=64,
+        batch=32,  # at 128 px steps limit, not samples: 64 made half the steps and lost; 16 collapsed
         jitter=False,
         warmup=100,
         encoder="conv",
