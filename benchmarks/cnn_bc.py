@@ -281,7 +281,7 @@ def main(argv=None) -> dict:
     p.add_argument("--chunk", type=int, default=8, help="actions predicted per observation")
     p.add_argument("--shift", type=int, default=4, help="random-shift augmentation in pixels (0: off)")
     p.add_argument("--tasks", default="reach,push,pick_and_place")
-    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--episodes", type=int, default=20, help="eval episodes per task after training (0: train only)")
     p.add_argument("--exec", type=int, default=4, dest="exec_steps", help="re-plan every this many env steps")
     p.add_argument("--executor", default="none", help="how chunks become env actions (as sim.eval's --executor)")
     p.add_argument("--size", type=int, default=128, help="rendered image size, as sim.eval's (the policy resizes)")
@@ -304,6 +304,9 @@ def main(argv=None) -> dict:
     else:
         model, info = train(cfg, minutes=a.minutes, batch_size=a.batch_size, lr=a.lr, shift=a.shift)
         save(model, info, a.workdir)
+        if a.episodes <= 0:  # train only: `--eval-only` scores the saved weights later
+            print(f"cnn_bc trained: {info['train_steps']} steps, {info['samples_per_s']} samples/s", flush=True)
+            return info
     res = _sim_eval.run_episodes(
         CNNActor(model, cfg),
         a.tasks,

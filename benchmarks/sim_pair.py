@@ -5,8 +5,12 @@
     python benchmarks/sim_pair.py ... --xvla-args "keypoints=32"
 
 Both policies train at the same time, each in its own process, for the same wall-clock budget (set-up and
-compile included), so on a shared machine they see the same load; then both are scored by `xvla_jax.sim.eval`
-on the same unseen seeds (10000+) with the same `--exec` / `--executor`. Logs go to `OUT/{xvla,cnn}.*.log`, the
+compile included), so on a shared machine they see the same load, and each gets about half of the cores.
+`--one-at-a-time` trains them one after the other instead (`--first` picks the order), each with the whole
+machine for its budget, as a user training one policy would; before each training a one-second numpy matmul
+probe measures the GFLOP/s left by other jobs, printed beside the row, since the two halves can see different
+load. Then both are scored by `xvla_jax.sim.eval` on the same unseen seeds (10000+) with the same `--exec` /
+`--executor`. Logs go to `OUT/{xvla,cnn}.*.log`, the
 checkpoint to `OUT/xvla`, the CNN's weights to `OUT/cnn`. Prints a table row per policy; with `--json` the last
 line is `{"xvla": {...}, "cnn": {...}, "gap": x}` (gap = X-VLA's mean success minus the CNN's).
 """
@@ -45,6 +49,35 @@ def _run_all(cmds: dict[str, list[str]], out: str, stage: str, env: dict) -> Non
         raise RuntimeError(f"sim_pair {stage}: failed: {', '.join(failed)}")
 
 
+def machine_gflops(seconds: float = 1.0, n: int = 1024) -> float:
+    """fp32 GFLOP/s of repeated n x n numpy matmuls for about `seconds`: what other jobs left of the machine."""
+    import time
+
+    import numpy as np
+
+    a = np.random.default_rng(0).standard_normal((n, n), dtype=np.float32)
+    a @ a  # warm the BLAS threads
+    calls, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a @ a
+        calls += 1
+    return round(2 * n**3 * calls / (time.perf_counter() - t0) / 1e9, 1)
+
+
+def train_policies(train: dict[str, list[str]], out: str, env: dict, order: list[str] | None) -> dict:
+    """Trains at once (`order` None) or one after the other in `order`; returns the machine probe per policy."""
+    if order is None:
+        probe = machine_gflops()
+        _run_all(train, out, "train", env)
+        return {name: probe for name in train}
+    probes = {}
+    for name in order:
+        probes[name] = machine_gflops()
+        print(f"sim_pair: training {name} alone (machine probe {probes[name]} GFLOP/s)", file=sys.stderr, flush=True)
+        _run_all({name: train[name]}, out, "train", env)
+    return probes
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="the demos' data_dir (python -m xvla_jax.sim.demos --out)")
@@ -57,6 +90,8 @@ def main(argv=None) -> dict:
     p.add_argument("--tasks", default="reach,push,pick_and_place")
     p.add_argument("--xvla-args", default="", help="extra configs/sim_fetch.py arguments, e.g. 'keypoints=32'")
     p.add_argument("--cnn-args", default="", help="extra benchmarks/cnn_bc.py flags, e.g. '--views all'")
+    p.add_argument("--one-at-a-time", action="store_true", help="train one policy after the other, not both at once")
+    p.add_argument("--first", choices=("xvla", "cnn"), default="xvla", help="with --one-at-a-time: which trains first")
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     out = os.path.abspath(a.out)
@@ -69,10 +104,13 @@ def main(argv=None) -> dict:
     scoring += ["--executor", a.executor, "--tasks", a.tasks, "--json"]
     cnn = [py, "benchmarks/cnn_bc.py", "--data", os.path.abspath(a.data), "--workdir", os.path.join(out, "cnn")]
     cnn += ["--minutes", f"{a.minutes:g}", "--gifs", "0", *a.cnn_args.split()]
+    # Train only (the scoring stage below scores the saved weights): no episodes run inside the training budget.
     train = {"xvla": [py, "-m", "xvla_jax.train", "--config", cfg, "--workdir", os.path.join(out, "xvla")]}
-    train["cnn"] = cnn
-    print(f"sim_pair: training both for {a.minutes:g} min -> {out}", file=sys.stderr, flush=True)
-    _run_all(train, out, "train", env)
+    train["cnn"] = cnn + ["--episodes", "0"]
+    order = [a.first, "cnn" if a.first == "xvla" else "xvla"] if a.one_at_a_time else None
+    how = f"one at a time ({', '.join(order)})" if order else "both at once"
+    print(f"sim_pair: training {how} for {a.minutes:g} min each -> {out}", file=sys.stderr, flush=True)
+    probes = train_policies(train, out, env, order)
     score = {"xvla": [py, "-m", "xvla_jax.sim.eval", "--workdir", os.path.join(out, "xvla"), "--gifs", "1"] + scoring}
     score["cnn"] = cnn + ["--eval-only"] + scoring
     print(f"sim_pair: scoring both on {a.episodes} episodes per task", file=sys.stderr, flush=True)
@@ -81,15 +119,20 @@ def main(argv=None) -> dict:
     res["xvla"]["train_steps"] = res["xvla"].get("step")  # the scored checkpoint: the last one
     with open(os.path.join(out, "cnn", "cnn_train.json")) as f:
         res["cnn"]["train_steps"] = json.load(f)["train_steps"]
+    for name in ("xvla", "cnn"):
+        res[name]["machine_gflops"] = probes[name]
     res["gap"] = round(res["xvla"]["mean"] - res["cnn"]["mean"], 4)
+    res["one_at_a_time"] = bool(order)
     for name in ("cnn", "xvla"):
         r = res[name]
         per_task = " / ".join(f"{r['success'][t]:.2f}" for t in r["success"])
-        print(f"{name:5s} {per_task}  mean {r['mean']:.3f}  ({r['train_steps']} steps, views {r['views']})")
+        steps = f"{r['train_steps']} steps, views {r['views']}, machine probe {r['machine_gflops']} GFLOP/s"
+        print(f"{name:5s} {per_task}  mean {r['mean']:.3f}  ({steps})")
     print(f"gap (X-VLA - CNN): {res['gap']:+.3f}")
     if a.json:
-        keep = ("success", "mean", "train_steps", "views")
-        print(json.dumps({**{n: {k: res[n][k] for k in keep} for n in ("xvla", "cnn")}, "gap": res["gap"]}))
+        keep = ("success", "mean", "train_steps", "views", "machine_gflops")
+        rows = {n: {k: res[n][k] for k in keep} for n in ("xvla", "cnn")}
+        print(json.dumps({**rows, "gap": res["gap"], "one_at_a_time": res["one_at_a_time"]}))
     return res
 
 

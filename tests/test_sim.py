@@ -168,14 +168,33 @@ def test_cnn_baseline_keeps_its_weights_and_eval_only_scores_them_again(tmp_path
         cnn_bc.main(common + ["--eval-only", "--executor", "smooth"])
 
 
-@pytest.mark.slow  # ~60 s: two short trainings in subprocesses, then two evals
-def test_sim_pair_trains_and_scores_both_policies_side_by_side(tmp_path):
+def _sim_pair_module():
     import importlib.util
 
     path = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "sim_pair.py")
     spec = importlib.util.spec_from_file_location("sim_pair", path)
     sim_pair = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(sim_pair)
+    return sim_pair
+
+
+def test_sim_pair_one_at_a_time_trains_each_alone_in_order_with_its_own_probe(tmp_path, monkeypatch):
+    sim_pair = _sim_pair_module()
+    calls, probes = [], iter([50.0, 80.0, 99.0])
+    monkeypatch.setattr(sim_pair, "_run_all", lambda cmds, out, stage, env: calls.append(sorted(cmds)))
+    monkeypatch.setattr(sim_pair, "machine_gflops", lambda: next(probes))
+    train = {"xvla": ["x"], "cnn": ["c"]}
+    assert sim_pair.train_policies(train, str(tmp_path), {}, ["cnn", "xvla"]) == {"cnn": 50.0, "xvla": 80.0}
+    assert calls == [["cnn"], ["xvla"]]  # each alone, in the order asked
+    calls.clear()
+    assert sim_pair.train_policies(train, str(tmp_path), {}, None) == {"xvla": 99.0, "cnn": 99.0}
+    assert calls == [["cnn", "xvla"]]  # both at once, one probe for both
+    assert _sim_pair_module().machine_gflops(seconds=0.05, n=64) > 0  # the real probe measures a rate
+
+
+@pytest.mark.slow  # ~60 s: two short trainings in subprocesses, then two evals
+def test_sim_pair_trains_and_scores_both_policies_side_by_side(tmp_path):
+    sim_pair = _sim_pair_module()
     data = str(tmp_path / "demos")
     _demos.write_demos(data, ["reach"], episodes=2, val_episodes=1, size=SIZE, hold=1, views=("image", "image_side"))
     res = sim_pair.main(
