@@ -104,9 +104,8 @@ def main(argv=None) -> dict:
     scoring += ["--executor", a.executor, "--tasks", a.tasks, "--json"]
     cnn = [py, "benchmarks/cnn_bc.py", "--data", os.path.abspath(a.data), "--workdir", os.path.join(out, "cnn")]
     cnn += ["--minutes", f"{a.minutes:g}", "--gifs", "0", *a.cnn_args.split()]
-    # Train only (the scoring stage below scores the saved weights): no episodes run inside the training budget.
     train = {"xvla": [py, "-m", "xvla_jax.train", "--config", cfg, "--workdir", os.path.join(out, "xvla")]}
-    train["cnn"] = cnn + ["--episodes", "0"]
+    train["cnn"] = cnn + ["--episodes", "0"]  # train only: the scoring stage below scores the saved weights
     order = [a.first, "cnn" if a.first == "xvla" else "xvla"] if a.one_at_a_time else None
     how = f"one at a time ({', '.join(order)})" if order else "both at once"
     print(f"sim_pair: training {how} for {a.minutes:g} min each -> {out}", file=sys.stderr, flush=True)
