@@ -22,6 +22,9 @@ import json
 import os
 import subprocess
 import sys
+import time
+
+import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -51,10 +54,6 @@ def _run_all(cmds: dict[str, list[str]], out: str, stage: str, env: dict) -> Non
 
 def machine_gflops(seconds: float = 1.0, n: int = 1024) -> float:
     """fp32 GFLOP/s of repeated n x n numpy matmuls for about `seconds`: what other jobs left of the machine."""
-    import time
-
-    import numpy as np
-
     a = np.random.default_rng(0).standard_normal((n, n), dtype=np.float32)
     a @ a  # warm the BLAS threads
     calls, t0 = 0, time.perf_counter()

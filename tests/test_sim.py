@@ -180,6 +180,7 @@ def _sim_pair_module():
 
 def test_sim_pair_one_at_a_time_trains_each_alone_in_order_with_its_own_probe(tmp_path, monkeypatch):
     sim_pair = _sim_pair_module()
+    assert sim_pair.machine_gflops(seconds=0.05, n=64) > 0  # the real probe measures a rate
     calls, probes = [], iter([50.0, 80.0, 99.0])
     monkeypatch.setattr(sim_pair, "_run_all", lambda cmds, out, stage, env: calls.append(sorted(cmds)))
     monkeypatch.setattr(sim_pair, "machine_gflops", lambda: next(probes))
@@ -189,7 +190,6 @@ def test_sim_pair_one_at_a_time_trains_each_alone_in_order_with_its_own_probe(tm
     calls.clear()
     assert sim_pair.train_policies(train, str(tmp_path), {}, None) == {"xvla": 99.0, "cnn": 99.0}
     assert calls == [["cnn", "xvla"]]  # both at once, one probe for both
-    assert _sim_pair_module().machine_gflops(seconds=0.05, n=64) > 0  # the real probe measures a rate
 
 
 @pytest.mark.slow  # ~60 s: two short trainings in subprocesses, then two evals
