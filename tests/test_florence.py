@@ -350,7 +350,7 @@ def test_remat_gives_the_same_values_and_gradients(inputs):
     assert remat.vision.stage1.remat and not plain.vision.stage1.remat
 
 
-@pytest.mark.parametrize("padding", [0, 1])
+@pytest.mark.parametrize("padding", [0, 1, 2])
 def test_depthwise_conv_paths_agree_in_value_and_gradient(padding):
     """The CPU formulation (shifted multiply-adds) and XLA's grouped convolution compute the same conv."""
     x = jax.random.normal(jax.random.key(0), (2, 9, 11, 6))

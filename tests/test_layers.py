@@ -100,6 +100,37 @@ def test_keep_mask_rate_independence_and_sharding_invariance():
     assert layers.keep_mask(jax.random.key(0), (0, 3), 0.5).shape == (0, 3)
 
 
+@pytest.mark.parametrize("impl", ["threefry2x32", "rbg"])
+def test_derived_keys_are_distinct_deterministic_and_keep_the_key_impl(impl):
+    """The model's dropout keys: a keyed hash of (parent, i), of the parent's PRNG implementation."""
+    parent = jax.random.key(7, impl=impl)
+    keys = layers.derive_keys(parent, 6)
+    assert keys.shape == (6,) and jax.random.key_impl(keys) == jax.random.key_impl(parent)
+    data = np.asarray(jax.random.key_data(keys))
+    assert len({tuple(row) for row in data}) == 6  # distinct children
+    np.testing.assert_array_equal(
+        data, np.asarray(jax.random.key_data(jax.jit(layers.derive_keys, static_argnums=1)(parent, 6)))
+    )
+    other = np.asarray(jax.random.key_data(layers.derive_keys(jax.random.key(8, impl=impl), 6)))
+    assert not (data == other).any(axis=-1).any()  # another parent shares no child word
+    masks = [np.asarray(layers.keep_mask(k, (256, 256), 0.5)) for k in keys[:3]]
+    for a, b in [(0, 1), (0, 2), (1, 2)]:
+        assert abs((masks[a] == masks[b]).mean() - 0.5) < 0.01  # children's masks are unrelated
+    assert [k is None for k in layers.split_rng(None, 3)] == [True] * 3
+
+
+def test_hash_uniform_is_uniform_on_0_1_and_drives_drop_path_at_a_traced_rate():
+    u = np.asarray(layers.hash_uniform(jax.random.key(3), (200_000,)))
+    assert u.dtype == np.float32 and u.min() >= 0.0 and u.max() < 1.0
+    assert abs(u.mean() - 0.5) < 0.003 and abs(u.std() - math.sqrt(1 / 12)) < 0.003
+    assert np.histogram(u, bins=10, range=(0, 1))[0].min() > 0.095 * u.size
+    from xvla_jax.models.florence import davit
+
+    x = jnp.ones((20_000, 1, 1, 2))
+    y = jax.jit(lambda r: davit.drop_path(x, r, train=True, rng=jax.random.key(1)))(jnp.float32(0.3))
+    assert abs(float((np.asarray(y)[:, 0, 0, 0] > 0).mean()) - 0.7) < 0.015
+
+
 @pytest.mark.parametrize(
     "x_shape, w_shape, n, spec",
     [

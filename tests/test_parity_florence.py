@@ -271,3 +271,54 @@ def test_reference_policy_matches_ours_in_train_loss_and_sampling():
     got = jax.jit(lambda m, o, x: m.sample_actions(jax.random.key(0), o, num_steps=3, noise=x))(model, obs, noise)
     assert got_loss == pytest.approx(ref_loss, rel=1e-5)
     np.testing.assert_allclose(np.asarray(got), ref, atol=ATOL, rtol=0)
+
+
+def test_whole_policy_gradients_match_torch():
+    """d(loss)/d(every parameter) agrees with torch autograd (eval mode), mapped through the same converter rules.
+
+    Guards the hand-written backwards (dense, LayerNorm, erf GELU, the depthwise conv's CPU form): the loss
+    matching torch says nothing about them. The converter's rules are re-layouts only (transposes, splits), so
+    they map torch's `.grad` tensors onto our parameter tree exactly as they map the weights.
+    """
+    enc = dict(kind="florence2", size="tiny", window_size=4)
+    cfg = _config.variant("tiny", encoder=enc, image_size=64, text_len=TEXT_LEN, num_views=2)
+    tm, params = torch_xvla.build(cfg, seed=4)
+    tm.eval()
+    r = np.random.default_rng(6)
+    b, tc = 3, cfg.transformer
+    mask, domain = np.array([[True, True], [True, False], [True, True]]), np.array([0, 3, 1], np.int32)
+    images, ids, proprio, noise, obs = _policy_inputs(r, mask, domain, 1024, tc.num_actions)
+    actions = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
+    actions[..., [9, 19]] = r.integers(0, 2, (b, tc.num_actions, 2))
+    t = np.array([0.2, 0.6, 0.95], np.float32)
+    T = torch.from_numpy
+    tm.zero_grad(set_to_none=False)
+    tm.compute_loss(T(images), T(mask), T(ids), T(proprio), T(domain), T(actions), T(t), T(noise)).backward()
+    # keep_vars: tied names (BART's shared / embed_tokens) both hold the one Parameter, hence its one gradient
+    held = {f"model.vlm.{k}": v for k, v in tm.vlm.state_dict(keep_vars=True).items()}
+    held.update({f"model.transformer.{k}": v for k, v in tm.transformer.state_dict(keep_vars=True).items()})
+    tensors = torch_xvla.state_dict_numpy(tm)  # buffers keep their values; every parameter gets its gradient
+    for k in tensors:
+        if isinstance(held.get(k), torch.nn.Parameter):
+            g = held[k].grad
+            tensors[k] = np.zeros_like(tensors[k]) if g is None else g.detach().numpy()
+    ref, _ = weights.convert_tensors(tensors, cfg)
+
+    graphdef, _ = nnx.split(xvla.abstract(cfg))
+
+    def our_loss(p):
+        m = nnx.merge(graphdef, nnx.State(p))
+        x_t = flow.interpolate(jnp.asarray(actions), jnp.asarray(noise), jnp.asarray(t))
+        vl, aux = m.encode_observation(obs)
+        pred = m.denoise(obs, vl, aux, x_t, jnp.asarray(t))
+        return jnp.mean(action_space.loss("ee6d", pred, jnp.asarray(actions), None, real_dim=20)[0])
+
+    got = jax.jit(jax.grad(our_loss))(jax.tree.map(jnp.asarray, params))
+    flat_ref = dict(jax.tree_util.tree_flatten_with_path(ref)[0])
+    checked = 0
+    for path, g in jax.tree_util.tree_flatten_with_path(got)[0]:
+        want = np.asarray(flat_ref[path])
+        scale = max(float(np.abs(want).max()), 1e-6)
+        np.testing.assert_allclose(np.asarray(g) / scale, want / scale, atol=2e-4, err_msg=jax.tree_util.keystr(path))
+        checked += 1
+    assert checked == len(jax.tree.leaves(params))

@@ -41,6 +41,14 @@ def _mix32(x: jax.Array) -> jax.Array:
     return x ^ (x >> 16)
 
 
+def _hash_bits(rng: jax.Array, shape: Sequence[int]) -> jax.Array:
+    """uint32 `shape` bits from a counter-based hash of the element index, keyed by `rng`'s key data."""
+    seed = jax.random.key_data(rng).reshape(-1).astype(jnp.uint32)
+    size = math.prod(shape)
+    idx = jax.lax.iota(jnp.uint32, size).reshape(shape) if size else jnp.zeros(shape, jnp.uint32)
+    return _mix32(_mix32(idx ^ seed[0]) + seed[-1])
+
+
 def keep_mask(rng: jax.Array, shape: Sequence[int], keep_prob: float) -> jax.Array:
     """Boolean `shape` mask, True with probability `keep_prob`, from a counter-based hash of the element index.
 
@@ -49,12 +57,13 @@ def keep_mask(rng: jax.Array, shape: Sequence[int], keep_prob: float) -> jax.Arr
     costs a few integer ops, needs no state, and, being a function of the global index, gives the same mask under
     any sharding. Its statistics are ample for dropout; sampling noise still uses `jax.random`.
     """
-    seed = jax.random.key_data(rng).reshape(-1).astype(jnp.uint32)
-    size = math.prod(shape)
-    idx = jax.lax.iota(jnp.uint32, size).reshape(shape) if size else jnp.zeros(shape, jnp.uint32)
-    bits = _mix32(_mix32(idx ^ seed[0]) + seed[-1])
     threshold = min(int(round(keep_prob * 2.0**32)), 2**32 - 1)
-    return bits < jnp.uint32(threshold)
+    return _hash_bits(rng, shape) < jnp.uint32(threshold)
+
+
+def hash_uniform(rng: jax.Array, shape: Sequence[int]) -> jax.Array:
+    """float32 `shape` draws in [0, 1) on a 2⁻²⁴ grid from the same keyed hash (for drop-path decisions)."""
+    return (_hash_bits(rng, shape) >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
 
 
 def dropout(x: jax.Array, rate: float, *, train: bool, rng: jax.Array | None) -> jax.Array:
@@ -67,11 +76,29 @@ def dropout(x: jax.Array, rate: float, *, train: bool, rng: jax.Array | None) ->
     return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
 
 
+def derive_keys(rng: jax.Array, n: int) -> jax.Array:
+    """`n` keys `[n]` (of `rng`'s PRNG implementation) whose data are keyed hashes of (rng, i).
+
+    The model's dropout and drop-path keys: they feed only `keep_mask`/`hash_uniform`. `jax.random.split` is a
+    threefry call, which XLA:CPU compiles as a while loop of small kernels; the train step split keys at every
+    block (over a thousand of its instructions and 49 loops at the 8.9M-parameter Florence-2 shape). The
+    flow-matching noise and times still come from `jax.random`.
+    """
+    data = jax.random.key_data(rng)
+    words = data.reshape(-1).astype(jnp.uint32)
+    i = jax.lax.iota(jnp.uint32, n)[:, None]
+    w = jax.lax.iota(jnp.uint32, words.shape[0])[None, :]
+    h = _mix32(i * jnp.uint32(0x9E3779B9) + w * jnp.uint32(0x85EBCA6B) + jnp.uint32(1))  # [n, words] salts
+    for k in range(words.shape[0]):  # every child word depends on every parent word
+        h = _mix32(h ^ words[k]) + jnp.uint32(0x9E3779B9)
+    return jax.random.wrap_key_data(h.reshape(n, *data.shape).astype(data.dtype), impl=jax.random.key_impl(rng))
+
+
 def split_rng(rng: jax.Array | None, n: int) -> list[jax.Array | None]:
-    """n independent keys, or n Nones in eval mode."""
+    """n independent dropout keys (`derive_keys`), or n Nones in eval mode."""
     if rng is None:
         return [None] * n
-    return list(jax.random.split(rng, n))
+    return list(derive_keys(rng, n))
 
 
 def _contract_last(x: jax.Array, w: jax.Array, n: int) -> jax.Array:
@@ -133,6 +160,9 @@ def _gelu_exact_fwd(x):
 
 
 def _gelu_exact_bwd(x, g):
+    # The barrier keeps XLA from sharing this erf with the forward's (CSE): shared, the erf map is written out
+    # and the forward's product becomes a second pass over it; recomputed, each direction is one fusion.
+    x = jax.lax.optimization_barrier(x)
     pdf = jnp.exp(-0.5 * x * x) * jnp.asarray(_INV_SQRT_2PI, x.dtype)
     cdf = _gelu_cdf(x)
     return ((g * (cdf + x * pdf)).astype(x.dtype),)
@@ -192,14 +222,28 @@ def layer_norm(x: jax.Array, scale: jax.Array, bias: jax.Array, eps: float) -> j
     Autodiff of the forward differentiates the mean and the variance as separate reductions (five passes over the
     activation per LayerNorm); the closed form `r (g' - mean(g') - x̂ mean(g' x̂))`, g' = g·scale, needs two.
     """
-    return _layer_norm_fwd(x, scale, bias, eps)[0]
+    return _layer_norm_stats(x, eps, barrier=False)[0] * scale + bias
+
+
+def _layer_norm_stats(x, eps, *, barrier: bool):
+    """(x̂ in float32, mean, rstd) over the last dim.
+
+    Under differentiation the per-token statistics pass through `optimization_barrier`: without it XLA:CPU fuses
+    their broadcast into the reduction's library kernel, which then writes the statistic at the activation's full
+    size (`rstd` as a `[b, 56, 56, 32]` map at DaViT's first stage) and materializes x - mean and x̂ besides for the
+    backward; with it the reductions write `[..., 1]` and each consumer recomputes x̂ in its own fusion. Inference
+    keeps the fused form (there the barrier made batch-1 sampling ~14 % slower).
+    """
+    bar = jax.lax.optimization_barrier if barrier else (lambda v: v)
+    x32 = x.astype(jnp.float32)
+    mean = bar(jnp.mean(x32, axis=-1, keepdims=True))
+    rstd = bar(jax.lax.rsqrt(jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True) + eps))
+    return (x32 - mean) * rstd, mean, rstd
 
 
 def _layer_norm_fwd(x, scale, bias, eps):
-    x32 = x.astype(jnp.float32)
-    mean = jnp.mean(x32, axis=-1, keepdims=True)
-    rstd = jax.lax.rsqrt(jnp.mean(jnp.square(x32 - mean), axis=-1, keepdims=True) + eps)
-    return (x32 - mean) * rstd * scale + bias, (x, mean, rstd, scale)
+    xhat, mean, rstd = _layer_norm_stats(x, eps, barrier=True)
+    return xhat * scale + bias, (x, mean, rstd, scale)
 
 
 def _layer_norm_bwd(eps, res, g):
@@ -207,7 +251,9 @@ def _layer_norm_bwd(eps, res, g):
     xhat = (x.astype(jnp.float32) - mean) * rstd
     lead = tuple(range(g.ndim - 1))
     gs = g * scale
-    dx = rstd * (gs - jnp.mean(gs, axis=-1, keepdims=True) - xhat * jnp.mean(gs * xhat, axis=-1, keepdims=True))
+    a, b = jnp.mean(gs, axis=-1, keepdims=True), jnp.mean(gs * xhat, axis=-1, keepdims=True)
+    a, b = jax.lax.optimization_barrier((a, b))  # as in the forward: the two means stay `[..., 1]`
+    dx = rstd * (gs - a - xhat * b)
     return dx.astype(x.dtype), jnp.sum(g * xhat, axis=lead), jnp.sum(g, axis=lead)
 
 
@@ -376,7 +422,7 @@ class StackedBlocks(nnx.Module):
 
     def __call__(self, x: jax.Array, *, train: bool = False, rng=None, constrain=None) -> jax.Array:
         graphdef, state = nnx.split(self.blocks)
-        keys = jax.random.split(rng, self.depth) if (train and rng is not None) else None
+        keys = derive_keys(rng, self.depth) if (train and rng is not None) else None
         args = None if self.layer_args is None else jnp.asarray(self.layer_args, jnp.float32)
 
         def body(h, xs):

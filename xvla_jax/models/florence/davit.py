@@ -13,6 +13,8 @@ feature_group_count=C, attention qkv `[C, 3, n, h]` (torch `[3C, C]` split `(3, 
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -27,21 +29,61 @@ def drop_path(x: jax.Array, rate, *, train: bool, rng: jax.Array | None) -> jax.
     """Stochastic depth: zero whole samples with probability `rate` (may be traced), scale survivors."""
     if not train or rng is None:
         return x
-    keep = jax.random.uniform(rng, (x.shape[0],) + (1,) * (x.ndim - 1)) >= rate
+    keep = layers.hash_uniform(rng, (x.shape[0],) + (1,) * (x.ndim - 1)) >= rate
     return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
 
 
-def _depthwise_shifted(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Array:
-    """Depthwise conv as k² shifted multiply-adds over the zero-padded map (`kernel [k, k, 1, C]`)."""
+def _pad_hw(x: jax.Array, p: int) -> jax.Array:
+    return jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+
+
+def _shifted_sum(xp: jax.Array, kernel: jax.Array, h: int, w: int) -> jax.Array:
+    """Σ_ij xp[:, i:i+h, j:j+w] · kernel[i, j, 0] over the k² offsets (`kernel [k, k, 1, C]`)."""
     k = kernel.shape[0]
-    h, w = x.shape[1] + 2 * padding - k + 1, x.shape[2] + 2 * padding - k + 1
-    xp = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
     y = None
     for i in range(k):
         for j in range(k):
             term = xp[:, i : i + h, j : j + w, :] * kernel[i, j, 0]
             y = term if y is None else y + term
     return y
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _depthwise_shifted(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Array:
+    """Depthwise conv as k² shifted multiply-adds over the zero-padded map (`kernel [k, k, 1, C]`).
+
+    The backward is written out: dx is the same shifted sum over the padded cotangent with the flipped kernel, and
+    the kernel gradient multiplies x by the k² shifted views of that padded cotangent, so both read one padded map.
+    Autodiff instead reduces x's k² shifted views against the cotangent, and XLA:CPU writes each view out as a full
+    copy before its reduction kernel.
+    """
+    k = kernel.shape[0]
+    return _shifted_sum(_pad_hw(x, padding), kernel, x.shape[1] + 2 * padding - k + 1, x.shape[2] + 2 * padding - k + 1)
+
+
+def _depthwise_shifted_fwd(x, kernel, padding):
+    return _depthwise_shifted(x, kernel, padding), (x, kernel)
+
+
+def _depthwise_shifted_bwd(padding, res, g):
+    x, kernel = res
+    k, (h, w) = kernel.shape[0], x.shape[1:3]
+    q = k - 1 - padding
+    gp = _pad_hw(g, q)  # [b, h + k - 1, w + k - 1, C]
+    dx = _shifted_sum(gp, kernel[::-1, ::-1], h, w)
+    dk = jnp.stack(
+        [
+            jnp.sum(
+                x * gp[:, k - 1 - i : k - 1 - i + h, k - 1 - j : k - 1 - j + w, :], axis=(0, 1, 2), dtype=jnp.float32
+            )
+            for i in range(k)
+            for j in range(k)
+        ]
+    )
+    return dx.astype(x.dtype), dk.reshape(kernel.shape).astype(kernel.dtype)
+
+
+_depthwise_shifted.defvjp(_depthwise_shifted_fwd, _depthwise_shifted_bwd)
 
 
 def _depthwise_xla(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Array:
