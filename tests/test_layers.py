@@ -7,6 +7,7 @@ import pytest
 from flax import nnx
 
 from xvla_jax.models import domain, layers
+from xvla_jax.models.florence import davit
 
 
 def test_timestep_embedding_matches_hand_computed_values():
@@ -124,8 +125,6 @@ def test_hash_uniform_is_uniform_on_0_1_and_drives_drop_path_at_a_traced_rate():
     assert u.dtype == np.float32 and u.min() >= 0.0 and u.max() < 1.0
     assert abs(u.mean() - 0.5) < 0.003 and abs(u.std() - math.sqrt(1 / 12)) < 0.003
     assert np.histogram(u, bins=10, range=(0, 1))[0].min() > 0.095 * u.size
-    from xvla_jax.models.florence import davit
-
     x = jnp.ones((20_000, 1, 1, 2))
     y = jax.jit(lambda r: davit.drop_path(x, r, train=True, rng=jax.random.key(1)))(jnp.float32(0.3))
     assert abs(float((np.asarray(y)[:, 0, 0, 0] > 0).mean()) - 0.7) < 0.015
