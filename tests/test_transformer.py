@@ -1,4 +1,6 @@
+import contextlib
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
@@ -7,6 +9,7 @@ import pytest
 from flax import nnx
 
 from xvla_jax.models import config, layers, transformer, xvla
+from xvla_jax.training import fake_data
 
 TINY = config.TransformerConfig(
     hidden_size=16, depth=2, num_heads=2, num_domains=3, len_soft_prompts=4, max_len_seq=64, vl_dim=8, num_actions=5
@@ -137,3 +140,37 @@ def test_reference_initialisation_statistics():
     bound = np.sqrt(6 / (64 + 256))
     assert fc1.max() <= bound and fc1.max() > 0.95 * bound
     assert np.all(np.asarray(model.blocks.blocks.mlp.fc1.bias[...]) == 0)
+
+
+def _weight_copies_in_loop(cfg, monkeypatch, sliced: bool):
+    """(HLO lines inside the sampler's while loop that produce an fc1-kernel-shaped array, the sampled chunk)."""
+    if not sliced:
+        monkeypatch.setattr(layers, "layers_sliced_once", lambda module: contextlib.nullcontext())
+    graphdef, params = nnx.split(xvla.create(cfg))
+    obs = jax.tree.map(jnp.asarray, fake_data.make_batch(cfg, 2).observation)
+    fn = jax.jit(lambda p, o, k: nnx.merge(graphdef, p).sample_actions(k, o, num_steps=3))
+    compiled = fn.lower(params, obs, jax.random.key(0)).compile()
+    t = cfg.transformer
+    shape = rf"= f32\[{t.hidden_size},{int(t.hidden_size * t.mlp_ratio)}\]"
+    lines = [ln for ln in compiled.as_text().splitlines() if "while/body" in ln and re.search(shape, ln)]
+    monkeypatch.undo()
+    return lines, np.asarray(compiled(params, obs, jax.random.key(0)))
+
+
+def test_the_sampler_slices_the_layer_weights_once_outside_its_loop(monkeypatch):
+    """XLA copies a static slice of a stacked weight at every while-loop iteration; `layers_sliced_once` slices
+    before the loop, with the same numbers."""
+    cfg = config.variant(
+        "tiny",
+        encoder={"kind": "conv_text", "channels": (8,), "strides": (2,), "keypoints": 4, "output_dim": 32},
+        transformer=dict(depth=2, max_len_seq=64, dropout=0.0),
+        num_views=1,
+        image_size=16,
+        text_len=8,
+    )
+    inside, unsliced = _weight_copies_in_loop(cfg, monkeypatch, sliced=False)
+    assert inside, "without slicing once, the loop body copies each layer's fc1 kernel (the check can see copies)"
+    copies, chunk = _weight_copies_in_loop(cfg, monkeypatch, sliced=True)
+    assert copies == []
+    np.testing.assert_array_equal(chunk, unsliced)
+    assert not layers._presliced.get()  # the context is gone after the trace

@@ -12,6 +12,8 @@ Conventions every module follows:
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import functools
 import math
 from collections.abc import Sequence
@@ -424,6 +426,9 @@ class StackedBlocks(nnx.Module):
         graphdef, state = nnx.split(self.blocks)
         keys = derive_keys(rng, self.depth) if (train and rng is not None) else None
         args = None if self.layer_args is None else jnp.asarray(self.layer_args, jnp.float32)
+        presliced = (_presliced.get() or {}).get(id(self))
+        if presliced is not None and keys is None:  # weights sliced once, outside the caller's loop
+            state = presliced
 
         def body(h, xs):
             layer_state, arg, key = xs
@@ -440,6 +445,34 @@ class StackedBlocks(nnx.Module):
 
 UNROLL_MAX_DEPTH = 4
 
+# id(StackedBlocks) -> its per-layer weights, set by `layers_sliced_once` for the duration of a trace.
+_presliced: contextvars.ContextVar[dict[int, list] | None] = contextvars.ContextVar("presliced_layers", default=None)
+
+
+class _Sliced(list):
+    """Per-layer weight states, indexed by `scan_layers` like the stacked state (`xs[i]`)."""
+
+
+@contextlib.contextmanager
+def layers_sliced_once(module: nnx.Module):
+    """Inside: each unrolled `StackedBlocks` under `module` reads per-layer weights sliced here, once.
+
+    For code that runs the module inside a loop (the sampler's denoise steps): XLA copies a static slice of a
+    loop-invariant stacked weight at every iteration of a while loop (it does not hoist it; at the 8.9M-parameter
+    shape, ~13 ms of copies per 10-step batch-1 chunk); sliced before the loop, each layer's weights enter the
+    loop as they are. The numbers are the same.
+    """
+    sliced = {}
+    for _, m in nnx.iter_modules(module):
+        if isinstance(m, StackedBlocks) and m.depth <= UNROLL_MAX_DEPTH:
+            state = nnx.split(m.blocks)[1]
+            sliced[id(m)] = _Sliced(jax.tree.map(lambda a, i=i: a[i], state) for i in range(m.depth))
+    token = _presliced.set({**(_presliced.get() or {}), **sliced})
+    try:
+        yield
+    finally:
+        _presliced.reset(token)
+
 
 def scan_layers(body, x: jax.Array, xs, depth: int) -> jax.Array:
     """`body(x, xs[i]) -> (x, _)` over stacked layers: a Python loop up to `UNROLL_MAX_DEPTH` layers, else `lax.scan`.
@@ -450,7 +483,7 @@ def scan_layers(body, x: jax.Array, xs, depth: int) -> jax.Array:
     """
     if depth <= UNROLL_MAX_DEPTH:
         for i in range(depth):
-            x, _ = body(x, jax.tree.map(lambda a, i=i: a[i], xs))
+            x, _ = body(x, jax.tree.map(lambda a, i=i: a[i], xs, is_leaf=lambda v: isinstance(v, _Sliced)))
         return x
     x, _ = jax.lax.scan(body, x, xs)
     return x

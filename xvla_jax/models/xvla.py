@@ -173,7 +173,8 @@ class XVLA(nnx.Module):
             noise = jax.random.normal(rng, (obs.batch_size, tc.num_actions, tc.dim_action), jnp.float32)
         vl, aux, state = self.encode_observation(obs, train=False, with_state=True)
         denoise = lambda x_t, t: self.denoise(obs, vl, aux, x_t, t, state=state, train=False)
-        out = flow.sample(denoise, noise, num_steps, self.cfg.flow_time_shift)
+        with layers.layers_sliced_once(self.transformer):  # no per-step copies of the layer weights
+            out = flow.sample(denoise, noise, num_steps, self.cfg.flow_time_shift)
         return action_space.postprocess(self.cfg.action_mode, out)
 
 
