@@ -187,6 +187,24 @@ def _policy_inputs(r: np.random.Generator, mask, domain, vocab_size: int, num_ac
     return images, ids, proprio, noise, obs
 
 
+def _loss_case(r: np.random.Generator, cfg, t):
+    """A 3-sample, 2-view ee6d training case (one aux view masked): torch inputs, our Observation, and our loss."""
+    tc = cfg.transformer
+    mask, domain = np.array([[True, True], [True, False], [True, True]]), np.array([0, 3, 1], np.int32)
+    images, ids, proprio, noise, obs = _policy_inputs(r, mask, domain, 1024, tc.num_actions)
+    actions = r.standard_normal((len(domain), tc.num_actions, 20)).astype(np.float32)
+    actions[..., [9, 19]] = r.integers(0, 2, (len(domain), tc.num_actions, 2))
+    torch_args = [torch.from_numpy(a) for a in (images, mask, ids, proprio, domain, actions, t, noise)]
+
+    def our_loss(m):
+        x_t = flow.interpolate(jnp.asarray(actions), jnp.asarray(noise), jnp.asarray(t))
+        vl, aux = m.encode_observation(obs)
+        pred = m.denoise(obs, vl, aux, x_t, jnp.asarray(t))
+        return jnp.mean(action_space.loss("ee6d", pred, jnp.asarray(actions), None, real_dim=20)[0])
+
+    return torch_args, obs, noise, our_loss
+
+
 def test_whole_policy_matches_torch_after_conversion(models):
     """LeRobot-layout state dict (native Florence-2 + transformer) → converter → XVLA.sample_actions == torch."""
     tm, enc = models
@@ -249,25 +267,12 @@ def test_reference_policy_matches_ours_in_train_loss_and_sampling():
     tm, params = torch_xvla.build(cfg, seed=3)
     tm.eval()
     model = _our_policy(cfg, params)
-    r = np.random.default_rng(5)
-    b, tc = 3, cfg.transformer
-    mask, domain = np.array([[True, True], [True, False], [True, True]]), np.array([0, 3, 1], np.int32)
-    images, ids, proprio, noise, obs = _policy_inputs(r, mask, domain, 1024, tc.num_actions)
-    actions = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
-    actions[..., [9, 19]] = r.integers(0, 2, (b, tc.num_actions, 2))
-    t = np.array([0.1, 0.5, 0.9], np.float32)
-    T = torch.from_numpy
+    targs, obs, noise, our_loss = _loss_case(np.random.default_rng(5), cfg, np.array([0.1, 0.5, 0.9], np.float32))
     with torch.no_grad():
-        ref_loss = float(tm.compute_loss(T(images), T(mask), T(ids), T(proprio), T(domain), T(actions), T(t), T(noise)))
-    ref = tm.sample_actions(T(images), T(mask), T(ids), T(proprio), T(domain), T(noise), num_steps=3).numpy()
+        ref_loss = float(tm.compute_loss(*targs))
+    ref = tm.sample_actions(*targs[:5], targs[-1], num_steps=3).numpy()
 
-    def our_loss(m, o):
-        x_t = flow.interpolate(jnp.asarray(actions), jnp.asarray(noise), jnp.asarray(t))
-        vl, aux = m.encode_observation(o)
-        pred = m.denoise(o, vl, aux, x_t, jnp.asarray(t))
-        return jnp.mean(action_space.loss("ee6d", pred, jnp.asarray(actions), None, real_dim=20)[0])
-
-    got_loss = float(jax.jit(our_loss)(model, obs))
+    got_loss = float(jax.jit(our_loss)(model))
     got = jax.jit(lambda m, o, x: m.sample_actions(jax.random.key(0), o, num_steps=3, noise=x))(model, obs, noise)
     assert got_loss == pytest.approx(ref_loss, rel=1e-5)
     np.testing.assert_allclose(np.asarray(got), ref, atol=ATOL, rtol=0)
@@ -284,16 +289,9 @@ def test_whole_policy_gradients_match_torch():
     cfg = _config.variant("tiny", encoder=enc, image_size=64, text_len=TEXT_LEN, num_views=2)
     tm, params = torch_xvla.build(cfg, seed=4)
     tm.eval()
-    r = np.random.default_rng(6)
-    b, tc = 3, cfg.transformer
-    mask, domain = np.array([[True, True], [True, False], [True, True]]), np.array([0, 3, 1], np.int32)
-    images, ids, proprio, noise, obs = _policy_inputs(r, mask, domain, 1024, tc.num_actions)
-    actions = r.standard_normal((b, tc.num_actions, 20)).astype(np.float32)
-    actions[..., [9, 19]] = r.integers(0, 2, (b, tc.num_actions, 2))
-    t = np.array([0.2, 0.6, 0.95], np.float32)
-    T = torch.from_numpy
+    targs, _, _, our_loss = _loss_case(np.random.default_rng(6), cfg, np.array([0.2, 0.6, 0.95], np.float32))
     tm.zero_grad(set_to_none=False)
-    tm.compute_loss(T(images), T(mask), T(ids), T(proprio), T(domain), T(actions), T(t), T(noise)).backward()
+    tm.compute_loss(*targs).backward()
     # keep_vars: tied names (BART's shared / embed_tokens) both hold the one Parameter, hence its one gradient
     held = {f"model.vlm.{k}": v for k, v in tm.vlm.state_dict(keep_vars=True).items()}
     held.update({f"model.transformer.{k}": v for k, v in tm.transformer.state_dict(keep_vars=True).items()})
@@ -305,15 +303,7 @@ def test_whole_policy_gradients_match_torch():
     ref, _ = weights.convert_tensors(tensors, cfg)
 
     graphdef, _ = nnx.split(xvla.abstract(cfg))
-
-    def our_loss(p):
-        m = nnx.merge(graphdef, nnx.State(p))
-        x_t = flow.interpolate(jnp.asarray(actions), jnp.asarray(noise), jnp.asarray(t))
-        vl, aux = m.encode_observation(obs)
-        pred = m.denoise(obs, vl, aux, x_t, jnp.asarray(t))
-        return jnp.mean(action_space.loss("ee6d", pred, jnp.asarray(actions), None, real_dim=20)[0])
-
-    got = jax.jit(jax.grad(our_loss))(jax.tree.map(jnp.asarray, params))
+    got = jax.jit(jax.grad(lambda p: our_loss(nnx.merge(graphdef, nnx.State(p)))))(jax.tree.map(jnp.asarray, params))
     flat_ref = dict(jax.tree_util.tree_flatten_with_path(ref)[0])
     checked = 0
     for path, g in jax.tree_util.tree_flatten_with_path(got)[0]:
