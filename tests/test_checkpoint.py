@@ -46,6 +46,25 @@ def test_a_step_holds_the_four_items_and_one_json_of_iterator_states(saved):
         assert json.load(f)["step"] == 7
 
 
+def test_latest_step_retries_when_a_writer_deletes_a_step_while_it_lists(saved, monkeypatch):
+    """A reader beside a training run: Orbax lists the step directories, the run deletes an old one (`keep`),
+    Orbax's stat of it raises FileNotFoundError; the listing is retried, and a lasting failure still raises."""
+    wd, *_ = saved
+    real, failures = checkpoint.Manager, {"left": 2}
+
+    def flaky(*args, **kwargs):
+        if failures["left"]:
+            failures["left"] -= 1
+            raise FileNotFoundError(2, "No such file or directory", os.path.join(wd, "checkpoints", "4"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(checkpoint, "Manager", flaky)
+    assert checkpoint.latest_step(wd) == 7 and failures["left"] == 0
+    failures["left"] = 5
+    with pytest.raises(FileNotFoundError):
+        checkpoint.latest_step(wd, attempts=3)
+
+
 @pytest.mark.parametrize("shape", [(1, 4, 1), (1, 1, 1), (2, 2, 2)])
 def test_restore_onto_other_device_counts_gives_the_saved_values_in_the_target_shardings(saved, shape):
     wd, cfg, params, opt, s8 = saved

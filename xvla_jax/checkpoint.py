@@ -29,6 +29,7 @@ import logging
 import os
 import platform
 import shutil
+import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -383,12 +384,23 @@ class Manager:
         self.close()
 
 
-def latest_step(workdir: str) -> int | None:
-    """Newest complete checkpoint step under `<workdir>/checkpoints`, or None."""
+def latest_step(workdir: str, *, attempts: int = 5) -> int | None:
+    """Newest complete checkpoint step under `<workdir>/checkpoints`, or None.
+
+    Safe beside a run that is writing the workdir: when that run deletes an old step (`keep`) between Orbax's
+    listing of the step directories and its reading of one, the listing is retried (`attempts` times in all).
+    """
     if not os.path.isdir(checkpoint_dir(workdir)):
         return None
-    with Manager(workdir, read_only=True) as m:
-        return m.latest_step()
+    for attempt in range(attempts):
+        try:
+            with Manager(workdir, read_only=True) as m:
+                return m.latest_step()
+        except FileNotFoundError:
+            if attempt == attempts - 1:
+                raise
+            time.sleep(0.05 * (attempt + 1))
+    return None
 
 
 def save_inference(workdir: str, step: int, params: Any, meta: Mapping[str, Any]) -> None:
