@@ -157,13 +157,14 @@ def _weight_copies_in_loop(cfg, monkeypatch, sliced: bool):
     return lines, np.asarray(compiled(params, obs, jax.random.key(0)))
 
 
-def test_the_sampler_slices_the_layer_weights_once_outside_its_loop(monkeypatch):
-    """XLA copies a static slice of a stacked weight at every while-loop iteration; `layers_sliced_once` slices
-    before the loop, with the same numbers."""
+@pytest.mark.parametrize("depth", [2, layers.UNROLL_MAX_DEPTH + 1])  # an unrolled and a scanned stack
+def test_the_sampler_slices_the_layer_weights_once_outside_its_loop(monkeypatch, depth):
+    """XLA copies a slice of a stacked weight at every while-loop iteration (static slices of an unrolled stack,
+    a scan's per-layer slices); `layers_sliced_once` slices before the loop, with the same numbers."""
     cfg = config.variant(
         "tiny",
         encoder={"kind": "conv_text", "channels": (8,), "strides": (2,), "keypoints": 4, "output_dim": 32},
-        transformer=dict(depth=2, max_len_seq=64, dropout=0.0),
+        transformer=dict(depth=depth, max_len_seq=64, dropout=0.0),
         num_views=1,
         image_size=16,
         text_len=8,

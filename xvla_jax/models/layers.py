@@ -427,8 +427,6 @@ class StackedBlocks(nnx.Module):
         keys = derive_keys(rng, self.depth) if (train and rng is not None) else None
         args = None if self.layer_args is None else jnp.asarray(self.layer_args, jnp.float32)
         presliced = (_presliced.get() or {}).get(id(self))
-        if presliced is not None and keys is None:  # weights sliced once, outside the caller's loop
-            state = presliced
 
         def body(h, xs):
             layer_state, arg, key = xs
@@ -438,6 +436,10 @@ class StackedBlocks(nnx.Module):
                 h = constrain(h)
             return h, None
 
+        if presliced is not None and keys is None:  # weights sliced once, outside the caller's loop: unrolled
+            for i, layer_state in enumerate(presliced):
+                x, _ = body(x, (layer_state, None if args is None else args[i], None))
+            return x
         if self.remat:
             body = jax.checkpoint(body, prevent_cse=False)
         return scan_layers(body, x, (state, args, keys), self.depth)
@@ -449,24 +451,21 @@ UNROLL_MAX_DEPTH = 4
 _presliced: contextvars.ContextVar[dict[int, list] | None] = contextvars.ContextVar("presliced_layers", default=None)
 
 
-class _Sliced(list):
-    """Per-layer weight states, indexed by `scan_layers` like the stacked state (`xs[i]`)."""
-
-
 @contextlib.contextmanager
 def layers_sliced_once(module: nnx.Module):
-    """Inside: each unrolled `StackedBlocks` under `module` reads per-layer weights sliced here, once.
+    """Inside: each `StackedBlocks` under `module` runs its layers unrolled on weights sliced here, once.
 
     For code that runs the module inside a loop (the sampler's denoise steps): XLA copies a static slice of a
     loop-invariant stacked weight at every iteration of a while loop (it does not hoist it; at the 8.9M-parameter
-    shape, ~13 ms of copies per 10-step batch-1 chunk); sliced before the loop, each layer's weights enter the
-    loop as they are. The numbers are the same.
+    shape, ~13 ms of copies per 10-step batch-1 chunk), and a scanned stack slices every layer at every step as
+    well; sliced before the loop, each layer's weights enter the loop as they are. The numbers are the same. In
+    eval only (a train-mode call, which has dropout keys, keeps the stacked path).
     """
     sliced = {}
     for _, m in nnx.iter_modules(module):
-        if isinstance(m, StackedBlocks) and m.depth <= UNROLL_MAX_DEPTH:
+        if isinstance(m, StackedBlocks):
             state = nnx.split(m.blocks)[1]
-            sliced[id(m)] = _Sliced(jax.tree.map(lambda a, i=i: a[i], state) for i in range(m.depth))
+            sliced[id(m)] = [jax.tree.map(lambda a, i=i: a[i], state) for i in range(m.depth)]
     token = _presliced.set({**(_presliced.get() or {}), **sliced})
     try:
         yield
@@ -483,7 +482,7 @@ def scan_layers(body, x: jax.Array, xs, depth: int) -> jax.Array:
     """
     if depth <= UNROLL_MAX_DEPTH:
         for i in range(depth):
-            x, _ = body(x, jax.tree.map(lambda a, i=i: a[i], xs, is_leaf=lambda v: isinstance(v, _Sliced)))
+            x, _ = body(x, jax.tree.map(lambda a, i=i: a[i], xs))
         return x
     x, _ = jax.lax.scan(body, x, xs)
     return x
