@@ -108,9 +108,8 @@ def test_two_processes_match_one_process(tmp_path, synth, reference):
     # with the cause unseen: the assertion message was truncated, so a failure now prints every process line).
     lines = out.splitlines()
     said = any(line.startswith("[p0] ") and "process 0/2 (explicit)" in line for line in lines)
-    assert said and any(line.startswith("[p1] ") for line in lines), "\n".join(x for x in lines if "process" in x)[
-        -4000:
-    ]
+    process_lines = "\n".join(x for x in lines if "process" in x)[-4000:]
+    assert said and any(line.startswith("[p1] ") for line in lines), process_lines
     two = _losses(tmp_path)
     assert sorted(two) == list(range(1, STEPS + 1))
     np.testing.assert_allclose([two[s] for s in sorted(two)], [losses[s] for s in sorted(losses)], rtol=1e-5)
