@@ -9,8 +9,9 @@ together, so at b the two sides run one after the other in the same process, our
 
 Train step = forward + backward + clip + AdamW (both sides in train mode, dropout on); times are medians of
 `--steps` steady-state steps per round, `--rounds` rounds alternating ours / torch. Compile time is jit lowering +
-XLA compile of the train step. MFU = XLA cost-analysis FLOPs of the step ÷ step time ÷ the measured peak of a
-jitted 2048² fp32 matmul on this machine. With `--json` each result is one JSON line. Needs the `parity` extra.
+XLA compile of the train step. Both sides run on the process's allocator: mimalloc by default (the entry
+point re-executes itself on it, xvla_jax/allocator.py), glibc's malloc with `XVLA_JAX_MALLOC=system`. MFU = XLA
+cost-analysis FLOPs of the step ÷ step time ÷ the measured peak of a jitted 2048² fp32 matmul on this machine. With `--json` each result is one JSON line. Needs the `parity` extra.
 """
 
 from __future__ import annotations
@@ -294,7 +295,10 @@ def main():
     if a.threads:
         torch.set_num_threads(a.threads)
     peak = matmul_peak_flops()
-    _emit({"what": "matmul_peak", "n": 2048, "gflops": round(peak / 1e9, 1)}, a.json)
+    from xvla_jax import allocator
+
+    # both sides run in this process, so on the same allocator (the entry point's default: mimalloc)
+    _emit({"what": "matmul_peak", "n": 2048, "gflops": round(peak / 1e9, 1), "allocator": allocator.loaded()}, a.json)
     sample_batches = [int(x) for x in a.sample_batches.split(",") if x]
     for shape in filter(None, a.shapes.split(",")):
         for dtype in filter(None, a.dtype.split(",")):
@@ -304,4 +308,7 @@ def main():
 
 
 if __name__ == "__main__":
+    from xvla_jax import allocator
+
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     main()

@@ -338,4 +338,7 @@ def _sweep(args, pol, server) -> dict:
 
 
 if __name__ == "__main__":
+    from xvla_jax import allocator
+
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     main()

@@ -23,6 +23,11 @@ if "XVLA_CACHE_DIR" not in os.environ:
     os.environ["XVLA_CACHE_DIR"] = _cache
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.environ["XVLA_CACHE_DIR"], "jax_compilation"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+# The xdist workers and every process a test starts run on mimalloc, as the entry points do (xvla_jax/allocator.py);
+# preloaded here, an entry point a test starts does not re-execute itself. The allocator tests clear it.
+from xvla_jax import allocator as _allocator  # imports nothing of jax
+
+os.environ.update(_allocator.child_env())
 
 import pytest
 

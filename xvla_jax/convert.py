@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from xvla_jax import checkpoint, domains
+from xvla_jax import allocator, checkpoint, domains
 from xvla_jax.models import config as _config
 from xvla_jax.models import hf_config, weights
 from xvla_jax.models.weights import convert_tensors  # the library half; kept here under its old name
@@ -234,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     try:
         sys.exit(main())
     except (weights.ConversionError, ValueError, FileNotFoundError, FileExistsError) as e:

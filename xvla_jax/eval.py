@@ -24,7 +24,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from xvla_jax import distributed, user_errors
+from xvla_jax import allocator, distributed, user_errors
 from xvla_jax import loading as _loading
 from xvla_jax import sharding as _sharding
 from xvla_jax.data import config as _data_config
@@ -171,4 +171,5 @@ def _run(a: argparse.Namespace) -> dict:
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     main(sys.argv[1:])

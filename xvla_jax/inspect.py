@@ -24,6 +24,7 @@ import jax
 from absl import app, flags
 from ml_collections import config_flags
 
+from xvla_jax import allocator
 from xvla_jax import sharding as _sharding
 from xvla_jax.models import xvla as _xvla
 from xvla_jax.training import experiment as _experiment
@@ -126,6 +127,7 @@ def main(argv) -> dict:
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     config_flags.DEFINE_config_file(
         "config", None, "experiment config file (configs/<name>.py[:<arg>])", lock_config=True
     )

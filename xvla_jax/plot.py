@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from xvla_jax import allocator
 from xvla_jax import checkpoint as _checkpoint
 from xvla_jax import loading as _loading
 from xvla_jax import normalization as _normalization
@@ -338,4 +339,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     main()

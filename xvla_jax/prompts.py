@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from xvla_jax import allocator
 from xvla_jax import loading as _loading
 from xvla_jax.data import config as _dconfig
 from xvla_jax.data import pipeline
@@ -209,4 +210,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     sys.exit(main())

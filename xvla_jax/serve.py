@@ -21,8 +21,8 @@ import logging
 import os
 import sys
 
+from xvla_jax import allocator, user_errors
 from xvla_jax import policy as _policy
-from xvla_jax import user_errors
 from xvla_jax.serving import batching as _batching
 from xvla_jax.serving import server as _server
 
@@ -135,4 +135,5 @@ def _run(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     sys.exit(main())

@@ -22,9 +22,9 @@ from absl import app, flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
+from xvla_jax import allocator, user_errors
 from xvla_jax import checkpoint as _checkpoint
 from xvla_jax import distributed as _distributed
-from xvla_jax import user_errors
 from xvla_jax.training import experiment as _experiment
 from xvla_jax.training import loop as _loop
 from xvla_jax.training import startup_guard as _startup_guard
@@ -92,6 +92,7 @@ def _parse_flags(argv):
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     # --help lists the configs of a source checkout (config files import only xvla_jax, so any path works).
     _configs = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
     _names = sorted(

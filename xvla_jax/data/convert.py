@@ -24,6 +24,7 @@ import struct
 import sys
 from collections.abc import Iterator
 
+from xvla_jax import allocator
 from xvla_jax.data import lerobot_convert as _lerobot_convert
 
 
@@ -153,4 +154,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     sys.exit(main())

@@ -20,6 +20,7 @@ import sys
 
 import numpy as np
 
+from xvla_jax import allocator
 from xvla_jax.data import config as _config
 from xvla_jax.data import readers as _readers
 from xvla_jax.data import rlds as _rlds
@@ -151,4 +152,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     main()

@@ -26,6 +26,7 @@ import types
 
 import numpy as np
 
+from xvla_jax import allocator
 from xvla_jax.actions import rot6d as _rot6d
 from xvla_jax.data import config as _config
 from xvla_jax.data import images as _images
@@ -347,4 +348,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     main()

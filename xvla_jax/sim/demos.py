@@ -23,6 +23,7 @@ import time
 
 import numpy as np
 
+from xvla_jax import allocator
 from xvla_jax.sim import experts as _experts
 from xvla_jax.sim import fetch as _fetch
 
@@ -195,4 +196,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     main()

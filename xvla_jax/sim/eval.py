@@ -25,6 +25,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from xvla_jax import allocator
 from xvla_jax.serving import executor as _executor
 from xvla_jax.sim import fetch as _fetch
 
@@ -319,4 +320,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     main(sys.argv[1:])

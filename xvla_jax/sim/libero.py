@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from xvla_jax import allocator
 from xvla_jax.actions import rot6d as _rot6d
 from xvla_jax.serving import client as _client
 from xvla_jax.serving import executor as _executor
@@ -412,5 +413,6 @@ def main(argv=None) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     main()
     sys.exit(0)

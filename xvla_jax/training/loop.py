@@ -22,6 +22,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
+from xvla_jax import allocator as _allocator
 from xvla_jax import checkpoint as _checkpoint
 from xvla_jax import distributed as _distributed
 from xvla_jax import sharding as _sharding
@@ -161,6 +162,7 @@ def run(exp: _experiment.Experiment, workdir: str, info: Any, guard: _startup_gu
     if do_eval:
         _sharding.check_batch_size(ev.batch_size, mesh, rules, what="eval.batch_size")
     say(f"{info.describe()}; platform {jax.devices()[0].platform}; mesh: {dict(mesh.shape)}")
+    say(_allocator.describe())
     cache_dir = _compile_cache.enable(exp.compile_cache, workdir, say=say)
     say(f"compile cache: {cache_dir} (--config.compile_cache=off to disable)" if cache_dir else "compile cache: off")
 
