@@ -1,3 +1,4 @@
+import contextlib
 import math
 
 import jax
@@ -6,6 +7,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from xvla_jax import sharding
 from xvla_jax.models import domain, layers
 from xvla_jax.models.florence import davit
 
@@ -148,6 +150,44 @@ def test_dense_matches_einsum_and_its_gradients(x_shape, w_shape, n, spec):
     for got, want in zip(jax.grad(ours, (0, 1))(x, w), jax.grad(ref, (0, 1))(x, w)):
         assert got.shape == want.shape
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def _contracting_dim_counts(fn, *args):
+    """How many dims each dot_general of `fn`'s jaxpr contracts (custom VJP backwards included)."""
+    counts = []
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                counts.append(len(eqn.params["dimension_numbers"][0][0]))
+            for sub in jax.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jax.make_jaxpr(fn)(*args).jaxpr)
+    return counts
+
+
+def test_dense_flattens_a_fused_qkv_weight_for_dx_unless_a_mesh_splits_heads():
+    # [d, 3, n, h]: dx contracts one flattened dim without a mesh or when "tensor" is 1, all three when heads may
+    # be sharded; both give autodiff's numbers.
+    kx, kw, kg = jax.random.split(jax.random.key(1), 3)
+    x, w = jax.random.normal(kx, (4, 6, 8)), jax.random.normal(kw, (8, 3, 2, 4))
+    cot = jax.random.normal(kg, (4, 6, 3, 2, 4))
+    grad = jax.jit(jax.grad(lambda x, w: jnp.sum(layers.dense(x, w) * cot), (0, 1)))
+    want = jax.grad(lambda x, w: jnp.sum(jnp.einsum("bsd,dcnh->bscnh", x, w) * cot), (0, 1))(x, w)
+    meshes = {
+        "none": None,
+        "tensor 1": sharding.make_mesh([("data", -1), ("fsdp", 1), ("tensor", 1)]),
+        "tensor 2": sharding.make_mesh([("data", -1), ("fsdp", 1), ("tensor", 2)]),
+    }
+    for name, mesh in meshes.items():
+        with jax.set_mesh(mesh) if mesh is not None else contextlib.nullcontext():
+            counts = sorted(_contracting_dim_counts(grad, x, w))
+            got = grad(x, w)
+        # forward (1), dw over the flattened tokens (1), dx over the output dims
+        assert counts == ([1, 1, 3] if name == "tensor 2" else [1, 1, 1]), (name, counts)
+        for g, r in zip(got, want):
+            np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5, err_msg=name)
 
 
 def test_exact_gelu_and_its_closed_form_gradient_match_autodiff_of_jax_gelu():

@@ -125,10 +125,25 @@ def _dense_fwd(x, w, n):
     return _contract_last(x, w, n), (x, w)
 
 
+def _output_dims_may_be_sharded() -> bool:
+    """A weight's output dims (heads, mlp) may be split over the mesh being traced: its "tensor" axis is > 1."""
+    mesh = jax.sharding.get_abstract_mesh()
+    return mesh is not None and not mesh.empty and dict(mesh.shape).get("tensor", 1) > 1
+
+
 def _dense_bwd(n, res, g):
     x, w = res
     lead = x.ndim - n
-    dx = jax.lax.dot_general(g, w, ((tuple(range(lead, g.ndim)), tuple(range(n, w.ndim))), ((), ())))
+    if w.ndim - n > 1 and not _output_dims_may_be_sharded():
+        # Several output dims (fused qkv `[d, 3, n, h]`) flattened into one: contracting three dims, XLA:CPU
+        # transposes a copy of the weight for every dx (0.9B: [1024, 3, 16, 64] 12.8 -> 10.5 ms per layer). Merging
+        # a tensor-sharded head dim with its neighbours would make GSPMD gather the weight, so not under a mesh
+        # that splits heads.
+        out = math.prod(w.shape[n:])
+        wf, gf = w.reshape(*w.shape[:n], out), g.reshape(*g.shape[:lead], out)
+        dx = jax.lax.dot_general(gf, wf, (((gf.ndim - 1,), (n,)), ((), ())))
+    else:
+        dx = jax.lax.dot_general(g, w, ((tuple(range(lead, g.ndim)), tuple(range(n, w.ndim))), ((), ())))
     # Token dims flattened into one: XLA:CPU runs a dot contracting several dims as a slow generic loop.
     tokens = math.prod(x.shape[:lead])
     xf, gf = x.reshape(tokens, *x.shape[lead:]), g.reshape(tokens, *g.shape[lead:])
