@@ -2,8 +2,8 @@
 
     python benchmarks/device_bench.py [--batches 64,32,16,8,4] [--steps 5] [--json]
 
-For each shape: compile (seconds), median step time, samples/s, MFU = XLA cost-analysis FLOPs ÷ step time ÷ the
-chip's dense bf16 peak (H100/H200 SXM: 989 TFLOP/s; `--peak-tflops` for others), and the device's peak memory.
+For each shape: compile (seconds), median step time, samples/s, MFU = model FLOPs (`shapes.train_step_flops`: XLA's
+cost analysis of the step with its stacks unrolled, no remat) ÷ step time ÷ the chip's dense bf16 peak (H100/H200 SXM: 989 TFLOP/s; `--peak-tflops` for others), and the device's peak memory.
 Batches are tried from large to small; one that does not fit (RESOURCE_EXHAUSTED at compile or run) is reported
 and the next is tried. One JSON line per result. Run by `benchmarks/device_check.sh`.
 """
@@ -19,7 +19,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from shapes import host_batch, model_config
+from shapes import host_batch, model_config, train_step_flops
 
 DENSE_BF16_TFLOPS = {
     "H100": 989.0,
@@ -73,9 +73,7 @@ def run(shape: str, dtype: str, batch: int, steps: int, remat: bool) -> dict:
     t = time.perf_counter()
     fn = step.compile_train_step(s, batch)
     compile_s = time.perf_counter() - t
-    cost = fn.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", 0.0))
+    flops = train_step_flops(cfg, batch)  # model FLOPs: the compiled step's analysis counts a scanned stack once
     b = step.put_batch(s, host_batch(cfg, batch))
     st, m = fn(st, b)
     jax.block_until_ready(m)

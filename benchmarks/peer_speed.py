@@ -11,7 +11,9 @@ Train step = forward + backward + clip + AdamW (both sides in train mode, dropou
 `--steps` steady-state steps per round, `--rounds` rounds alternating ours / torch. Compile time is jit lowering +
 XLA compile of the train step. Both sides run on the process's allocator: mimalloc by default (the entry
 point re-executes itself on it, xvla_jax/allocator.py), glibc's malloc with `XVLA_JAX_MALLOC=system`. MFU = XLA
-cost-analysis FLOPs of the step ÷ step time ÷ the measured peak of a jitted 2048² fp32 matmul on this machine. With `--json` each result is one JSON line. Needs the `parity` extra.
+cost-analysis FLOPs of the step with its layer stacks unrolled and no rematerialization (`shapes.train_step_flops`:
+model FLOPs; the compiled step's own analysis counts each scanned stack's body once) ÷ step time ÷ the measured peak
+of a jitted 2048² fp32 matmul on this machine. With `--json` each result is one JSON line. Needs the `parity` extra.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from shapes import host_batch, model_config
+from shapes import host_batch, model_config, train_step_flops
 
 
 def _args():
@@ -89,9 +91,7 @@ class Ours:
         lowered = step.lower_train_step(self.s, batch)
         self.compiled = xla_compile.compile(lowered)
         self.compile_s = time.perf_counter() - t
-        cost = self.compiled.cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        self.flops = float(cost.get("flops", 0.0))
+        self.flops = train_step_flops(cfg, batch)
         self.batch = step.put_batch(self.s, host_batch(cfg, batch))
         self._samplers = {}
         # no warm-up step here: the caller first drops its host copy of the params (0.9B: 3.5 GB of 24)

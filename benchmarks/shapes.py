@@ -64,3 +64,29 @@ def host_batch(cfg, batch: int, seed: int = 0):
     if cfg.action_mode == "ee6d":
         actions[..., [9, 19]] = rng.integers(0, 2, actions[..., [9, 19]].shape)
     return b.replace(observation=b.observation.replace(text_ids=text), actions=actions)
+
+
+def train_step_flops(cfg, batch: int) -> float:
+    """The model FLOPs of one train step (forward, backward, optimizer) at `batch`: the numerator of MFU.
+
+    XLA's cost analysis counts a while loop's body once, whatever its trip count, so on the compiled step it sees
+    one layer of each scanned stack (the 0.9B's 24 transformer and 9 DaViT stage-3 layers; shape a's stacks are
+    unrolled). This lowers the same step with every stack unrolled and without rematerialization (model FLOPs,
+    not the recomputed ones) and reads XLA's analysis of that program; nothing is compiled.
+    """
+    import dataclasses
+    from unittest import mock
+
+    import jax
+
+    from xvla_jax import sharding
+    from xvla_jax.models import layers
+    from xvla_jax.training import optimizer, state, step
+
+    plain = dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, remat=False))
+    mesh = sharding.make_mesh([("data", 1), ("fsdp", 1), ("tensor", 1)], devices=jax.devices()[:1])
+    s = state.setup(plain, optimizer.OptimizerConfig(), mesh, sharding.DEFAULT_RULES)
+    with mock.patch.object(layers, "UNROLL_MAX_DEPTH", 1 << 30):
+        cost = step.lower_train_step(s, batch).cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost["flops"])

@@ -1,0 +1,42 @@
+"""benchmarks/shapes.train_step_flops: the MFU numerator counts every layer of a scanned stack."""
+
+import dataclasses
+import importlib.util
+import os
+
+import jax
+import pytest
+
+from xvla_jax import sharding
+from xvla_jax.models import config as mconfig
+from xvla_jax.training import optimizer, state, step
+
+_spec = importlib.util.spec_from_file_location(
+    "bench_shapes", os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "shapes.py")
+)
+shapes = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(shapes)
+
+
+def _cfg(depth: int, remat: bool = False):
+    cfg = mconfig.variant("tiny", num_views=1, text_len=8, image_size=32)
+    return dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, depth=depth, remat=remat))
+
+
+def _scanned_step_flops(cfg, batch: int) -> float:
+    """What XLA's cost analysis says of the step as it runs (stacks deeper than 4 scanned)."""
+    mesh = sharding.make_mesh([("data", 1), ("fsdp", 1), ("tensor", 1)], devices=jax.devices()[:1])
+    s = state.setup(cfg, optimizer.OptimizerConfig(), mesh, sharding.DEFAULT_RULES)
+    return float(step.lower_train_step(s, batch).cost_analysis()["flops"])
+
+
+def test_train_step_flops_grow_by_one_layer_per_layer_where_the_scanned_analysis_does_not():
+    f5, f6, f7 = (shapes.train_step_flops(_cfg(d), 2) for d in (5, 6, 7))
+    per_layer = f6 - f5
+    assert per_layer > 0
+    assert f7 - f6 == pytest.approx(per_layer, rel=0.01)  # the dropout keys derived per layer add a little
+    # the analysis of the scanned program sees one layer whatever the depth: the reason for the unrolled count
+    # (only the optimizer's per-parameter arithmetic grows with the depth there)
+    assert abs(_scanned_step_flops(_cfg(7), 2) - _scanned_step_flops(_cfg(6), 2)) < 0.1 * per_layer
+    # model FLOPs: rematerialization's recomputed forward does not count
+    assert shapes.train_step_flops(_cfg(6, remat=True), 2) == pytest.approx(f6, rel=1e-6)
