@@ -12,8 +12,9 @@ Train step = forward + backward + clip + AdamW (both sides in train mode, dropou
 XLA compile of the train step. Both sides run on the process's allocator: mimalloc by default (the entry
 point re-executes itself on it, xvla_jax/allocator.py), glibc's malloc with `XVLA_JAX_MALLOC=system`. MFU = XLA
 cost-analysis FLOPs of the step with its layer stacks unrolled and no rematerialization (`shapes.train_step_flops`:
-model FLOPs; the compiled step's own analysis counts each scanned stack's body once) ÷ step time ÷ the measured peak
-of a jitted 2048² fp32 matmul on this machine. With `--json` each result is one JSON line. Needs the `parity` extra.
+model FLOPs; the compiled step's own analysis counts each scanned stack's body once) ÷ step time ÷ the peak of a jitted 2048² fp32
+matmul measured before each of our rounds (median; a shared machine's peak moves with its load, 125–190 GFLOP/s
+here). With `--json` each result is one JSON line. Needs the `parity` extra.
 """
 
 from __future__ import annotations
@@ -173,9 +174,7 @@ class Torch:
         return 0.0, run
 
 
-def compare(
-    shape: str, dtype: str, batch: int, rounds: int, steps: int, sample_batches, peak: float, alternate: bool
-) -> list[dict]:
+def compare(shape: str, dtype: str, batch: int, rounds: int, steps: int, sample_batches, alternate: bool) -> list[dict]:
     import jax
     import numpy as np
     import torch
@@ -218,8 +217,11 @@ def compare(
             ts = [_timed(fn) for _ in range(max(steps, 3))]
             samp[(name, b)] = (c, _median(ts))
 
+    peaks = []  # our step's roof, measured next to it
     for _ in range(rounds):
         for name, side in sides.items():
+            if name == "ours":
+                peaks.append(matmul_peak_flops())
             measure(name, side)
     for name, side in sides.items():
         measure_sampling(name, side)
@@ -236,6 +238,7 @@ def compare(
     del model
     gc.collect()
     o, t = _median(times["ours"]), _median(times["torch"])
+    peak = _median(peaks)
     res = [
         {
             "shape": shape,
@@ -252,6 +255,7 @@ def compare(
             "step_gflop": round(ours_flops / 1e9, 2),
             "mfu": round(ours_flops / o / peak, 3),
             "peak_gflops": round(peak / 1e9, 1),
+            "peak_all_gflops": [round(x / 1e9, 1) for x in peaks],
             "alternating": alternate,
             # cores kept busy during the steps (CPU seconds / wall seconds); os.cpu_count() is the ceiling
             "ours_cores_busy": round(cpu["ours"][0] / max(cpu["ours"][1], 1e-9), 2),
@@ -294,16 +298,23 @@ def main():
 
     if a.threads:
         torch.set_num_threads(a.threads)
-    peak = matmul_peak_flops()
     from xvla_jax import allocator
 
     # both sides run in this process, so on the same allocator (the entry point's default: mimalloc)
-    _emit({"what": "matmul_peak", "n": 2048, "gflops": round(peak / 1e9, 1), "allocator": allocator.loaded()}, a.json)
+    _emit(
+        {
+            "what": "matmul_peak",
+            "n": 2048,
+            "gflops": round(matmul_peak_flops() / 1e9, 1),
+            "allocator": allocator.loaded(),
+        },
+        a.json,
+    )
     sample_batches = [int(x) for x in a.sample_batches.split(",") if x]
     for shape in filter(None, a.shapes.split(",")):
         for dtype in filter(None, a.dtype.split(",")):
             batch = a.batch if shape == "a" else a.b_batch
-            for r in compare(shape, dtype, batch, a.rounds, a.steps, sample_batches, peak, alternate=shape == "a"):
+            for r in compare(shape, dtype, batch, a.rounds, a.steps, sample_batches, alternate=shape == "a"):
                 _emit(r, a.json)
 
 
