@@ -61,7 +61,7 @@ def run(shape: str, dtype: str, batch: int, steps: int, remat: bool) -> dict:
     from xvla_jax import sharding
     from xvla_jax.training import optimizer, state, step
 
-    over = {"transformer": {"remat": True}} if (remat and shape == "b") else {}
+    over = {"transformer": {"remat": remat}} if shape == "b" else {}  # shape b's default is remat on
     cfg = model_config(shape, dtype, **over)
     dev = jax.devices()[0]
     mesh = sharding.make_mesh([("data", 1), ("fsdp", 1), ("tensor", 1)], devices=[dev])
@@ -90,7 +90,7 @@ def run(shape: str, dtype: str, batch: int, steps: int, remat: bool) -> dict:
         "shape": shape,
         "dtype": dtype,
         "batch": batch,
-        "remat": bool(over),
+        "remat": bool(cfg.transformer.remat),
         "device": dev.device_kind,
         "compile_s": round(compile_s, 1),
         "step_s": round(med, 4),

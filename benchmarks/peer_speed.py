@@ -5,7 +5,9 @@
 Both sides hold the same weights (the torch model's state dict through our converter) and run the same inputs.
 Shapes (benchmarks/shapes.py): a = a small Florence-2 policy (8.9M parameters, one 224-px view, batch `--batch`,
 default 8); b = the released 0.9B, batch `--b-batch` (default 2: two fp32 train states of 0.9B do not fit 24 GiB
-together, so at b the two sides run one after the other in the same process, ours first, instead of alternating).
+together, so at b the two sides run one after the other in the same process, ours first, instead of alternating;
+on a 24 GiB machine batch 2 is killed for memory, `--b-batch 1` runs). At b our step rematerializes its blocks
+above batch 1 only (`--b-remat`): the PyTorch reference never does, and at batch 1 our step fits without.
 
 Train step = forward + backward + clip + AdamW (both sides in train mode, dropout on); times are medians of
 `--steps` steady-state steps per round, `--rounds` rounds alternating ours / torch. Compile time is jit lowering +
@@ -40,6 +42,14 @@ def _args():
     p.add_argument("--dtype", default="float32", help="our compute dtypes to time (comma list: float32,bfloat16)")
     p.add_argument("--batch", type=int, default=8, help="train batch at shape a")
     p.add_argument("--b-batch", type=int, default=2, help="train batch at shape b")
+    p.add_argument(
+        "--b-remat",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="rematerialize blocks at shape b; auto = off at batch 1 (the fp32 step fits 24 GiB without: 10.6 GB "
+        "of state + 7.9 GB of temporaries by XLA's memory analysis; the PyTorch reference does not checkpoint "
+        "either), on above",
+    )
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--sample-batches", default="1,8")
@@ -174,14 +184,17 @@ class Torch:
         return 0.0, run
 
 
-def compare(shape: str, dtype: str, batch: int, rounds: int, steps: int, sample_batches, alternate: bool) -> list[dict]:
+def compare(
+    shape: str, dtype: str, batch: int, rounds: int, steps: int, sample_batches, alternate: bool, remat: bool = False
+) -> list[dict]:
     import jax
     import numpy as np
     import torch
 
     from xvla_jax.peers import torch_xvla
 
-    cfg = model_config(shape, dtype)
+    over = {"transformer": {"remat": remat}} if shape == "b" else {}
+    cfg = model_config(shape, dtype, **over)
     ref_cfg = model_config(shape, "float32")  # the reference runs fp32 (its CPU bf16 path is not what users run)
     model, params = torch_xvla.build(ref_cfg)
     params = jax.tree.map(np.asarray, params)
@@ -245,6 +258,7 @@ def compare(shape: str, dtype: str, batch: int, rounds: int, steps: int, sample_
             "what": "train_step",
             "dtype": dtype,
             "batch": batch,
+            "remat": bool(cfg.transformer.remat),
             "params": n_params,
             "ours_s": round(o, 4),
             "torch_s": round(t, 4),
@@ -314,7 +328,8 @@ def main():
     for shape in filter(None, a.shapes.split(",")):
         for dtype in filter(None, a.dtype.split(",")):
             batch = a.batch if shape == "a" else a.b_batch
-            for r in compare(shape, dtype, batch, a.rounds, a.steps, sample_batches, alternate=shape == "a"):
+            remat = a.b_remat == "on" or (a.b_remat == "auto" and batch > 1)
+            for r in compare(shape, dtype, batch, a.rounds, a.steps, sample_batches, shape == "a", remat):
                 _emit(r, a.json)
 
 
