@@ -152,29 +152,36 @@ def test_dense_matches_einsum_and_its_gradients(x_shape, w_shape, n, spec):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
-def _contracting_dim_counts(fn, *args):
-    """How many dims each dot_general of `fn`'s jaxpr contracts (custom VJP backwards included)."""
-    counts = []
+def _dot_operand_shapes(fn, *args):
+    """The operand shapes of each dot_general of `fn`'s jaxpr (custom VJP backwards included)."""
+    shapes = []
 
     def walk(jaxpr):
         for eqn in jaxpr.eqns:
             if eqn.primitive.name == "dot_general":
-                counts.append(len(eqn.params["dimension_numbers"][0][0]))
+                shapes.append(tuple(tuple(v.aval.shape) for v in eqn.invars))
             for sub in jax.core.jaxprs_in_params(eqn.params):
                 walk(sub)
 
     walk(jax.make_jaxpr(fn)(*args).jaxpr)
-    return counts
+    return shapes
 
 
-def test_dense_flattens_a_fused_qkv_weight_for_dx_unless_a_mesh_splits_heads():
-    # [d, 3, n, h]: dx contracts one flattened dim without a mesh or when "tensor" is 1, all three when heads may
-    # be sharded; both give autodiff's numbers.
+@pytest.mark.parametrize(
+    "x_shape, w_shape, n, spec",
+    [
+        ((4, 6, 8), (8, 3, 2, 4), 1, "bsd,dcnh->bscnh"),  # fused qkv: dx contracts (3, n, h)
+        ((4, 6, 2, 4), (2, 4, 8), 2, "bsnh,nhd->bsd"),  # attention output: dx keeps (n, h) of the weight
+    ],
+)
+def test_dense_takes_the_weight_as_a_matrix_for_dx_unless_a_mesh_splits_heads(x_shape, w_shape, n, spec):
+    # Without a mesh or with "tensor" 1, dx is one matrix product with the weight flattened to [in, out]; when
+    # heads may be sharded the weight keeps its dims. Both give autodiff's numbers.
     kx, kw, kg = jax.random.split(jax.random.key(1), 3)
-    x, w = jax.random.normal(kx, (4, 6, 8)), jax.random.normal(kw, (8, 3, 2, 4))
-    cot = jax.random.normal(kg, (4, 6, 3, 2, 4))
-    grad = jax.jit(jax.grad(lambda x, w: jnp.sum(layers.dense(x, w) * cot), (0, 1)))
-    want = jax.grad(lambda x, w: jnp.sum(jnp.einsum("bsd,dcnh->bscnh", x, w) * cot), (0, 1))(x, w)
+    x, w = jax.random.normal(kx, x_shape), jax.random.normal(kw, w_shape)
+    cot = jax.random.normal(kg, jnp.einsum(spec, x, w).shape)
+    grad = jax.jit(jax.grad(lambda x, w: jnp.sum(layers.dense(x, w, n) * cot), (0, 1)))
+    want = jax.grad(lambda x, w: jnp.sum(jnp.einsum(spec, x, w) * cot), (0, 1))(x, w)
     meshes = {
         "none": None,
         "tensor 1": sharding.make_mesh([("data", -1), ("fsdp", 1), ("tensor", 1)]),
@@ -182,10 +189,14 @@ def test_dense_flattens_a_fused_qkv_weight_for_dx_unless_a_mesh_splits_heads():
     }
     for name, mesh in meshes.items():
         with jax.set_mesh(mesh) if mesh is not None else contextlib.nullcontext():
-            counts = sorted(_contracting_dim_counts(grad, x, w))
+            operands = _dot_operand_shapes(grad, x, w)
             got = grad(x, w)
-        # forward (1), dw over the flattened tokens (1), dx over the output dims
-        assert counts == ([1, 1, 3] if name == "tensor 2" else [1, 1, 1]), (name, counts)
+        matrix = (math.prod(w_shape[:n]), math.prod(w_shape[n:]))
+        flat = [ops for ops in operands if ops[1] == matrix]
+        if name == "tensor 2":
+            assert flat == [] and sum(ops[1] == w_shape for ops in operands) == 2, (name, operands)  # fwd and dx
+        else:
+            assert len(flat) == 1, (name, operands)  # dx: [..., out] x [in, out]
         for g, r in zip(got, want):
             np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5, err_msg=name)
 

@@ -134,14 +134,15 @@ def _output_dims_may_be_sharded() -> bool:
 def _dense_bwd(n, res, g):
     x, w = res
     lead = x.ndim - n
-    if w.ndim - n > 1 and not _output_dims_may_be_sharded():
-        # Several output dims (fused qkv `[d, 3, n, h]`) flattened into one: contracting three dims, XLA:CPU
-        # transposes a copy of the weight for every dx (0.9B: [1024, 3, 16, 64] 12.8 -> 10.5 ms per layer). Merging
-        # a tensor-sharded head dim with its neighbours would make GSPMD gather the weight, so not under a mesh
-        # that splits heads.
-        out = math.prod(w.shape[n:])
-        wf, gf = w.reshape(*w.shape[:n], out), g.reshape(*g.shape[:lead], out)
-        dx = jax.lax.dot_general(gf, wf, (((gf.ndim - 1,), (n,)), ((), ())))
+    if w.ndim > 2 and not _output_dims_may_be_sharded():
+        # The weight as a matrix: with several output dims (fused qkv `[d, 3, n, h]`: dx contracts three) or
+        # several input dims (attention output `[n, h, d]`: dx keeps two), XLA:CPU transposes a copy of the weight
+        # into its canonical form for every dx (0.9B: [1024, 3, 16, 64] 12.8 -> 10.5 ms per layer; the output
+        # projections' [16, 64, 1024] copies ~3 ms each). Merging a tensor-sharded head dim with its neighbours
+        # would make GSPMD gather the weight, so not under a mesh that splits heads.
+        k, out = math.prod(w.shape[:n]), math.prod(w.shape[n:])
+        wf, gf = w.reshape(k, out), g.reshape(*g.shape[:lead], out)
+        dx = jax.lax.dot_general(gf, wf, (((gf.ndim - 1,), (1,)), ((), ()))).reshape(x.shape)
     else:
         dx = jax.lax.dot_general(g, w, ((tuple(range(lead, g.ndim)), tuple(range(n, w.ndim))), ((), ())))
     # Token dims flattened into one: XLA:CPU runs a dot contracting several dims as a slow generic loop.
