@@ -43,8 +43,8 @@ def model_config(shape: str, dtype: str, **overrides):
     if shape == "a":
         return mconfig.variant("small", dtype=dtype, **{**SHAPE_A, **overrides})
     if shape == "b":
-        # remat as the pretrain/finetune configs: without it the fp32 step at batch 2 needs 16.5 GB of temporaries
-        # on top of a 10.5 GB train state (XLA memory analysis), more than a 24 GiB machine has.
+        # remat as the pretrain/finetune configs: without it the fp32 step at batch 2 needs 11.8 GB of temporaries
+        # on top of a 10.6 GB train state (XLA memory analysis; batch 1: 7.9 GB), more than a 24 GiB machine spares.
         overrides = {"transformer": {"remat": True, **overrides.pop("transformer", {})}, **overrides}
         return mconfig.variant("0.9b", dtype=dtype, **overrides)
     raise ValueError(f"unknown shape {shape!r}; expected 'a' or 'b'")

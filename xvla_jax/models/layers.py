@@ -125,8 +125,8 @@ def _dense_fwd(x, w, n):
     return _contract_last(x, w, n), (x, w)
 
 
-def _output_dims_may_be_sharded() -> bool:
-    """A weight's output dims (heads, mlp) may be split over the mesh being traced: its "tensor" axis is > 1."""
+def _heads_may_be_sharded() -> bool:
+    """A weight's head (or mlp) dims may be split over the mesh being traced: its "tensor" axis is > 1."""
     mesh = jax.sharding.get_abstract_mesh()
     return mesh is not None and not mesh.empty and dict(mesh.shape).get("tensor", 1) > 1
 
@@ -134,7 +134,7 @@ def _output_dims_may_be_sharded() -> bool:
 def _dense_bwd(n, res, g):
     x, w = res
     lead = x.ndim - n
-    if w.ndim > 2 and not _output_dims_may_be_sharded():
+    if w.ndim > 2 and not _heads_may_be_sharded():
         # The weight as a matrix: with several output dims (fused qkv `[d, 3, n, h]`: dx contracts three) or
         # several input dims (attention output `[n, h, d]`: dx keeps two), XLA:CPU transposes a copy of the weight
         # into its canonical form for every dx (0.9B: [1024, 3, 16, 64] 12.8 -> 10.5 ms per layer; the output
