@@ -2,8 +2,9 @@
 
     python benchmarks/device_bench.py [--batches 64,32,16,8,4] [--steps 5] [--json]
 
-For each shape: compile (seconds), median step time, samples/s, MFU = model FLOPs (`shapes.train_step_flops`: XLA's
-cost analysis of the step with its stacks unrolled, no remat) ÷ step time ÷ the chip's dense bf16 peak (H100/H200 SXM: 989 TFLOP/s; `--peak-tflops` for others), and the device's peak memory.
+For each shape: compile (seconds), median step time, samples/s, MFU = model FLOPs (`shapes.train_step_flops`:
+XLA's cost analysis of the step with its stacks unrolled, no remat) ÷ step time ÷ the chip's dense bf16 peak
+(H100/H200 SXM: 989 TFLOP/s; `--peak-tflops` for others), and the device's peak memory.
 Batches are tried from large to small; one that does not fit (RESOURCE_EXHAUSTED at compile or run) is reported
 and the next is tried. One JSON line per result. Run by `benchmarks/device_check.sh`.
 """

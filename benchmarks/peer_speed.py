@@ -14,9 +14,9 @@ Train step = forward + backward + clip + AdamW (both sides in train mode, dropou
 XLA compile of the train step. Both sides run on the process's allocator: mimalloc by default (the entry
 point re-executes itself on it, xvla_jax/allocator.py), glibc's malloc with `XVLA_JAX_MALLOC=system`. MFU = XLA
 cost-analysis FLOPs of the step with its layer stacks unrolled and no rematerialization (`shapes.train_step_flops`:
-model FLOPs; the compiled step's own analysis counts each scanned stack's body once) ÷ step time ÷ the peak of a jitted 2048² fp32
-matmul measured before each of our rounds (median; a shared machine's peak moves with its load, 125–190 GFLOP/s
-here). With `--json` each result is one JSON line. Needs the `parity` extra.
+model FLOPs; the compiled step's own analysis counts each scanned stack's body once) ÷ step time ÷ the peak of a
+jitted 2048² fp32 matmul measured before each of our rounds (median; a shared machine's peak moves with its load,
+110–190 GFLOP/s here). With `--json` each result is one JSON line. Needs the `parity` extra.
 """
 
 from __future__ import annotations

@@ -70,8 +70,8 @@ def train_step_flops(cfg, batch: int) -> float:
     """The model FLOPs of one train step (forward, backward, optimizer) at `batch`: the numerator of MFU.
 
     XLA's cost analysis counts a while loop's body once, whatever its trip count, so on the compiled step it sees
-    one layer of each scanned stack (the 0.9B's 24 transformer layers and the 9 blocks of DaViT's third stage; shape a's stacks are
-    unrolled). This lowers the same step with every stack unrolled and without rematerialization (model FLOPs,
+    one layer of each scanned stack (the 0.9B's 24 transformer layers and the 9 blocks of DaViT's third stage;
+    shape a's stacks are unrolled). This lowers the same step with every stack unrolled and without rematerialization (model FLOPs,
     not the recomputed ones) and reads XLA's analysis of that program; nothing is compiled.
     """
     import dataclasses
