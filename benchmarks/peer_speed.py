@@ -16,7 +16,12 @@ point re-executes itself on it, xvla_jax/allocator.py), glibc's malloc with `XVL
 cost-analysis FLOPs of the step with its layer stacks unrolled and no rematerialization (`shapes.train_step_flops`:
 model FLOPs; the compiled step's own analysis counts each scanned stack's body once) ÷ step time ÷ the peak of a
 jitted 2048² fp32 matmul measured before each of our rounds (median; a shared machine's peak moves with its load,
-110–190 GFLOP/s here). With `--json` each result is one JSON line. Needs the `parity` extra.
+110–190 GFLOP/s here). The same peak is measured before each torch round and each side's sampling too:
+`ratio_load_adjusted` = (ours × our peak) / (torch × torch's peak) compares the two sides as if both had run at
+the same machine speed (what the 0.9B rows need, whose sides run minutes apart), and `ratio_floor` = the ratio
+our step would have at 100 % MFU (model FLOPs ÷ the peak measured next to torch's steps ÷ torch's time): no
+formulation of the same FLOPs gets below it on this machine. With `--json` each result is one JSON line. Needs
+the `parity` extra.
 """
 
 from __future__ import annotations
@@ -72,6 +77,12 @@ def matmul_peak_flops(n: int = 2048, reps: int = 10) -> float:
     f(x).block_until_ready()
     best = min(_timed(lambda: f(x).block_until_ready()) for _ in range(reps))
     return 2 * n**3 / best
+
+
+def load_adjusted_ratio(ours_s: float, torch_s: float, ours_peak: float, torch_peak: float) -> float:
+    """ours / torch as if both had run at the same machine speed: each time scaled by the matmul peak measured
+    next to it (a side timed while the machine ran at 60 % of its speed counts 0.6 of its wall time)."""
+    return (ours_s * ours_peak) / (torch_s * torch_peak)
 
 
 def _timed(fn) -> float:
@@ -230,14 +241,19 @@ def compare(
             ts = [_timed(fn) for _ in range(max(steps, 3))]
             samp[(name, b)] = (c, _median(ts))
 
-    peaks = []  # our step's roof, measured next to it
+    peaks = {"ours": [], "torch": []}  # each side's roof, measured right before its train-step rounds
+    sample_peaks = {}  # ... and before its sampling
+
+    def sampling_with_peak(name, side):
+        sample_peaks[name] = matmul_peak_flops()
+        measure_sampling(name, side)
+
     for _ in range(rounds):
         for name, side in sides.items():
-            if name == "ours":
-                peaks.append(matmul_peak_flops())
+            peaks[name].append(matmul_peak_flops())
             measure(name, side)
     for name, side in sides.items():
-        measure_sampling(name, side)
+        sampling_with_peak(name, side)
     if not alternate:  # free our state before building the torch optimizer state (0.9B: memory)
         del sides, ours.state, ours
         gc.collect()
@@ -246,12 +262,13 @@ def compare(
         shutil.rmtree(os.path.dirname(weights_file), ignore_errors=True)
         tside = Torch(ref_cfg, model, batch)
         for _ in range(rounds):
+            peaks["torch"].append(matmul_peak_flops())
             measure("torch", tside)
-        measure_sampling("torch", tside)
+        sampling_with_peak("torch", tside)
     del model
     gc.collect()
     o, t = _median(times["ours"]), _median(times["torch"])
-    peak = _median(peaks)
+    peak, tpeak = _median(peaks["ours"]), _median(peaks["torch"])
     res = [
         {
             "shape": shape,
@@ -263,13 +280,16 @@ def compare(
             "ours_s": round(o, 4),
             "torch_s": round(t, 4),
             "ratio": round(o / t, 3),
+            "ratio_load_adjusted": round(load_adjusted_ratio(o, t, peak, tpeak), 3),
+            "ratio_floor": round(ours_flops / tpeak / t, 3),
             "ours_all_s": [round(x, 3) for x in times["ours"]],
             "torch_all_s": [round(x, 3) for x in times["torch"]],
             "compile_s": round(ours_compile, 1),
             "step_gflop": round(ours_flops / 1e9, 2),
             "mfu": round(ours_flops / o / peak, 3),
             "peak_gflops": round(peak / 1e9, 1),
-            "peak_all_gflops": [round(x / 1e9, 1) for x in peaks],
+            "peak_all_gflops": [round(x / 1e9, 1) for x in peaks["ours"]],
+            "torch_peak_all_gflops": [round(x / 1e9, 1) for x in peaks["torch"]],
             "alternating": alternate,
             # cores kept busy during the steps (CPU seconds / wall seconds); os.cpu_count() is the ceiling
             "ours_cores_busy": round(cpu["ours"][0] / max(cpu["ours"][1], 1e-9), 2),
@@ -290,6 +310,11 @@ def compare(
                 "ours_s": round(so, 4),
                 "torch_s": round(st, 4),
                 "ratio": round(so / st, 3),
+                "ratio_load_adjusted": round(
+                    load_adjusted_ratio(so, st, sample_peaks["ours"], sample_peaks["torch"]), 3
+                ),
+                "peak_gflops": round(sample_peaks["ours"] / 1e9, 1),
+                "torch_peak_gflops": round(sample_peaks["torch"] / 1e9, 1),
                 "compile_s": round(c, 1),
             }
         )

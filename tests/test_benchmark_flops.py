@@ -1,4 +1,5 @@
-"""benchmarks/shapes.train_step_flops: the MFU numerator counts every layer of a scanned stack."""
+"""benchmarks/shapes.train_step_flops: the MFU numerator counts every layer of a scanned stack; peer_speed's
+load-adjusted ratio scales each side by the machine speed measured next to it."""
 
 import dataclasses
 import importlib.util
@@ -16,6 +17,11 @@ _spec = importlib.util.spec_from_file_location(
 )
 shapes = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(shapes)
+_spec = importlib.util.spec_from_file_location(
+    "bench_peer_speed", os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "peer_speed.py")
+)
+peer_speed = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(peer_speed)
 
 
 def _cfg(depth: int, remat: bool = False):
@@ -40,3 +46,12 @@ def test_train_step_flops_grow_by_one_layer_per_layer_where_the_scanned_analysis
     assert abs(_scanned_step_flops(_cfg(7), 2) - _scanned_step_flops(_cfg(6), 2)) < 0.1 * per_layer
     # model FLOPs: rematerialization's recomputed forward does not count
     assert shapes.train_step_flops(_cfg(6, remat=True), 2) == pytest.approx(f6, rel=1e-6)
+
+
+def test_load_adjusted_ratio_counts_a_slowed_side_at_the_speed_it_had():
+    # ours took twice torch's wall time while the machine ran at half the speed: the same work per machine second
+    assert peer_speed.load_adjusted_ratio(2.0, 1.0, 50e9, 100e9) == pytest.approx(1.0)
+    # same speed on both sides: the plain ratio
+    assert peer_speed.load_adjusted_ratio(0.45, 0.5, 150e9, 150e9) == pytest.approx(0.9)
+    # torch timed on a slowed machine: its time counts less, so ours compares worse than the raw 0.9
+    assert peer_speed.load_adjusted_ratio(0.45, 0.5, 150e9, 100e9) == pytest.approx(1.35)
