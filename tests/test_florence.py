@@ -369,3 +369,30 @@ def test_depthwise_conv_paths_agree_in_value_and_gradient(padding):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="impl='nope'"):
         davit.depthwise_conv(x, k, padding, impl="nope")
+
+
+@pytest.mark.parametrize(
+    ("hw", "kernel", "stride", "padding", "cin"),
+    [((9, 11), 3, 2, 1, 32), ((8, 8), 2, 2, 0, 32), ((13, 10), 7, 4, 3, 3), ((6, 7), 3, 1, 1, 40)],
+)
+def test_dense_conv_paths_agree_and_the_cpu_picks_im2col_for_wide_inputs_only(hw, kernel, stride, padding, cin):
+    """im2col (one matmul over the strided views) and XLA's convolution compute the same conv and gradients, and
+    on CPU "auto" takes im2col for the stage patch embeddings (>= 32 input channels) but not for the RGB stem."""
+    x = jax.random.normal(jax.random.key(0), (2, *hw, cin))
+    k = 0.1 * jax.random.normal(jax.random.key(1), (kernel, kernel, cin, 16))
+    outs = {}
+    for impl in davit.DENSE_CONV_IMPLS:
+
+        def f(x, k, impl=impl):
+            return davit.dense_conv(x, k, stride, padding, impl=impl)
+
+        y = f(x, k)
+        g = jax.grad(lambda x, k: jnp.sum(jnp.sin(f(x, k))), argnums=(0, 1))(x, k)
+        outs[impl] = (y, *g)
+    for a, b in zip(outs["im2col"], outs["xla"], strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4, rtol=1e-4)
+    jaxpr = str(jax.make_jaxpr(lambda x, k: davit.dense_conv(x, k, stride, padding))(x, k))
+    uses_conv = "conv_general_dilated" in jaxpr
+    assert uses_conv == (cin < davit.IM2COL_MIN_CHANNELS)  # this suite runs on the CPU backend
+    with pytest.raises(ValueError, match="impl='nope'"):
+        davit.dense_conv(x, k, stride, padding, impl="nope")

@@ -131,20 +131,8 @@ def _conv_xla(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
 
 def _conv_im2col(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
     """The same convolution as one matmul over the k² strided views of the padded map, concatenated on channels."""
-    kh, kw, cin, cout = kernel.shape
-    (pt, pb), (pl, pr) = same_padding(x.shape[1], kh, stride), same_padding(x.shape[2], kw, stride)
-    xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
-    h, w = (xp.shape[1] - kh) // stride + 1, (xp.shape[2] - kw) // stride + 1
-    if kh == kw == stride and xp.shape[1] == h * kh and xp.shape[2] == w * kw:  # patchify: no overlap, a reshape
-        patches = xp.reshape(-1, h, kh, w, kw, cin).transpose(0, 1, 3, 2, 4, 5).reshape(-1, kh * kw * cin)
-    else:
-        views = [
-            xp[:, i : i + stride * (h - 1) + 1 : stride, j : j + stride * (w - 1) + 1 : stride, :]
-            for i in range(kh)
-            for j in range(kw)
-        ]
-        patches = jnp.concatenate(views, axis=-1).reshape(-1, kh * kw * cin)  # (i, j, c) order = the kernel's
-    return jnp.dot(patches, kernel.reshape(kh * kw * cin, cout)).reshape(x.shape[0], h, w, cout)
+    pads = same_padding(x.shape[1], kernel.shape[0], stride), same_padding(x.shape[2], kernel.shape[1], stride)
+    return layers.im2col_conv(x, kernel, stride, pads)
 
 
 # XLA:CPU's convolution kernels (and above all their weight gradients, computed through transposed copies of the

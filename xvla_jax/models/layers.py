@@ -319,6 +319,27 @@ def _group_norm_bwd(groups, eps, res, g):
 group_norm.defvjp(_group_norm_fwd, _group_norm_bwd)
 
 
+def im2col_conv(x: jax.Array, kernel: jax.Array, stride: int, padding) -> jax.Array:
+    """NHWC convolution, kernel `[kh, kw, in, out]`, zero `padding` ((top, bottom), (left, right)), computed as one
+    matmul over the kh·kw strided views of the padded map concatenated on channels (a reshape when the kernel
+    tiles the map: stride = kernel, no overlap). The same sums as `lax.conv_general_dilated`; the callers choose it
+    on XLA:CPU, whose convolution kernels and above all their gradients run these shapes slowly."""
+    kh, kw, cin, cout = kernel.shape
+    (pt, pb), (pl, pr) = padding
+    xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
+    h, w = (xp.shape[1] - kh) // stride + 1, (xp.shape[2] - kw) // stride + 1
+    if kh == kw == stride and xp.shape[1] == h * kh and xp.shape[2] == w * kw:  # patchify: no overlap, a reshape
+        patches = xp.reshape(-1, h, kh, w, kw, cin).transpose(0, 1, 3, 2, 4, 5).reshape(-1, kh * kw * cin)
+    else:
+        views = [
+            xp[:, i : i + stride * (h - 1) + 1 : stride, j : j + stride * (w - 1) + 1 : stride, :]
+            for i in range(kh)
+            for j in range(kw)
+        ]
+        patches = jnp.concatenate(views, axis=-1).reshape(-1, kh * kw * cin)  # (i, j, c) order = the kernel's
+    return jnp.dot(patches, kernel.reshape(kh * kw * cin, cout)).reshape(x.shape[0], h, w, cout)
+
+
 def dot_product_attention(q, k, v, *, dropout_rate: float, train: bool, rng) -> jax.Array:
     """softmax(q k^T / sqrt(h)) v over `[b s n h]` tensors, fp32 softmax, no mask (as X-VLA)."""
     scale = 1.0 / math.sqrt(q.shape[-1])

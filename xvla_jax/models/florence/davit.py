@@ -111,6 +111,37 @@ def depthwise_conv(x: jax.Array, kernel: jax.Array, padding: int, impl: str = "a
     return DEPTHWISE_IMPLS[impl](x, kernel, padding)
 
 
+def _dense_conv_xla(x: jax.Array, kernel: jax.Array, stride: int, padding: int) -> jax.Array:
+    return jax.lax.conv_general_dilated(
+        x,
+        kernel,
+        (stride, stride),
+        ((padding, padding), (padding, padding)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
+
+
+def _dense_conv_im2col(x: jax.Array, kernel: jax.Array, stride: int, padding: int) -> jax.Array:
+    return layers.im2col_conv(x, kernel, stride, ((padding, padding), (padding, padding)))
+
+
+# The stage-to-stage patch embeddings (3x3, stride 2, 32..2048 channels) run 1.5-2x faster forward + backward as
+# one matmul on XLA:CPU (0.9B: 664 -> 392 ms for the three per step); the 7x7 stem on 3 input channels does not
+# (shape a 36 -> 64 ms, 0.9B 54 -> 53 ms), so it keeps XLA's convolution, as do accelerators.
+DENSE_CONV_IMPLS = {"im2col": _dense_conv_im2col, "xla": _dense_conv_xla}
+IM2COL_MIN_CHANNELS = 32
+
+
+def dense_conv(x: jax.Array, kernel: jax.Array, stride: int, padding: int, impl: str = "auto") -> jax.Array:
+    """Ungrouped conv on NHWC, kernel `[k, k, in, out]`, symmetric zero padding."""
+    if impl == "auto":
+        cpu, wide = jax.default_backend() == "cpu", kernel.shape[2] >= IM2COL_MIN_CHANNELS
+        impl = "im2col" if cpu and wide and kernel.shape[0] > 1 else "xla"
+    if impl not in DENSE_CONV_IMPLS:
+        raise ValueError(f"dense_conv impl={impl!r}; expected 'auto' or one of {sorted(DENSE_CONV_IMPLS)}")
+    return DENSE_CONV_IMPLS[impl](x, kernel, stride, padding)
+
+
 class Conv(nnx.Module):
     """2-D convolution on NHWC with torch-style symmetric padding; kernel `[k, k, in/groups, out]`."""
 
@@ -136,14 +167,18 @@ class Conv(nnx.Module):
         if self.groups == x.shape[-1] and self.stride == 1:
             y = depthwise_conv(x.astype(self.dtype), self.kernel[...].astype(self.dtype), p)
             return y + self.bias[...].astype(self.dtype)
-        y = jax.lax.conv_general_dilated(
-            x.astype(self.dtype),
-            self.kernel[...].astype(self.dtype),
-            (self.stride, self.stride),
-            ((p, p), (p, p)),
-            dimension_numbers=("NHWC", "HWIO", "NHWC"),
-            feature_group_count=self.groups,
-        )
+        kernel = self.kernel[...].astype(self.dtype)
+        if self.groups == 1:
+            y = dense_conv(x.astype(self.dtype), kernel, self.stride, p)
+        else:
+            y = jax.lax.conv_general_dilated(
+                x.astype(self.dtype),
+                kernel,
+                (self.stride, self.stride),
+                ((p, p), (p, p)),
+                dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                feature_group_count=self.groups,
+            )
         return y + self.bias[...].astype(self.dtype)
 
 
