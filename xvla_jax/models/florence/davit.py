@@ -164,15 +164,14 @@ class Conv(nnx.Module):
 
     def __call__(self, x: jax.Array) -> jax.Array:
         p = self.padding
+        x, kernel = x.astype(self.dtype), self.kernel[...].astype(self.dtype)
         if self.groups == x.shape[-1] and self.stride == 1:
-            y = depthwise_conv(x.astype(self.dtype), self.kernel[...].astype(self.dtype), p)
-            return y + self.bias[...].astype(self.dtype)
-        kernel = self.kernel[...].astype(self.dtype)
-        if self.groups == 1:
-            y = dense_conv(x.astype(self.dtype), kernel, self.stride, p)
+            y = depthwise_conv(x, kernel, p)
+        elif self.groups == 1:
+            y = dense_conv(x, kernel, self.stride, p)
         else:
             y = jax.lax.conv_general_dilated(
-                x.astype(self.dtype),
+                x,
                 kernel,
                 (self.stride, self.stride),
                 ((p, p), (p, p)),
