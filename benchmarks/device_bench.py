@@ -20,7 +20,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from shapes import host_batch, model_config, train_step_flops
+from shapes import host_batch, model_config, one_device_setup, train_step_flops
 
 DENSE_BF16_TFLOPS = {
     "H100": 989.0,
@@ -59,14 +59,12 @@ def run(shape: str, dtype: str, batch: int, steps: int, remat: bool) -> dict:
     import jax
     import numpy as np
 
-    from xvla_jax import sharding
-    from xvla_jax.training import optimizer, state, step
+    from xvla_jax.training import state, step
 
     over = {"transformer": {"remat": remat}} if shape == "b" else {}  # shape b's default is remat on
     cfg = model_config(shape, dtype, **over)
     dev = jax.devices()[0]
-    mesh = sharding.make_mesh([("data", 1), ("fsdp", 1), ("tensor", 1)], devices=[dev])
-    s = state.setup(cfg, optimizer.OptimizerConfig(), mesh, sharding.DEFAULT_RULES)
+    s = one_device_setup(cfg, dev)
     rng = np.random.default_rng(0)
     host = jax.tree.map(lambda x: (0.02 * rng.standard_normal(x.shape)).astype(x.dtype), s.model_param_shapes)
     st = state.create(s, jax.device_put(host, s.model_param_shardings), 0)

@@ -38,7 +38,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from shapes import host_batch, model_config, train_step_flops
+from shapes import host_batch, model_config, one_device_setup, train_step_flops
 
 
 def _args():
@@ -102,12 +102,11 @@ class Ours:
     def __init__(self, cfg, params, batch: int):
         import jax
 
-        from xvla_jax import sharding, xla_compile
-        from xvla_jax.training import optimizer, state, step
+        from xvla_jax import xla_compile
+        from xvla_jax.training import state, step
 
         self.cfg = cfg
-        mesh = sharding.make_mesh([("data", 1), ("fsdp", 1), ("tensor", 1)], devices=jax.devices()[:1])
-        self.s = state.setup(cfg, optimizer.OptimizerConfig(), mesh, sharding.DEFAULT_RULES)
+        self.s = one_device_setup(cfg)
         self.state = state.create(self.s, jax.device_put(params, self.s.model_param_shardings), 0)
         t = time.perf_counter()
         lowered = step.lower_train_step(self.s, batch)

@@ -66,6 +66,18 @@ def host_batch(cfg, batch: int, seed: int = 0):
     return b.replace(observation=b.observation.replace(text_ids=text), actions=actions)
 
 
+def one_device_setup(cfg, device=None):
+    """`state.setup` of `cfg` (default optimizer and sharding rules) on a one-device mesh: what every benchmark times."""
+    import jax
+
+    from xvla_jax import sharding
+    from xvla_jax.training import optimizer, state
+
+    device = device if device is not None else jax.devices()[0]
+    mesh = sharding.make_mesh([("data", 1), ("fsdp", 1), ("tensor", 1)], devices=[device])
+    return state.setup(cfg, optimizer.OptimizerConfig(), mesh, sharding.DEFAULT_RULES)
+
+
 def train_step_flops(cfg, batch: int) -> float:
     """The model FLOPs of one train step (forward, backward, optimizer) at `batch`: the numerator of MFU.
 
@@ -77,15 +89,11 @@ def train_step_flops(cfg, batch: int) -> float:
     import dataclasses
     from unittest import mock
 
-    import jax
-
-    from xvla_jax import sharding
     from xvla_jax.models import layers
-    from xvla_jax.training import optimizer, state, step
+    from xvla_jax.training import step
 
     plain = dataclasses.replace(cfg, transformer=dataclasses.replace(cfg.transformer, remat=False))
-    mesh = sharding.make_mesh([("data", 1), ("fsdp", 1), ("tensor", 1)], devices=jax.devices()[:1])
-    s = state.setup(plain, optimizer.OptimizerConfig(), mesh, sharding.DEFAULT_RULES)
+    s = one_device_setup(plain)
     with mock.patch.object(layers, "UNROLL_MAX_DEPTH", 1 << 30):
         cost = step.lower_train_step(s, batch).cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost

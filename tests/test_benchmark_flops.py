@@ -5,12 +5,10 @@ import dataclasses
 import importlib.util
 import os
 
-import jax
 import pytest
 
-from xvla_jax import sharding
 from xvla_jax.models import config as mconfig
-from xvla_jax.training import optimizer, state, step
+from xvla_jax.training import step
 
 _spec = importlib.util.spec_from_file_location(
     "bench_shapes", os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "shapes.py")
@@ -31,8 +29,7 @@ def _cfg(depth: int, remat: bool = False):
 
 def _scanned_step_flops(cfg, batch: int) -> float:
     """What XLA's cost analysis says of the step as it runs (stacks deeper than 4 scanned)."""
-    mesh = sharding.make_mesh([("data", 1), ("fsdp", 1), ("tensor", 1)], devices=jax.devices()[:1])
-    s = state.setup(cfg, optimizer.OptimizerConfig(), mesh, sharding.DEFAULT_RULES)
+    s = shapes.one_device_setup(cfg)
     return float(step.lower_train_step(s, batch).cost_analysis()["flops"])
 
 
