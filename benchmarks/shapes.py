@@ -67,7 +67,7 @@ def host_batch(cfg, batch: int, seed: int = 0):
 
 
 def one_device_setup(cfg, device=None):
-    """`state.setup` of `cfg` (default optimizer and sharding rules) on a one-device mesh: what every benchmark times."""
+    """`state.setup` of `cfg` (default optimizer and sharding rules) on a one-device mesh: what the benchmarks time."""
     import jax
 
     from xvla_jax import sharding
@@ -83,8 +83,9 @@ def train_step_flops(cfg, batch: int) -> float:
 
     XLA's cost analysis counts a while loop's body once, whatever its trip count, so on the compiled step it sees
     one layer of each scanned stack (the 0.9B's 24 transformer layers and the 9 blocks of DaViT's third stage;
-    shape a's stacks are unrolled). This lowers the same step with every stack unrolled and without rematerialization (model FLOPs,
-    not the recomputed ones) and reads XLA's analysis of that program; nothing is compiled.
+    shape a's stacks are unrolled). This lowers the same step with every stack unrolled and without
+    rematerialization (model FLOPs, not the recomputed ones) and reads XLA's analysis of that program; nothing is
+    compiled.
     """
     import dataclasses
     from unittest import mock
