@@ -81,6 +81,68 @@ def test_stacked_blocks_match_a_python_loop_and_scan_only_deep_stacks(depth):
     assert stack.blocks.attn.qkv_kernel.shape == (depth, 16, 3, 2, 8)
 
 
+def _out_tokens_case(depth: int, dropout: float):
+    with nnx.use_eager_sharding(False):
+        make = lambda r: layers.PreLNBlock(16, 2, 32, dropout_rate=dropout, rngs=r)
+        stack = layers.StackedBlocks(make, depth, rngs=nnx.Rngs(0))
+    x = jax.random.normal(jax.random.key(1), (2, 7, 16))
+    return stack, x
+
+
+@pytest.mark.parametrize("train", [False, True])
+@pytest.mark.parametrize("depth", [2, layers.UNROLL_MAX_DEPTH + 1])  # unrolled (last block reduced) and scanned
+def test_stacked_blocks_out_tokens_are_the_full_outputs_leading_rows_with_their_gradients(depth, train):
+    """`out_tokens=k`: the first k tokens of the full output, in value and in every gradient, dropout included
+    (the reduced last block draws the full block's masks for its rows)."""
+    stack, x = _out_tokens_case(depth, dropout=0.3)
+    graphdef, params = nnx.split(stack)
+    rng = jax.random.key(2) if train else None
+    ct = jax.random.normal(jax.random.key(3), (2, 3, 16))
+
+    def loss(p, x, out_tokens):
+        y = nnx.merge(graphdef, p)(x, train=train, rng=rng, out_tokens=out_tokens)
+        return jnp.sum(y[:, :3] * ct), y
+
+    (l_full, y_full), g_full = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, x, None)
+    (l_kept, y_kept), g_kept = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, x, 3)
+    assert y_full.shape == (2, 7, 16) and y_kept.shape == (2, 3, 16)
+    np.testing.assert_allclose(np.asarray(y_kept), np.asarray(y_full[:, :3]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(l_kept), float(l_full), rtol=1e-5)
+    for a, b in zip(jax.tree.leaves(g_kept), jax.tree.leaves(g_full)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    if train:  # the dropout really dropped something: eval differs
+        y_eval = nnx.merge(graphdef, params)(x, out_tokens=3)
+        assert float(jnp.max(jnp.abs(y_eval - y_kept))) > 1e-3
+
+
+def _mlp_widths(fn, *args):
+    """The token counts of every fc1 output `[b t 32]` in fn's jaxpr (sub-jaxprs included)."""
+    found = []
+
+    def visit(jaxpr):
+        for e in jaxpr.eqns:
+            for sub in jax.core.jaxprs_in_params(e.params):
+                visit(sub)
+            for v in e.outvars:
+                if e.primitive.name == "dot_general" and v.aval.shape[-1:] == (32,) and v.aval.ndim == 3:
+                    found.append(v.aval.shape[1])
+
+    visit(jax.make_jaxpr(fn)(*args).jaxpr)
+    return found
+
+
+def test_unrolled_stacks_run_their_last_mlp_on_the_kept_tokens_only():
+    """The saving is real: with out_tokens=3 the unrolled stack's last fc1 runs on 3 tokens, not 7, also on
+    weights sliced once (the sampler); a scanned stack keeps one body (all 7) and slices."""
+    stack, x = _out_tokens_case(2, dropout=0.0)
+    assert sorted(_mlp_widths(lambda a: stack(a, out_tokens=3), x)) == [3, 7]
+    with layers.layers_sliced_once(stack):
+        assert sorted(_mlp_widths(lambda a: stack(a, out_tokens=3), x)) == [3, 7]
+    assert _mlp_widths(lambda a: stack(a), x) == [7, 7]
+    deep, x = _out_tokens_case(layers.UNROLL_MAX_DEPTH + 1, dropout=0.0)
+    assert _mlp_widths(lambda a: deep(a, out_tokens=3), x) == [7]
+
+
 def test_keep_mask_rate_independence_and_sharding_invariance():
     """The hash-based dropout mask keeps the right share, decorrelates keys and neighbours, and ignores sharding."""
     shape = (64, 128, 32)

@@ -68,13 +68,21 @@ def hash_uniform(rng: jax.Array, shape: Sequence[int]) -> jax.Array:
     return (_hash_bits(rng, shape) >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
 
 
-def dropout(x: jax.Array, rate: float, *, train: bool, rng: jax.Array | None) -> jax.Array:
-    """Inverted dropout; identity in eval mode or at rate 0."""
+def dropout(
+    x: jax.Array, rate: float, *, train: bool, rng: jax.Array | None, full_shape: Sequence[int] | None = None
+) -> jax.Array:
+    """Inverted dropout; identity in eval mode or at rate 0.
+
+    `full_shape`: x is the leading corner of an array of that shape (a block that computes only the tokens its
+    caller keeps) and gets that array's mask there, so both computations drop the same elements.
+    """
     if not train or rate == 0.0:
         return x
     if rng is None:
         raise ValueError("dropout in train mode needs an rng key (pass rng= to the model call)")
-    keep = keep_mask(rng, x.shape, 1.0 - rate)
+    keep = keep_mask(rng, x.shape if full_shape is None else tuple(full_shape), 1.0 - rate)
+    if full_shape is not None:
+        keep = keep[tuple(slice(0, n) for n in x.shape)]  # fused into the hash: only these elements are drawn
     return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
 
 
@@ -340,12 +348,16 @@ def im2col_conv(x: jax.Array, kernel: jax.Array, stride: int, padding) -> jax.Ar
     return jnp.dot(patches, kernel.reshape(kh * kw * cin, cout)).reshape(x.shape[0], h, w, cout)
 
 
-def dot_product_attention(q, k, v, *, dropout_rate: float, train: bool, rng) -> jax.Array:
-    """softmax(q k^T / sqrt(h)) v over `[b s n h]` tensors, fp32 softmax, no mask (as X-VLA)."""
+def dot_product_attention(q, k, v, *, dropout_rate: float, train: bool, rng, full_queries: int | None = None):
+    """softmax(q k^T / sqrt(h)) v over `[b s n h]` tensors, fp32 softmax, no mask (as X-VLA).
+
+    `full_queries`: q holds the leading queries of a self-attention over that many (the dropout mask is theirs).
+    """
     scale = 1.0 / math.sqrt(q.shape[-1])
     logits = jnp.einsum("bqnh,bknh->bnqk", q, k).astype(jnp.float32) * scale
     probs = jax.nn.softmax(logits, axis=-1)
-    probs = dropout(probs, dropout_rate, train=train, rng=rng).astype(v.dtype)
+    full = None if full_queries is None else (*probs.shape[:2], full_queries, probs.shape[3])
+    probs = dropout(probs, dropout_rate, train=train, rng=rng, full_shape=full).astype(v.dtype)
     return jnp.einsum("bnqk,bknh->bqnh", probs, v)
 
 
@@ -370,12 +382,28 @@ class Attention(nnx.Module):
         self.attn_dropout = attn_dropout
         self.dtype = dtype
 
-    def __call__(self, x: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
+    def __call__(self, x: jax.Array, *, train: bool = False, rng=None, queries: int | None = None) -> jax.Array:
+        """Self-attention over x `[b s d]`; with `queries`, the outputs of the first `queries` tokens only (keys
+        and values from all s), the same numbers as the full output's leading rows."""
         dt = self.dtype
-        qkv = dense(x.astype(dt), self.qkv_kernel[...].astype(dt))  # [b s 3 n h]
-        qkv = qkv + self.qkv_bias[...].astype(dt)
-        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-        o = dot_product_attention(q, k, v, dropout_rate=self.attn_dropout, train=train, rng=rng)
+        kernel, bias = self.qkv_kernel[...].astype(dt), self.qkv_bias[...].astype(dt)
+        x = x.astype(dt)
+        if queries is None:
+            qkv = dense(x, kernel) + bias  # [b s 3 n h]
+            q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        else:
+            q = dense(x[:, :queries], kernel[:, 0]) + bias[0]
+            kv = dense(x, kernel[:, 1:]) + bias[1:]
+            k, v = kv[:, :, 0], kv[:, :, 1]
+        o = dot_product_attention(
+            q,
+            k,
+            v,
+            dropout_rate=self.attn_dropout,
+            train=train,
+            rng=rng,
+            full_queries=None if queries is None else x.shape[1],
+        )
         return dense(o, self.out_kernel[...].astype(dt), 2) + self.out_bias[...].astype(dt)
 
 
@@ -397,11 +425,14 @@ class Mlp(nnx.Module):
         self.dropout_rate = dropout_rate
         self.approximate_gelu = approximate_gelu
 
-    def __call__(self, x: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
+    def __call__(self, x: jax.Array, *, train: bool = False, rng=None, full_len: int | None = None) -> jax.Array:
+        """`full_len`: x `[b t d]` holds the leading t tokens of a sequence of that length (dropout masks)."""
         r1, r2 = split_rng(rng, 2)
+        full = lambda c: None if full_len is None else (x.shape[0], full_len, c)
         h = gelu(self.fc1(x), self.approximate_gelu)
-        h = dropout(h, self.dropout_rate, train=train, rng=r1)
-        return dropout(self.fc2(h), self.dropout_rate, train=train, rng=r2)
+        h = dropout(h, self.dropout_rate, train=train, rng=r1, full_shape=full(h.shape[-1]))
+        y = self.fc2(h)
+        return dropout(y, self.dropout_rate, train=train, rng=r2, full_shape=full(y.shape[-1]))
 
 
 class PreLNBlock(nnx.Module):
@@ -415,10 +446,17 @@ class PreLNBlock(nnx.Module):
         self.norm2 = LayerNorm(dim, dtype=dtype, rngs=rngs)
         self.mlp = Mlp(dim, mlp_dim, dropout_rate=dropout_rate, approximate_gelu=True, dtype=dtype, rngs=rngs)
 
-    def __call__(self, x: jax.Array, *, train: bool = False, rng=None) -> jax.Array:
+    def __call__(self, x: jax.Array, *, train: bool = False, rng=None, out_tokens: int | None = None) -> jax.Array:
+        """x `[b s d]` -> `[b s d]`, or with `out_tokens` the first `out_tokens` tokens' outputs only: their
+        queries, residuals and MLP (keys and values still from every token). The same numbers as the full
+        output's leading rows (dropout included) for a fraction of the work when a caller keeps few tokens."""
         r1, r2 = split_rng(rng, 2)
-        x = x + self.attn(self.norm1(x), train=train, rng=r1)
-        return x + self.mlp(self.norm2(x), train=train, rng=r2)
+        if out_tokens is None:
+            x = x + self.attn(self.norm1(x), train=train, rng=r1)
+            return x + self.mlp(self.norm2(x), train=train, rng=r2)
+        s = x.shape[1]
+        x = x[:, :out_tokens] + self.attn(self.norm1(x), train=train, rng=r1, queries=out_tokens)
+        return x + self.mlp(self.norm2(x), train=train, rng=r2, full_len=s)
 
 
 def timestep_embedding(t: jax.Array, dim: int, max_period: float = 100.0) -> jax.Array:
@@ -459,27 +497,43 @@ class StackedBlocks(nnx.Module):
             raise ValueError(f"StackedBlocks: {len(layer_args)} layer_args for depth {depth}")
         self.layer_args = None if layer_args is None else tuple(tuple(float(v) for v in a) for a in layer_args)
 
-    def __call__(self, x: jax.Array, *, train: bool = False, rng=None, constrain=None) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, *, train: bool = False, rng=None, constrain=None, out_tokens: int | None = None
+    ) -> jax.Array:
+        """x `[b s d]` through every layer. `out_tokens`: the caller keeps only the first `out_tokens` tokens of
+        the output, which is then `[b out_tokens d]`; where the layers run unrolled the last block computes only
+        those (`PreLNBlock(out_tokens=)`), a scanned stack runs one body for every layer and slices."""
         graphdef, state = nnx.split(self.blocks)
         keys = derive_keys(rng, self.depth) if (train and rng is not None) else None
         args = None if self.layer_args is None else jnp.asarray(self.layer_args, jnp.float32)
         presliced = (_presliced.get() or {}).get(id(self))
 
-        def body(h, xs):
-            layer_state, arg, key = xs
-            block = nnx.merge(graphdef, layer_state)
-            h = block(h, train=train, rng=key) if arg is None else block(h, arg, train=train, rng=key)
-            if constrain is not None:
-                h = constrain(h)
-            return h, None
+        def make_body(**block_kw):
+            def body(h, xs):
+                layer_state, arg, key = xs
+                block = nnx.merge(graphdef, layer_state)
+                if arg is None:
+                    h = block(h, train=train, rng=key, **block_kw)
+                else:
+                    h = block(h, arg, train=train, rng=key, **block_kw)
+                if constrain is not None:
+                    h = constrain(h)
+                return h, None
 
+            return body
+
+        body = make_body()
+        last = body if out_tokens is None else make_body(out_tokens=out_tokens)
         if presliced is not None and keys is None:  # weights sliced once, outside the caller's loop: unrolled
             for i, layer_state in enumerate(presliced):
-                x, _ = body(x, (layer_state, None if args is None else args[i], None))
-            return x
-        if self.remat:
-            body = jax.checkpoint(body, prevent_cse=False)
-        return scan_layers(body, x, (state, args, keys), self.depth)
+                x, _ = (last if i == self.depth - 1 else body)(
+                    x, (layer_state, None if args is None else args[i], None)
+                )
+        else:
+            if self.remat:
+                body, last = (jax.checkpoint(f, prevent_cse=False) for f in (body, last))
+            x = scan_layers(body, x, (state, args, keys), self.depth, last=last)
+        return x if out_tokens is None else x[:, :out_tokens]
 
 
 UNROLL_MAX_DEPTH = 4
@@ -510,16 +564,18 @@ def layers_sliced_once(module: nnx.Module):
         _presliced.reset(token)
 
 
-def scan_layers(body, x: jax.Array, xs, depth: int) -> jax.Array:
+def scan_layers(body, x: jax.Array, xs, depth: int, last=None) -> jax.Array:
     """`body(x, xs[i]) -> (x, _)` over stacked layers: a Python loop up to `UNROLL_MAX_DEPTH` layers, else `lax.scan`.
 
     A scan compiles one body whatever the depth (what 24 blocks need) but writes every residual of every
     iteration into stacked buffers for the backward pass, one dynamic-update-slice kernel each; for a few layers
-    that bookkeeping costs more kernels, compile time and copies than the unrolled layers themselves.
+    that bookkeeping costs more kernels, compile time and copies than the unrolled layers themselves. `last`
+    replaces `body` for the final layer of the Python loop (a scan runs `body` throughout).
     """
     if depth <= UNROLL_MAX_DEPTH:
         for i in range(depth):
-            x, _ = body(x, jax.tree.map(lambda a, i=i: a[i], xs))
+            f = last if (last is not None and i == depth - 1) else body
+            x, _ = f(x, jax.tree.map(lambda a, i=i: a[i], xs))
         return x
     x, _ = jax.lax.scan(body, x, xs)
     return x
