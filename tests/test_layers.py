@@ -263,6 +263,33 @@ def test_dense_takes_the_weight_as_a_matrix_for_dx_unless_a_mesh_splits_heads(x_
             np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-5, err_msg=name)
 
 
+def _attention_reference(q, k, v):
+    q, k, v = (np.asarray(t, np.float64) for t in (q, k, v))
+    logits = np.einsum("bqnh,bknh->bnqk", q, k) / math.sqrt(q.shape[-1])
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    return np.einsum("bnqk,bknh->bqnh", p / p.sum(-1, keepdims=True), v)
+
+
+def test_attention_folds_heads_into_the_batch_unless_a_mesh_splits_heads():
+    """Both formulations give the reference's numbers and the same gradients; the folded one (products over one
+    `[b·n]` batch dim) is traced except where "tensor" > 1."""
+    q, k, v, ct = (jax.random.normal(jax.random.key(i), (3, 5, 4, 8)) for i in range(4))
+    attend = lambda q, k, v: layers.dot_product_attention(q, k, v, dropout_rate=0.0, train=False, rng=None)
+    grad = jax.jit(jax.grad(lambda q, k, v: jnp.sum(attend(q, k, v) * ct), (0, 1, 2)))
+    results = {}
+    meshes = {"none": None, "tensor 2": sharding.make_mesh([("data", -1), ("fsdp", 1), ("tensor", 2)])}
+    for name, mesh in meshes.items():
+        with jax.set_mesh(mesh) if mesh is not None else contextlib.nullcontext():
+            operands = _dot_operand_shapes(lambda q, k, v: attend(q, k, v), q, k, v)
+            out = jax.jit(attend)(q, k, v)
+            results[name] = grad(q, k, v)
+        folded = (3 * 4, 5, 8)
+        assert all((folded in ops) == (name == "none") for ops in operands), (name, operands)
+        np.testing.assert_allclose(np.asarray(out), _attention_reference(q, k, v), rtol=1e-5, atol=1e-5)
+    for a, b in zip(results["none"], results["tensor 2"]):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+
+
 def test_exact_gelu_and_its_closed_form_gradient_match_autodiff_of_jax_gelu():
     x = jnp.linspace(-9.0, 9.0, 2001)
     ref = lambda v: jax.nn.gelu(v, approximate=False)

@@ -351,14 +351,28 @@ def im2col_conv(x: jax.Array, kernel: jax.Array, stride: int, padding) -> jax.Ar
 def dot_product_attention(q, k, v, *, dropout_rate: float, train: bool, rng, full_queries: int | None = None):
     """softmax(q k^T / sqrt(h)) v over `[b s n h]` tensors, fp32 softmax, no mask (as X-VLA).
 
-    `full_queries`: q holds the leading queries of a self-attention over that many (the dropout mask is theirs).
+    The heads are folded into the batch (`[b·n, s, h]`) for the two products: XLA:CPU's matmul library then gets
+    one batch dim, and the products of both directions come out faster (fwd + bwd of one attention, same
+    process: shape a's action transformer 5.54 → 5.16 ms, DaViT stage-0 windows 14.3 → 13.0, BART 2.92 → 2.33;
+    at the 0.9B shapes 6–28 % faster). Not under a mesh that splits heads over "tensor": GSPMD gathers the merged
+    dim there. `full_queries`: q holds the leading queries of a self-attention over that many (the dropout mask
+    is theirs).
     """
-    scale = 1.0 / math.sqrt(q.shape[-1])
-    logits = jnp.einsum("bqnh,bknh->bnqk", q, k).astype(jnp.float32) * scale
-    probs = jax.nn.softmax(logits, axis=-1)
-    full = None if full_queries is None else (*probs.shape[:2], full_queries, probs.shape[3])
+    b, sq, n, h = q.shape
+    sk = k.shape[1]
+    scale = 1.0 / math.sqrt(h)
+    full = None if full_queries is None else (b, n, full_queries, sk)
+    if _heads_may_be_sharded():
+        logits = jnp.einsum("bqnh,bknh->bnqk", q, k).astype(jnp.float32) * scale
+        probs = jax.nn.softmax(logits, axis=-1)
+        probs = dropout(probs, dropout_rate, train=train, rng=rng, full_shape=full).astype(v.dtype)
+        return jnp.einsum("bnqk,bknh->bqnh", probs, v)
+    fold = lambda t: t.transpose(0, 2, 1, 3).reshape(b * n, t.shape[1], h)
+    logits = jnp.einsum("bqh,bkh->bqk", fold(q), fold(k)).astype(jnp.float32) * scale
+    probs = jax.nn.softmax(logits, axis=-1).reshape(b, n, sq, sk)
     probs = dropout(probs, dropout_rate, train=train, rng=rng, full_shape=full).astype(v.dtype)
-    return jnp.einsum("bnqk,bknh->bqnh", probs, v)
+    o = jnp.einsum("bqk,bkh->bqh", probs.reshape(b * n, sq, sk), fold(v))
+    return o.reshape(b, n, sq, h).transpose(0, 2, 1, 3)
 
 
 class Attention(nnx.Module):
