@@ -80,5 +80,5 @@ def test_two_views_hand_both_views_keypoints_to_the_action_tokens():
     state, _ = _two_view_state(model, obs.replace(image_mask=mask))
     assert float(jnp.max(jnp.abs(state[:, 2 * ENC["keypoints"] :]))) == 0.0
     assert float(jnp.max(jnp.abs(state[:, : 2 * ENC["keypoints"]]))) > 0.0
-    loss, _ = model.compute_loss(jax.random.key(0), fake_data.make_batch(cfg, 3, vocab=8))
+    loss = nnx.jit(lambda m, b: m.compute_loss(jax.random.key(0), b)[0])(model, fake_data.make_batch(cfg, 3, vocab=8))
     assert np.all(np.isfinite(np.asarray(loss)))

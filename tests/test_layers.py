@@ -103,15 +103,16 @@ def test_stacked_blocks_out_tokens_are_the_full_outputs_leading_rows_with_their_
         y = nnx.merge(graphdef, p)(x, train=train, rng=rng, out_tokens=out_tokens)
         return jnp.sum(y[:, :3] * ct), y
 
-    (l_full, y_full), g_full = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, x, None)
-    (l_kept, y_kept), g_kept = jax.value_and_grad(loss, argnums=(0, 1), has_aux=True)(params, x, 3)
+    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True), static_argnums=2)
+    (l_full, y_full), g_full = grad(params, x, None)
+    (l_kept, y_kept), g_kept = grad(params, x, 3)
     assert y_full.shape == (2, 7, 16) and y_kept.shape == (2, 3, 16)
     np.testing.assert_allclose(np.asarray(y_kept), np.asarray(y_full[:, :3]), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(float(l_kept), float(l_full), rtol=1e-5)
     for a, b in zip(jax.tree.leaves(g_kept), jax.tree.leaves(g_full)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
     if train:  # the dropout really dropped something: eval differs
-        y_eval = nnx.merge(graphdef, params)(x, out_tokens=3)
+        y_eval = jax.jit(lambda p, x: nnx.merge(graphdef, p)(x, out_tokens=3))(params, x)
         assert float(jnp.max(jnp.abs(y_eval - y_kept))) > 1e-3
 
 

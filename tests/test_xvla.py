@@ -18,15 +18,37 @@ def tiny():
     return cfg, xvla.create(cfg, seed=0)
 
 
+# Jitted entry points for the tests (as the trainer and the policy call the model): run eagerly, every primitive
+# of the model compiles on its own (the tiny loss: ~12 s eager vs ~3 s jitted).
+@nnx.jit(static_argnames=("train",))
+def _loss(model, key, batch, train):
+    return model.compute_loss(key, batch, train=train)
+
+
+@nnx.jit(static_argnames=("num_steps",))
+def _sample(model, key, obs, num_steps, noise=None):
+    return model.sample_actions(key, obs, num_steps=num_steps, noise=noise)
+
+
+@nnx.jit
+def _encode(model, obs):
+    return model.encode_observation(obs)
+
+
+@nnx.jit
+def _denoise(model, obs, vl, aux, x, t):
+    return model.denoise(obs, vl, aux, x, t)
+
+
 def test_compute_loss_returns_per_sample_loss_and_parts(tiny):
     cfg, model = tiny
     b = fake_data.make_batch(cfg, 3)
-    loss, parts = model.compute_loss(jax.random.key(0), b, train=True)
+    loss, parts = _loss(model, jax.random.key(0), b, train=True)
     assert loss.shape == (3,)
     assert set(parts) == {"position_loss", "rotate6d_loss", "gripper_loss"}
     np.testing.assert_allclose(np.asarray(sum(parts.values())), np.asarray(loss), rtol=1e-5)
-    same, _ = model.compute_loss(jax.random.key(0), b, train=False)
-    again, _ = model.compute_loss(jax.random.key(0), b, train=False)
+    same, _ = _loss(model, jax.random.key(0), b, train=False)
+    again, _ = _loss(model, jax.random.key(0), b, train=False)
     np.testing.assert_array_equal(np.asarray(same), np.asarray(again))
 
 
@@ -34,16 +56,16 @@ def test_gripper_state_in_proprio_and_noisy_action_is_not_seen(tiny):
     cfg, model = tiny
     b = fake_data.make_batch(cfg, 2)
     obs = b.observation
-    vl, aux = model.encode_observation(obs)
+    vl, aux = _encode(model, obs)
     x = jax.random.normal(jax.random.key(0), (2, 30, 20))
     t = jnp.array([0.3, 0.6])
-    out = model.denoise(obs, vl, aux, x, t)
+    out = _denoise(model, obs, vl, aux, x, t)
     obs2 = obs.replace(proprio=np.asarray(obs.proprio).copy())
     obs2.proprio[:, [9, 19]] += 3.0
     x2 = x.at[..., 9].add(2.0)
-    np.testing.assert_allclose(np.asarray(model.denoise(obs2, vl, aux, x2, t)), np.asarray(out), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(_denoise(model, obs2, vl, aux, x2, t)), np.asarray(out), atol=1e-6)
     obs3 = obs.replace(proprio=np.asarray(obs.proprio) + 1.0)
-    assert not np.allclose(np.asarray(model.denoise(obs3, vl, aux, x, t)), np.asarray(out))
+    assert not np.allclose(np.asarray(_denoise(model, obs3, vl, aux, x, t)), np.asarray(out))
 
 
 def test_missing_views_are_zero_features_whatever_their_pixels(tiny):
@@ -73,19 +95,19 @@ def test_sample_actions_is_the_reference_recursion_and_deterministic(tiny):
     cfg, model = tiny
     obs = fake_data.make_batch(cfg, 2).observation
     noise = jax.random.normal(jax.random.key(3), (2, 30, 20))
-    a = np.asarray(model.sample_actions(jax.random.key(0), obs, num_steps=4, noise=noise))
-    b = np.asarray(model.sample_actions(jax.random.key(99), obs, num_steps=4, noise=noise))
+    a = np.asarray(_sample(model, jax.random.key(0), obs, num_steps=4, noise=noise))
+    b = np.asarray(_sample(model, jax.random.key(99), obs, num_steps=4, noise=noise))
     np.testing.assert_array_equal(a, b)
-    vl, aux = model.encode_observation(obs)
+    vl, aux = _encode(model, obs)
     a_hat = jnp.zeros_like(noise)
     for i in range(4, 0, -1):
         t = i / 4
-        a_hat = model.denoise(obs, vl, aux, t * noise + (1 - t) * a_hat, jnp.full((2,), t))
+        a_hat = _denoise(model, obs, vl, aux, t * noise + (1 - t) * a_hat, jnp.full((2,), t))
     expected = np.asarray(action_space.postprocess("ee6d", a_hat))
     np.testing.assert_allclose(a, expected, rtol=1e-4, atol=1e-5)
     assert np.all((a[..., [9, 19]] > 0) & (a[..., [9, 19]] < 1))
-    c = np.asarray(model.sample_actions(jax.random.key(5), obs, num_steps=4))
-    d = np.asarray(model.sample_actions(jax.random.key(5), obs, num_steps=4))
+    c = np.asarray(_sample(model, jax.random.key(5), obs, num_steps=4))
+    d = np.asarray(_sample(model, jax.random.key(5), obs, num_steps=4))
     np.testing.assert_array_equal(c, d)
 
 
