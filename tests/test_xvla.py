@@ -134,7 +134,7 @@ def test_vl_encoder_runs_once_per_sampling_call(tiny, monkeypatch):
     monkeypatch.setattr(type(model.encoder), "encode", count_enc)
     monkeypatch.setattr(type(model.transformer), "__call__", count_tf)
     monkeypatch.setattr(flow.jax.lax, "fori_loop", python_fori)
-    model.sample_actions(jax.random.key(0), obs, num_steps=6)
+    jax.make_jaxpr(lambda o: model.sample_actions(jax.random.key(0), o, num_steps=6))(obs)  # traced, not run
     assert calls == {"encode": 1, "transformer": 6}
 
 
