@@ -2,8 +2,9 @@
 
 Token sequence: `[action (t) | VL tokens (main image + text) | aux image tokens] + pos_emb`, then the domain's
 soft prompts appended without positional embedding; pre-LN blocks without any mask; final LayerNorm on the
-action tokens only; per-domain output projection. The last block computes the action tokens' outputs only
-(the same numbers as the reference's full last block, whose other outputs it discards).
+action tokens only; per-domain output projection. Where the blocks run unrolled (≤ 4 of them, and always in the
+sampler) the last one computes the action tokens' outputs only: the same numbers as the reference's full last
+block, whose other outputs it discards.
 """
 
 from __future__ import annotations
@@ -78,6 +79,6 @@ class SoftPromptedTransformer(nnx.Module):
         x = x + self.pos_emb[:seq].astype(self.dtype)
         x = jnp.concatenate([x, self.soft_prompts(domain_id).astype(self.dtype)], axis=1)
         x = layers.constrain(x, act)
-        # Only the action tokens' outputs are used: the last block computes just those where it can.
+        # Only the action tokens' outputs are used: the last block computes just those where it runs unrolled.
         x = self.blocks(x, train=train, rng=rng, constrain=lambda h: layers.constrain(h, act), out_tokens=t_len)
         return self.action_decoder(self.norm(x), domain_id).astype(jnp.float32)
