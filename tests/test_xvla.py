@@ -225,15 +225,15 @@ def test_tiny_model_fits_a_multi_domain_problem():
     assert grip_ok > 0.95
 
 
-@pytest.mark.slow  # ~20 s: two train-step compiles
+@pytest.mark.slow  # two model inits and two loss compiles
 def test_bfloat16_compute_keeps_float32_params_and_close_losses():
     cfg32 = config.variant("tiny")
     cfg16 = cfg32.replace(dtype="bfloat16")
     m32, m16 = xvla.create(cfg32, seed=0), xvla.create(cfg16, seed=0)
     assert all(v.dtype == jnp.float32 for v in jax.tree.leaves(nnx.state(m16, nnx.Param)))
     b = fake_data.make_batch(cfg32, 4)
-    l32, _ = m32.compute_loss(jax.random.key(0), b, train=False)
-    l16, _ = m16.compute_loss(jax.random.key(0), b, train=False)
+    l32, _ = _loss(m32, jax.random.key(0), b, train=False)
+    l16, _ = _loss(m16, jax.random.key(0), b, train=False)
     assert l16.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(l16), np.asarray(l32), rtol=0.05)
 
