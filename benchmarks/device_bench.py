@@ -20,7 +20,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from shapes import host_batch, model_config, one_device_setup, train_step_flops
+from shapes import host_batch, model_config, one_device_setup, random_params, train_step_flops
 
 DENSE_BF16_TFLOPS = {
     "H100": 989.0,
@@ -65,10 +65,7 @@ def run(shape: str, dtype: str, batch: int, steps: int, remat: bool) -> dict:
     cfg = model_config(shape, dtype, **over)
     dev = jax.devices()[0]
     s = one_device_setup(cfg, dev)
-    rng = np.random.default_rng(0)
-    host = jax.tree.map(lambda x: (0.02 * rng.standard_normal(x.shape)).astype(x.dtype), s.model_param_shapes)
-    st = state.create(s, jax.device_put(host, s.model_param_shardings), 0)
-    del host
+    st = state.create(s, random_params(s), 0)
     t = time.perf_counter()
     fn = step.compile_train_step(s, batch)
     compile_s = time.perf_counter() - t

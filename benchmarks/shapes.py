@@ -78,6 +78,16 @@ def one_device_setup(cfg, device=None):
     return state.setup(cfg, optimizer.OptimizerConfig(), mesh, sharding.DEFAULT_RULES)
 
 
+def random_params(s):
+    """Numpy-filled model params (N(0, 0.02²)) placed in the setup's shardings: no per-op init compiles."""
+    import jax
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    host = jax.tree.map(lambda x: (0.02 * rng.standard_normal(x.shape)).astype(x.dtype), s.model_param_shapes)
+    return jax.device_put(host, s.model_param_shardings)
+
+
 def train_step_flops(cfg, batch: int) -> float:
     """The model FLOPs of one train step (forward, backward, optimizer) at `batch`: the numerator of MFU.
 

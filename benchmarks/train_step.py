@@ -19,6 +19,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from shapes import one_device_setup, random_params
 
 
 def _args():
@@ -41,30 +44,18 @@ def _emit(res: dict, as_json: bool) -> None:
         print("  ".join(f"{k}={v}" for k, v in res.items()), flush=True)
 
 
-def _random_params(s):
-    """Numpy-filled params in the setup's shardings (no per-op init compiles)."""
-    import jax
-    import numpy as np
-
-    rng = np.random.default_rng(0)
-    host = jax.tree.map(lambda x: (0.02 * rng.standard_normal(x.shape)).astype(x.dtype), s.model_param_shapes)
-    return jax.device_put(host, s.model_param_shardings)
-
-
 def measure(variant: str, batch: int, steps: int) -> dict:
     import jax
     import numpy as np
 
-    from xvla_jax import sharding
     from xvla_jax.models import config as mconfig
-    from xvla_jax.training import fake_data, optimizer, state, step
+    from xvla_jax.training import fake_data, state, step
 
     # "base" (224 px, patch 16, 197 tokens/view) with 3 views needs 671 positions > max_len_seq 512: time 2 views
     overrides = {"base": dict(num_views=2)}.get(variant, {})
     cfg = mconfig.variant(variant, **overrides)
-    mesh = sharding.make_mesh([("data", 1), ("fsdp", 1), ("tensor", 1)], devices=jax.devices()[:1])
-    s = state.setup(cfg, optimizer.OptimizerConfig(), mesh, sharding.DEFAULT_RULES)
-    st = state.create(s, _random_params(s), 0)
+    s = one_device_setup(cfg)
+    st = state.create(s, random_params(s), 0)
     t0 = time.time()
     fn = step.compile_train_step(s, batch)
     compile_s = time.time() - t0

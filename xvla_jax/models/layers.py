@@ -360,17 +360,17 @@ def dot_product_attention(q, k, v, *, dropout_rate: float, train: bool, rng, ful
     """
     b, sq, n, h = q.shape
     sk = k.shape[1]
-    scale = 1.0 / math.sqrt(h)
-    full = None if full_queries is None else (b, n, full_queries, sk)
-    if _heads_may_be_sharded():
-        logits = jnp.einsum("bqnh,bknh->bnqk", q, k).astype(jnp.float32) * scale
-        probs = jax.nn.softmax(logits, axis=-1)
-        probs = dropout(probs, dropout_rate, train=train, rng=rng, full_shape=full).astype(v.dtype)
-        return jnp.einsum("bnqk,bknh->bqnh", probs, v)
+    folded = not _heads_may_be_sharded()
     fold = lambda t: t.transpose(0, 2, 1, 3).reshape(b * n, t.shape[1], h)
-    logits = jnp.einsum("bqh,bkh->bqk", fold(q), fold(k)).astype(jnp.float32) * scale
-    probs = jax.nn.softmax(logits, axis=-1).reshape(b, n, sq, sk)
+    if folded:
+        logits = jnp.einsum("bqh,bkh->bqk", fold(q), fold(k)).reshape(b, n, sq, sk)
+    else:
+        logits = jnp.einsum("bqnh,bknh->bnqk", q, k)
+    probs = jax.nn.softmax(logits.astype(jnp.float32) * (1.0 / math.sqrt(h)), axis=-1)
+    full = None if full_queries is None else (b, n, full_queries, sk)
     probs = dropout(probs, dropout_rate, train=train, rng=rng, full_shape=full).astype(v.dtype)
+    if not folded:
+        return jnp.einsum("bnqk,bknh->bqnh", probs, v)
     o = jnp.einsum("bqk,bkh->bqh", probs.reshape(b * n, sq, sk), fold(v))
     return o.reshape(b, n, sq, h).transpose(0, 2, 1, 3)
 

@@ -86,15 +86,20 @@ def _depthwise_shifted_bwd(padding, res, g):
 _depthwise_shifted.defvjp(_depthwise_shifted_fwd, _depthwise_shifted_bwd)
 
 
-def _depthwise_xla(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Array:
+def _lax_conv(x: jax.Array, kernel: jax.Array, stride: int, padding: int, groups: int = 1) -> jax.Array:
+    """XLA's convolution on NHWC with symmetric zero padding: the accelerators' path for every DaViT conv."""
     return jax.lax.conv_general_dilated(
         x,
         kernel,
-        (1, 1),
+        (stride, stride),
         ((padding, padding), (padding, padding)),
         dimension_numbers=("NHWC", "HWIO", "NHWC"),
-        feature_group_count=x.shape[-1],
+        feature_group_count=groups,
     )
+
+
+def _depthwise_xla(x: jax.Array, kernel: jax.Array, padding: int) -> jax.Array:
+    return _lax_conv(x, kernel, 1, padding, groups=x.shape[-1])
 
 
 # XLA:CPU lowers grouped convolutions (and their gradients) to a slow generic loop; accelerators (cuDNN, TPU
@@ -111,16 +116,6 @@ def depthwise_conv(x: jax.Array, kernel: jax.Array, padding: int, impl: str = "a
     return DEPTHWISE_IMPLS[impl](x, kernel, padding)
 
 
-def _dense_conv_xla(x: jax.Array, kernel: jax.Array, stride: int, padding: int) -> jax.Array:
-    return jax.lax.conv_general_dilated(
-        x,
-        kernel,
-        (stride, stride),
-        ((padding, padding), (padding, padding)),
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-    )
-
-
 def _dense_conv_im2col(x: jax.Array, kernel: jax.Array, stride: int, padding: int) -> jax.Array:
     return layers.im2col_conv(x, kernel, stride, ((padding, padding), (padding, padding)))
 
@@ -128,7 +123,7 @@ def _dense_conv_im2col(x: jax.Array, kernel: jax.Array, stride: int, padding: in
 # The stage-to-stage patch embeddings (3x3, stride 2, 32..2048 channels) run 1.5-2x faster forward + backward as
 # one matmul on XLA:CPU (0.9B: 664 -> 392 ms for the three per step); the 7x7 stem on 3 input channels does not
 # (shape a 36 -> 64 ms, 0.9B 54 -> 53 ms), so it keeps XLA's convolution, as do accelerators.
-DENSE_CONV_IMPLS = {"im2col": _dense_conv_im2col, "xla": _dense_conv_xla}
+DENSE_CONV_IMPLS = {"im2col": _dense_conv_im2col, "xla": _lax_conv}
 IM2COL_MIN_CHANNELS = 32
 
 
@@ -170,14 +165,7 @@ class Conv(nnx.Module):
         elif self.groups == 1:
             y = dense_conv(x, kernel, self.stride, p)
         else:
-            y = jax.lax.conv_general_dilated(
-                x,
-                kernel,
-                (self.stride, self.stride),
-                ((p, p), (p, p)),
-                dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                feature_group_count=self.groups,
-            )
+            y = _lax_conv(x, kernel, self.stride, p, groups=self.groups)
         return y + self.bias[...].astype(self.dtype)
 
 
