@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from xvla_jax import xla_compile
 
@@ -33,3 +34,19 @@ def test_compiled_with_the_options_computes_what_the_default_level_computes(monk
     for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(default)):  # up to float32 summation order
         b = np.asarray(b)
         np.testing.assert_allclose(np.asarray(a), b, rtol=1e-5, atol=1e-5 * float(np.max(np.abs(b))))
+
+
+def test_the_state_helpers_compile_with_the_options(monkeypatch):
+    """The fresh-parameter initializer and the optimizer-state init get the options: an option XLA does not know
+    fails their compile (that they compile without it, every training test shows)."""
+    from training_fixtures import make_setup, micro_config
+
+    from xvla_jax.training import state
+
+    s = make_setup(micro_config())
+    zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), s.model_param_shapes)
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setitem(xla_compile.CPU_OPTIONS, "xla_no_such_option_for_this_test", True)
+    for call in (lambda: state.init_model_params(s, 4), lambda: state.create(s, zeros, 0)):
+        with pytest.raises(Exception, match="xla_no_such_option_for_this_test"):
+            call()

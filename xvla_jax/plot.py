@@ -253,10 +253,15 @@ def restore(workdir: str, step: int | None):
 
 
 def sampler(model, num_steps: int = 10) -> SampleFn:
+    """The project's compiled sampler over the model's params (compiled once per batch size)."""
     import jax
+    from flax import nnx
 
-    fn = jax.jit(lambda rng, obs: model.sample_actions(rng, obs, num_steps=num_steps))
-    return lambda batch, seed: np.asarray(fn(jax.random.key(seed), batch.observation))
+    from xvla_jax import sampler as _sampler
+
+    graphdef, params = nnx.split(model, nnx.Param)
+    smp = _sampler.Sampler(graphdef, params, model.cfg)
+    return lambda batch, seed: smp.sample(batch.observation, jax.random.key(seed), num_steps=num_steps)
 
 
 def chunk_section(meta: Mapping, sample: SampleFn, out_dir: str, *, samples: int, seeds: int, max_dims: int):

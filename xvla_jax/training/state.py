@@ -18,6 +18,7 @@ from flax import nnx, struct
 from jax.sharding import Mesh
 
 from xvla_jax import sharding as _sharding
+from xvla_jax import xla_compile
 from xvla_jax.models import config as _config
 from xvla_jax.models import xvla as _xvla
 from xvla_jax.training import ema as _ema
@@ -139,7 +140,7 @@ def init_model_params(s: Setup, seed: int) -> Any:
         return nnx.state(model, nnx.Param).to_pure_dict()
 
     with jax.set_mesh(s.mesh):
-        return jax.jit(init, out_shardings=s.model_param_shardings)()
+        return xla_compile.jit(init, out_shardings=s.model_param_shardings)()
 
 
 def create(s: Setup, model_params: Any, seed: int, *, to_trainable=None) -> TrainState:
@@ -154,12 +155,12 @@ def create(s: Setup, model_params: Any, seed: int, *, to_trainable=None) -> Trai
     params = jax.device_put(params, s.shardings.params)
     frozen = jax.device_put(frozen, s.shardings.frozen)
     with jax.set_mesh(s.mesh):
-        opt_state = jax.jit(s.tx.init, out_shardings=s.shardings.opt_state)(params)
+        opt_state = xla_compile.jit(s.tx.init, out_shardings=s.shardings.opt_state)(params)
     rep = s.shardings.step
     ema = {}
     if s.ema_decay:
         with jax.set_mesh(s.mesh):
-            ema = jax.jit(_ema.init, out_shardings=s.shardings.ema)(params)
+            ema = xla_compile.jit(_ema.init, out_shardings=s.shardings.ema)(params)
     return TrainState(
         step=jax.device_put(jnp.zeros((), jnp.int32), rep),
         params=params,
@@ -177,4 +178,4 @@ def model_params(s: Setup, state: TrainState) -> Any:
     if s.assemble is full_assemble:
         return state.params
     with jax.set_mesh(s.mesh):
-        return jax.jit(s.assemble, out_shardings=s.model_param_shardings)(state.params, state.frozen)
+        return xla_compile.jit(s.assemble, out_shardings=s.model_param_shardings)(state.params, state.frozen)
