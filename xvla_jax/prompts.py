@@ -90,19 +90,20 @@ def shot_batches(dcfg, shots: int, frames: int) -> list:
 
 def loss_fn(model):
     """jitted (batch, domain_id, rng) -> mean flow-matching loss with every sample's domain id replaced."""
-    import jax
     import jax.numpy as jnp
     from flax import nnx
 
+    from xvla_jax import xla_compile
+
     graphdef, state = nnx.split(model)
 
-    @jax.jit
     def f(state, batch, domain_id, rng):
         m = nnx.merge(graphdef, state)
         obs = batch.observation.replace(domain_id=jnp.full_like(batch.observation.domain_id, domain_id))
         loss, _ = m.compute_loss(rng, batch.replace(observation=obs), train=False)
         return jnp.mean(loss)
 
+    f = xla_compile.jit(f)
     return lambda batch, domain_id, rng: float(f(state, batch, domain_id, rng))
 
 
