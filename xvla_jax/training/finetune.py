@@ -24,6 +24,11 @@ def _unflatten_like(flat: Mapping[str, Any], like: Any) -> Any:
     return jax.tree_util.tree_map_with_path(lambda p, _: flat[pytree.path_str(p)], like)
 
 
+def needs_fresh_values(path: str) -> bool:
+    """Whether `adapt` reads this parameter's fresh-init values (the per-domain tables) or only its shape."""
+    return _domain.domain_module(path) is not None
+
+
 def adapt(
     fresh: Any,
     pretrained: Any,
@@ -32,10 +37,15 @@ def adapt(
     copy_domains: Mapping[int, int] | None = None,
     where: str = "init checkpoint",
 ) -> Any:
-    """Host numpy pure dict: `pretrained` values mapped onto the structure/shapes of `fresh`."""
-    f = {k: np.asarray(v) for k, v in pytree.tree_paths(fresh).items()}
+    """Host numpy pure dict: `pretrained` values mapped onto the structure/shapes of `fresh`.
+
+    Only the per-domain tables of `fresh` are read for their values (rows the checkpoint lacks, `fresh_domains`);
+    its other leaves may be shapes (`jax.ShapeDtypeStruct`, see `needs_fresh_values`).
+    """
+    f = pytree.tree_paths(fresh)
     p = {k: np.asarray(v) for k, v in pytree.tree_paths(pretrained).items()}
-    tables = [k for k in f if _domain.domain_module(k) is not None]
+    tables = [k for k in f if needs_fresh_values(k)]
+    f.update({k: np.asarray(f[k]) for k in tables})
     bad, missing = [], sorted(set(f) - set(p))
     out = {}
     for k, fv in f.items():

@@ -59,9 +59,10 @@ def make_setup(exp: _experiment.Experiment, mesh: Mesh) -> tuple[_state.Setup, T
 
 def init_params(ini: _experiment.InitConfig, setup: _state.Setup, seed: int) -> tuple[Any, str]:
     """Model params: fresh, or from `ini.workdir` (domain rows adapted); returns (params, description)."""
-    fresh = _state.init_model_params(setup, seed)
     if not ini.workdir:
-        return fresh, "fresh init"
+        return _state.init_model_params(setup, seed), "fresh init"
+    # from a checkpoint, only the per-domain tables need fresh values (rows it lacks, fresh_domains)
+    fresh = _state.init_model_params(setup, seed, only=_finetune.needs_fresh_values)
     pre = _loading.load(ini.workdir, ini.step)
     where = f"init checkpoint {ini.workdir} step {pre.step}"
     host = _finetune.adapt(

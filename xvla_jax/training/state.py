@@ -17,6 +17,7 @@ import optax
 from flax import nnx, struct
 from jax.sharding import Mesh
 
+from xvla_jax import pytree as _pytree
 from xvla_jax import sharding as _sharding
 from xvla_jax import xla_compile
 from xvla_jax.models import config as _config
@@ -130,17 +131,35 @@ def setup(
     )
 
 
-def init_model_params(s: Setup, seed: int) -> Any:
-    """Fresh model params created directly in their shardings (jit with out_shardings)."""
+def init_model_params(s: Setup, seed: int, *, only: Callable[[str], bool] | None = None) -> Any:
+    """Fresh model params created directly in their shardings (jit with out_shardings).
+
+    `only(path)`: compute just those parameters (the others are returned as their `ShapeDtypeStruct`s), with the
+    values the full init gives them: XLA drops the unused initializers from the program. A fine-tuning start
+    needs only the per-domain tables' fresh rows; at 0.9B the full init is ~8 s of compile and ~10 s of
+    random-number generation on 2 CPU cores.
+    """
     cfg = s.model_cfg
+    shapes = _pytree.tree_paths(s.model_param_shapes)
+    keep = sorted(shapes) if only is None else [k for k in shapes if only(k)]
+    shardings = _pytree.tree_paths(s.model_param_shardings)
 
     def init():
         with nnx.use_eager_sharding(False):
             model = _xvla.XVLA(cfg, rngs=nnx.Rngs(seed))
-        return nnx.state(model, nnx.Param).to_pure_dict()
+        params = nnx.state(model, nnx.Param).to_pure_dict()
+        if only is None:
+            return params
+        flat = _pytree.tree_paths(params)
+        return {k: flat[k] for k in keep}
 
     with jax.set_mesh(s.mesh):
-        return xla_compile.jit(init, out_shardings=s.model_param_shardings)()
+        if only is None:
+            return xla_compile.jit(init, out_shardings=s.model_param_shardings)()
+        computed = xla_compile.jit(init, out_shardings={k: shardings[k] for k in keep})()
+    return jax.tree_util.tree_map_with_path(
+        lambda p, x: computed.get(_pytree.path_str(p), x), s.model_param_shapes
+    )
 
 
 def create(s: Setup, model_params: Any, seed: int, *, to_trainable=None) -> TrainState:
