@@ -103,3 +103,36 @@ def test_every_entry_point_starts_on_mimalloc():
     for path, node in found:
         calls = [ast.unparse(s) for s in node.body if not isinstance(s, ast.ImportFrom | ast.Import)]
         assert calls and calls[0] == "allocator.use_mimalloc()", f"{path.relative_to(REPO)}: first call {calls[:1]}"
+
+
+def test_the_command_module_is_read_from_the_python_command_line():
+    m = allocator.command_module
+    assert m(["python", "-m", "xvla_jax.train", "--config", "c.py"]) == "xvla_jax.train"
+    assert m(["python", "-X", "importtime", "-u", "-mxvla_jax.serve"]) == "xvla_jax.serve"
+    assert m(["python", "-W", "ignore", "-m", "pytest", "-m", "slow"]) == "pytest"
+    assert m(["python", "script.py", "-m", "xvla_jax.train"]) is None
+    assert m(["python", "-c", "import xvla_jax", "-m", "xvla_jax.train"]) is None
+    assert m(["python"]) is None and m([]) is None
+
+
+@needs_mimalloc
+def test_a_command_switches_allocator_before_its_own_imports():
+    """`python -m xvla_jax.<command>` re-executes from the package's `__init__`, so jax is imported once (by the
+    process that runs the command), not also by the one that re-executes."""
+    drop = ("LD_PRELOAD", allocator.ENV, "_XVLA_JAX_MALLOC_REEXECUTED", "MIMALLOC_PURGE_DELAY")
+    env = {k: v for k, v in os.environ.items() if k not in drop}
+    out = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "xvla_jax.train", "--config", "configs/demo.py", "--print_config"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    imported = [line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines() if line.startswith("import time:")]
+    # the allocator module: imported by the process that re-executes (from the package's __init__, which never
+    # finishes there) and again by the command's process; jax and flax only by the latter
+    assert imported.count("xvla_jax.allocator") == 2, imported[:40]
+    assert imported.count("jax") == 1 and imported.count("flax") == 1

@@ -15,8 +15,8 @@ executes itself again (`os.execve`: same pid, arguments and environment) with `L
 `cmeel-mimalloc` wheel, and mimalloc keeps freed memory for the process (`MIMALLOC_PURGE_DELAY=-1` unless set).
 Children (data workers, simulator processes) inherit both. Nothing happens when
 `XVLA_JAX_MALLOC=system`, when `LD_PRELOAD` already names an allocator of the user's choosing, off Linux, or when
-the wheel is not installed (one log line says so). Library code never calls this: importing xvla_jax does not
-re-execute anything.
+the wheel is not installed (one log line says so). Library code never calls this; importing xvla_jax re-executes
+only the process `python -m xvla_jax.<command>` itself, before the command's imports (`use_mimalloc_for_commands`).
 """
 
 from __future__ import annotations
@@ -124,6 +124,37 @@ def use_mimalloc() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, list(sys.orig_argv), env)
+
+
+# Python options that take the next token as their argument (`python -X importtime -m xvla_jax.train`).
+_OPTIONS_WITH_ARGUMENT = ("-X", "-W", "--check-hash-based-pycs")
+
+
+def command_module(argv: list[str]) -> str | None:
+    """The module of a `python [options] -m MODULE ...` command line (`sys.orig_argv`), else None."""
+    i = 1
+    while i < len(argv):
+        a = argv[i]
+        if a == "-m":
+            return argv[i + 1] if i + 1 < len(argv) else None
+        if a.startswith("-m"):
+            return a[2:]
+        if a in _OPTIONS_WITH_ARGUMENT:
+            i += 2
+            continue
+        if a == "-c" or a == "-" or not a.startswith("-"):
+            return None  # code, stdin or a script
+        i += 1
+    return None
+
+
+def use_mimalloc_for_commands() -> None:
+    """`use_mimalloc()` when this process is `python -m xvla_jax.<command>`; called by the package's `__init__`,
+    so the command re-executes before its own imports (jax, flax, orbax: ~4 s of a CLI start on 2 cores, twice
+    when the switch came from the command's `__main__` block after them). Any other process: nothing."""
+    module = command_module(list(getattr(sys, "orig_argv", ())))
+    if module is not None and module.startswith("xvla_jax."):
+        use_mimalloc()
 
 
 def child_env(env: dict[str, str] | None = None) -> dict[str, str]:
