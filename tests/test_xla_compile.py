@@ -4,8 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from training_fixtures import make_setup, micro_config
 
 from xvla_jax import xla_compile
+from xvla_jax.training import state
 
 
 def test_cpu_gets_llvm_level_1_unless_xla_flags_set_it_and_accelerators_the_defaults(monkeypatch):
@@ -39,10 +41,6 @@ def test_compiled_with_the_options_computes_what_the_default_level_computes(monk
 def test_the_state_helpers_compile_with_the_options(monkeypatch):
     """The fresh-parameter initializer and the optimizer-state init get the options: an option XLA does not know
     fails their compile (that they compile without it, every training test shows)."""
-    from training_fixtures import make_setup, micro_config
-
-    from xvla_jax.training import state
-
     s = make_setup(micro_config())
     zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), s.model_param_shapes)
     monkeypatch.setenv("XLA_FLAGS", "")

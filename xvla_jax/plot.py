@@ -32,6 +32,7 @@ from xvla_jax import allocator
 from xvla_jax import checkpoint as _checkpoint
 from xvla_jax import loading as _loading
 from xvla_jax import normalization as _normalization
+from xvla_jax import sampler as _sampler
 from xvla_jax.data import config as _dconfig
 from xvla_jax.data import pipeline
 from xvla_jax.registry import Domain
@@ -256,8 +257,6 @@ def sampler(model, num_steps: int = 10) -> SampleFn:
     """The project's compiled sampler over the model's params (compiled once per batch size)."""
     import jax
     from flax import nnx
-
-    from xvla_jax import sampler as _sampler
 
     graphdef, params = nnx.split(model, nnx.Param)
     smp = _sampler.Sampler(graphdef, params, model.cfg)

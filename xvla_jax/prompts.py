@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from xvla_jax import allocator
+from xvla_jax import allocator, xla_compile
 from xvla_jax import loading as _loading
 from xvla_jax.data import config as _dconfig
 from xvla_jax.data import pipeline
@@ -92,8 +92,6 @@ def loss_fn(model):
     """jitted (batch, domain_id, rng) -> mean flow-matching loss with every sample's domain id replaced."""
     import jax.numpy as jnp
     from flax import nnx
-
-    from xvla_jax import xla_compile
 
     graphdef, state = nnx.split(model)
 

@@ -140,26 +140,19 @@ def init_model_params(s: Setup, seed: int, *, only: Callable[[str], bool] | None
     random-number generation on 2 CPU cores.
     """
     cfg = s.model_cfg
-    shapes = _pytree.tree_paths(s.model_param_shapes)
-    keep = sorted(shapes) if only is None else [k for k in shapes if only(k)]
-    shardings = _pytree.tree_paths(s.model_param_shardings)
 
     def init():
         with nnx.use_eager_sharding(False):
             model = _xvla.XVLA(cfg, rngs=nnx.Rngs(seed))
         params = nnx.state(model, nnx.Param).to_pure_dict()
-        if only is None:
-            return params
-        flat = _pytree.tree_paths(params)
-        return {k: flat[k] for k in keep}
+        return params if only is None else {k: v for k, v in _pytree.tree_paths(params).items() if only(k)}
 
     with jax.set_mesh(s.mesh):
         if only is None:
             return xla_compile.jit(init, out_shardings=s.model_param_shardings)()
-        computed = xla_compile.jit(init, out_shardings={k: shardings[k] for k in keep})()
-    return jax.tree_util.tree_map_with_path(
-        lambda p, x: computed.get(_pytree.path_str(p), x), s.model_param_shapes
-    )
+        shardings = {k: v for k, v in _pytree.tree_paths(s.model_param_shardings).items() if only(k)}
+        computed = xla_compile.jit(init, out_shardings=shardings)()
+    return jax.tree_util.tree_map_with_path(lambda p, x: computed.get(_pytree.path_str(p), x), s.model_param_shapes)
 
 
 def create(s: Setup, model_params: Any, seed: int, *, to_trainable=None) -> TrainState:
