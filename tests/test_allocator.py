@@ -42,15 +42,23 @@ print(allocator.loaded(), (minflt() - f0) / 5)
 """
 
 
+def _clean_env(**env) -> dict[str, str]:
+    """This environment without any allocator setting (the suite preloads mimalloc), plus `env`."""
+    drop = ("LD_PRELOAD", allocator.ENV, "_XVLA_JAX_MALLOC_REEXECUTED", "MIMALLOC_PURGE_DELAY")
+    return {**{k: v for k, v in os.environ.items() if k not in drop}, **env}
+
+
 def _run(code: str, tmp_path, *args, ok: bool = True, **env) -> str:
     """`code` as a script in a clean allocator environment plus `env` → its stdout (its stderr when not `ok`)."""
     script = tmp_path / "entry.py"
     script.write_text(code)
-    drop = ("LD_PRELOAD", allocator.ENV, "_XVLA_JAX_MALLOC_REEXECUTED", "MIMALLOC_PURGE_DELAY")
-    e = {k: v for k, v in os.environ.items() if k not in drop}
-    e.update(env)
     out = subprocess.run(
-        [sys.executable, str(script), *args], env=e, capture_output=True, text=True, timeout=120, check=False
+        [sys.executable, str(script), *args],
+        env=_clean_env(**env),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
     )
     assert (out.returncode == 0) == ok, out.stderr
     return out.stdout.strip() if ok else out.stderr
@@ -119,12 +127,10 @@ def test_the_command_module_is_read_from_the_python_command_line():
 def test_a_command_switches_allocator_before_its_own_imports():
     """`python -m xvla_jax.<command>` re-executes from the package's `__init__`, so jax is imported once (by the
     process that runs the command), not also by the one that re-executes."""
-    drop = ("LD_PRELOAD", allocator.ENV, "_XVLA_JAX_MALLOC_REEXECUTED", "MIMALLOC_PURGE_DELAY")
-    env = {k: v for k, v in os.environ.items() if k not in drop}
     out = subprocess.run(
         [sys.executable, "-X", "importtime", "-m", "xvla_jax.train", "--config", "configs/demo.py", "--print_config"],
         cwd=REPO,
-        env=env,
+        env=_clean_env(),
         capture_output=True,
         text=True,
         timeout=120,
