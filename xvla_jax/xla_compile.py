@@ -6,8 +6,8 @@ vectorizes at its level 1 as well, while compiling at XLA's default level 2 cost
 at level 2 against 20.2 / 22.1 s at level 1, the two-view `sim_fetch` step in 8.1 / 7.9 s against 7.1 / 6.5 s,
 with the same step times; the fresh-parameter initializer, which had compiled at level 2: 19.0 → 9.1 s at that
 shape, 16.5 → 8.4 s at 0.9B, the same run time). Accelerator backends keep their defaults, and so does any option
-the user already set in `XLA_FLAGS` (the test suite compiles at level 0, for instance). Entries of the persistent compilation cache
-are keyed by these options too, so changing them only misses the cache.
+the user already set in `XLA_FLAGS` (the test suite compiles at level 0, for instance). Entries of the persistent
+compilation cache are keyed by these options too, so changing them only misses the cache.
 """
 
 from __future__ import annotations
