@@ -61,20 +61,23 @@ class GroupLRState(NamedTuple):
     count: jax.Array  # int32 scalar: updates applied so far
 
 
-def scale_by_group_lr(labels: Any, lr_fn: Callable[[jax.Array], dict[str, jax.Array]]) -> optax.GradientTransformation:
-    """updates ← −lr[group](count) · updates, one LR per group label."""
+def scale_by_group_lr(
+    labels: Any, lr_fn: Callable[[jax.Array, Any], dict[str, jax.Array]]
+) -> optax.GradientTransformationExtraArgs:
+    """updates ← −lr[group](count) · updates, one LR per group label. `lr_fn(count, total_steps)`; the update's
+    keyword `total_steps` (the train step's input, traced) is passed on, None when the caller gives none."""
 
     def init(params):
         del params
         return GroupLRState(count=jnp.zeros((), jnp.int32))
 
-    def update(updates, state, params=None):
-        del params
-        lrs = lr_fn(state.count)
+    def update(updates, state, params=None, *, total_steps=None, **extra_args):
+        del params, extra_args
+        lrs = lr_fn(state.count, total_steps)
         updates = jax.tree.map(lambda u, g: (-lrs[g] * u).astype(u.dtype), updates, labels)
         return updates, GroupLRState(count=state.count + 1)
 
-    return optax.GradientTransformation(init, update)
+    return optax.GradientTransformationExtraArgs(init, update)
 
 
 def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
@@ -93,8 +96,10 @@ def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
     return optax.GradientTransformation(optax.init_empty_state, update)
 
 
-def make(c: OptimizerConfig, params: Any) -> optax.GradientTransformation:
-    """The transformation for a (trainable) params tree; `params` only provides the structure for the labels."""
+def make(c: OptimizerConfig, params: Any) -> optax.GradientTransformationExtraArgs:
+    """The transformation for a (trainable) params tree; `params` only provides the structure for the labels.
+    `update(..., total_steps=n)` runs the schedule to `n` instead of `c.schedule.total_steps` (a traced scalar in
+    the train step)."""
     labels = group_labels(params)
     parts = []
     if c.clip_norm:
@@ -102,7 +107,7 @@ def make(c: OptimizerConfig, params: Any) -> optax.GradientTransformation:
     parts.append(optax.scale_by_adam(b1=c.b1, b2=c.b2, eps=c.eps))
     if c.weight_decay:
         parts.append(optax.add_decayed_weights(c.weight_decay))
-    parts.append(scale_by_group_lr(labels, lambda step: _schedule.group_lrs(step, c.schedule)))
+    parts.append(scale_by_group_lr(labels, lambda step, total: _schedule.group_lrs(step, c.schedule, total)))
     return optax.chain(*parts)
 
 
