@@ -24,6 +24,7 @@ is never deleted (a resuming trainer moves it to `<workdir>/checkpoints_damaged/
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import logging
 import os
@@ -39,6 +40,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from xvla_jax import sharding as _sharding
+from xvla_jax import xla_compile
 from xvla_jax.data import sharded as _sharded
 
 log = logging.getLogger(__name__)
@@ -132,7 +134,10 @@ def _leaf_checksum(x):
     return jnp.sum(u.astype(jnp.uint32), dtype=jnp.uint32)  # wraps mod 2**32; changes that cancel out are rare
 
 
-_checksum_fn = jax.jit(lambda flat: {k: _leaf_checksum(v) for k, v in flat.items()})
+@functools.cache
+def _checksum_fn():
+    # built on first use, once the backend is set up (xla_compile.jit resolves its options when called)
+    return xla_compile.jit(lambda flat: {k: _leaf_checksum(v) for k, v in flat.items()})
 
 
 def _summable(x) -> bool:
@@ -149,7 +154,7 @@ def checksums(params: Any) -> dict[str, int]:
     restores compare these and report such a step as damaged instead of training or serving on it.
     """
     flat = {k: v for k, v in _sharding.tree_paths(params).items() if _summable(v)}
-    return {k: int(v) for k, v in jax.device_get(_checksum_fn(flat)).items()}
+    return {k: int(v) for k, v in jax.device_get(_checksum_fn()(flat)).items()}
 
 
 def verify_checksums(directory: str, step: int, tree: Any, meta: Mapping[str, Any], item: str = "params") -> None:

@@ -88,18 +88,20 @@ def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
     compile at shape a) and omits torch's 1e-6.
     """
 
-    def update(updates, state, params=None):
-        del params
-        coef = jnp.minimum(1.0, max_norm / (optax.tree.norm(updates) + 1e-6))
+    def update(updates, state, params=None, *, grad_norm=None, **extra_args):
+        del params, extra_args
+        norm = optax.tree.norm(updates) if grad_norm is None else grad_norm  # the train step passes its metric's
+        coef = jnp.minimum(1.0, max_norm / (norm + 1e-6))
         return jax.tree.map(lambda g: g * coef.astype(g.dtype), updates), state
 
-    return optax.GradientTransformation(optax.init_empty_state, update)
+    return optax.GradientTransformationExtraArgs(optax.init_empty_state, update)
 
 
 def make(c: OptimizerConfig, params: Any) -> optax.GradientTransformationExtraArgs:
     """The transformation for a (trainable) params tree; `params` only provides the structure for the labels.
     `update(..., total_steps=n)` runs the schedule to `n` instead of `c.schedule.total_steps` (a traced scalar in
-    the train step)."""
+    the train step); `grad_norm=` hands the clip the gradients' global norm when the caller has computed it (the
+    first transformation sees the gradients themselves)."""
     labels = group_labels(params)
     parts = []
     if c.clip_norm:

@@ -46,9 +46,10 @@ def train_step(
         return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
     (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params, total_steps=total_steps)
+    grad_norm = optax.tree.norm(grads)  # a metric and the clip's: traced once
+    updates, opt_state = tx.update(grads, state.opt_state, state.params, total_steps=total_steps, grad_norm=grad_norm)
     params = optax.apply_updates(state.params, updates)
-    metrics = {"loss": loss, **parts, "grad_norm": optax.tree.norm(grads), "param_norm": optax.tree.norm(params)}
+    metrics = {"loss": loss, **parts, "grad_norm": grad_norm, "param_norm": optax.tree.norm(params)}
     for g, lr in _schedule.group_lrs(state.step, sched, total_steps).items():
         metrics[f"lr/{g}"] = lr
     new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
