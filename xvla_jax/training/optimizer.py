@@ -80,7 +80,7 @@ def scale_by_group_lr(
     return optax.GradientTransformationExtraArgs(init, update)
 
 
-def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformationExtraArgs:
     """torch `clip_grad_norm_(params, max_norm)`, which X-VLA calls: g ← g · min(1, max_norm / (‖g‖ + 1e-6)).
 
     One scalar multiply per leaf, which XLA fuses into the Adam moment updates; `optax.clip_by_global_norm`'s
