@@ -10,15 +10,6 @@ if "xla_force_host_platform_device_count" not in _flags:
 # their run time is negligible. Same HLO, same numerics checks; XVLA_TEST_FULL_OPT=1 restores the default.
 if os.environ.get("XVLA_TEST_FULL_OPT") != "1" and "xla_backend_optimization_level" not in _flags:
     _flags += " --xla_backend_optimization_level=0"
-# XLA:CPU aborts the process when its devices reach a collective more than 40 s apart (its default). The suite runs 8
-# fake devices per process on 2 shared cores, sometimes two trainers at once beside the other worker's tests; one
-# such trainer was aborted in its first step's all-reduce (4 of 8 devices there after 40 s).
-for _flag, _secs in (
-    ("xla_cpu_collective_call_warn_stuck_timeout_seconds", 60),
-    ("xla_cpu_collective_call_terminate_timeout_seconds", 300),
-):
-    if _flag not in _flags:
-        _flags += f" --{_flag}={_secs}"
 os.environ["XLA_FLAGS"] = _flags
 # One fresh persistent compilation cache per test session (subprocesses inherit it): identical programs compiled
 # by several tests (the tiny train step, samplers) are compiled once. Nothing is reused across sessions.
