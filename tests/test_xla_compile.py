@@ -1,12 +1,14 @@
 """Compiler options by backend: level-1 LLVM on CPU, XLA's defaults elsewhere, the same numbers either way."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from training_fixtures import make_setup, micro_config
 
-from xvla_jax import xla_compile
+from xvla_jax import checkpoint, xla_compile
 from xvla_jax.training import state
 
 
@@ -39,12 +41,19 @@ def test_compiled_with_the_options_computes_what_the_default_level_computes(monk
 
 
 def test_the_state_helpers_compile_with_the_options(monkeypatch):
-    """The fresh-parameter initializer and the optimizer-state init get the options: an option XLA does not know
-    fails their compile (that they compile without it, every training test shows)."""
+    """The fresh-parameter initializer, the optimizer-state init and the checkpoint checksums get the options: an
+    option XLA does not know fails their compile (that they compile without it, every training test shows)."""
     s = make_setup(micro_config())
     zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), s.model_param_shapes)
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setitem(xla_compile.CPU_OPTIONS, "xla_no_such_option_for_this_test", True)
-    for call in (lambda: state.init_model_params(s, 4), lambda: state.create(s, zeros, 0)):
+    checksum_program = checkpoint._checksum_fn
+    monkeypatch.setattr(checkpoint, "_checksum_fn", functools.cache(checksum_program.__wrapped__))  # built afresh
+    calls = (
+        lambda: state.init_model_params(s, 4),
+        lambda: state.create(s, zeros, 0),
+        lambda: checkpoint.checksums(zeros),
+    )
+    for call in calls:
         with pytest.raises(Exception, match="xla_no_such_option_for_this_test"):
             call()
