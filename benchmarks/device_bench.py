@@ -71,12 +71,13 @@ def run(shape: str, dtype: str, batch: int, steps: int, remat: bool) -> dict:
     compile_s = time.perf_counter() - t
     flops = train_step_flops(cfg, batch)  # model FLOPs: the compiled step's analysis counts a scanned stack once
     b = step.put_batch(s, host_batch(cfg, batch))
-    st, m = fn(st, b)
+    total = step.total_steps_input(s)
+    st, m = fn(st, b, total)
     jax.block_until_ready(m)
     times = []
     for _ in range(steps):
         t = time.perf_counter()
-        st, m = fn(st, b)
+        st, m = fn(st, b, total)
         jax.block_until_ready(m["loss"])
         times.append(time.perf_counter() - t)
     med = float(np.median(times))

@@ -114,13 +114,14 @@ class Ours:
         self.compile_s = time.perf_counter() - t
         self.flops = train_step_flops(cfg, batch)
         self.batch = step.put_batch(self.s, host_batch(cfg, batch))
+        self.total_steps = step.total_steps_input(self.s)
         self._samplers = {}
         # no warm-up step here: the caller first drops its host copy of the params (0.9B: 3.5 GB of 24)
 
     def step(self):
         import jax
 
-        self.state, m = self.compiled(self.state, self.batch)
+        self.state, m = self.compiled(self.state, self.batch, self.total_steps)
         jax.block_until_ready(m["loss"])
         return float(m["loss"])
 

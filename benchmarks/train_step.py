@@ -62,12 +62,13 @@ def measure(variant: str, batch: int, steps: int) -> dict:
     ma = fn.memory_analysis()
     it = fake_data.FakeIterator(cfg, batch)
     batches = [step.put_batch(s, next(it)) for _ in range(2)]
-    st, m = fn(st, batches[0])  # warm-up
+    total = step.total_steps_input(s)
+    st, m = fn(st, batches[0], total)  # warm-up
     jax.block_until_ready(m)
     times = []
     for i in range(steps):
         t = time.time()
-        st, m = fn(st, batches[i % 2])
+        st, m = fn(st, batches[i % 2], total)
         jax.block_until_ready(m["loss"])
         times.append(time.time() - t)
     med = float(np.median(times))

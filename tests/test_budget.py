@@ -7,7 +7,7 @@ import pytest
 from training_fixtures import persistent_compile_cache, train_config
 
 from xvla_jax import checkpoint, plot, train
-from xvla_jax.training import budget, data_setup, experiment, schedule
+from xvla_jax.training import budget, data_setup, experiment, schedule, step
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -61,13 +61,12 @@ class _Ticking:
 
 def _fake_clock(monkeypatch, shares, dt) -> None:
     """The budget's clock advances `dt` (seconds, or a function of the batch number) per batch; fits at `shares`
-    of the budget, 2 steps skipped, 10 before the first fit, the refit step compiled in the foreground."""
+    of the budget, 2 steps skipped, 10 before the first fit."""
     clock = {"t": 0.0}
     monkeypatch.setattr(budget, "clock", lambda: clock["t"])
     monkeypatch.setattr(budget, "FIT_SKIP", 2)
     monkeypatch.setattr(budget, "FIT_AFTER", 10)
     monkeypatch.setattr(budget, "FIT_SHARES", shares)
-    monkeypatch.setattr(budget, "COMPILE_IN_BACKGROUND", False)  # swap at the fit step (deterministic)
     orig = data_setup.train_iterator
     monkeypatch.setattr(data_setup, "train_iterator", lambda *a, **k: _Ticking(orig(*a, **k), clock, dt))
 
@@ -93,10 +92,13 @@ def test_cosine_schedule_is_fit_to_the_measured_rate_and_the_run_ends_with_it(tm
     assert _mean_lr(30, window) < 0.5 * _mean_lr(1000, window)  # the fit changed the LR
 
 
-def test_a_later_fit_follows_a_change_of_speed(tmp_path, monkeypatch):
+def test_a_later_fit_follows_a_change_of_speed_without_a_recompile(tmp_path, monkeypatch):
     # 1/8 s per batch for the first 10 batches, then twice as fast (the other jobs on the machine ended); binary
     # fractions, so the fake clock adds up exactly
     _fake_clock(monkeypatch, (0.0, 0.5), lambda n: 0.125 if n <= 10 else 0.0625)
+    compiles = []
+    compile_train_step = step.compile_train_step
+    monkeypatch.setattr(step, "compile_train_step", lambda *a, **k: compiles.append(1) or compile_train_step(*a, **k))
     wd = str(tmp_path)
     # fit 1 at step 10 (t = 1.25): 8 steps/s, 2.75 s left -> total 32; fit 2 at step 22 (t = 2.0, half the
     # budget): 16 steps/s since step 10, 2.0 s left -> total 54, and the run ends there with the budget
@@ -104,6 +106,7 @@ def test_a_later_fit_follows_a_change_of_speed(tmp_path, monkeypatch):
     assert out["step"] == 54 and checkpoint.latest_step(wd) == 54
     last = _last_lr_row(wd)
     assert last["step"] == 54 and last["train/lr/core"] == pytest.approx(_mean_lr(54, range(50, 54)), rel=1e-5)
+    assert len(compiles) == 1  # both fits ran the step compiled at start-up: the schedule's length is its input
 
 
 def test_refit_tolerance():

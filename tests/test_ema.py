@@ -16,7 +16,9 @@ def test_ema_update_inside_the_train_step():
     st = state.create(s, state.init_model_params(s, 0), 0)
     before = jax.device_get(st.params)
     with jax.set_mesh(s.mesh):
-        new, _ = step.jit_train_step(s, 2)(st, step.put_batch(s, fake_data.make_batch(cfg, 2)))
+        new, _ = step.jit_train_step(s, 2)(
+            st, step.put_batch(s, fake_data.make_batch(cfg, 2)), step.total_steps_input(s)
+        )
     d = float(ema.decay_at(0, 0.9))
     assert d == pytest.approx(0.1)  # warm-up: (1 + 0) / (10 + 0)
     want = jax.tree.map(lambda e, p: d * e + (1 - d) * p, before, jax.device_get(new.params))

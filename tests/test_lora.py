@@ -53,7 +53,7 @@ def lora_run():
     fn = step.compile_train_step(s, 8)
     it = fake_data.FakeIterator(cfg, 8)
     for _ in range(2):
-        st, m = fn(st, step.put_batch(s, next(it)))
+        st, m = fn(st, step.put_batch(s, next(it)), step.total_steps_input(s))
     return s, st, host_base, float(m["loss"])
 
 

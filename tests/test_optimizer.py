@@ -1,5 +1,7 @@
 """X-VLA optimizer recipe: groups, schedule, freeze phase as LR 0, global clip over all params."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -53,6 +55,23 @@ def test_two_step_schedule_freezes_warms_up_and_decays_to_the_floor():
     assert float(schedule.group_lrs(5, const)["vlm"]) == pytest.approx(1e-5)
 
 
+def test_a_traced_schedule_length_gives_the_lrs_of_the_schedule_configured_with_it():
+    c = schedule.ScheduleConfig(lr=1e-4, freeze_steps=3, warmup_steps=4, use_cosine_decay=True, total_steps=10)
+    traced = jax.jit(lambda s, n: schedule.group_lrs(s, c, n))
+    for total in (8, 50, 1000):
+        configured = dataclasses.replace(c, total_steps=total)
+        for s in (0, 5, 7, 20, 49, 999, 2000):
+            got, want = traced(s, jnp.int32(total)), schedule.group_lrs(s, configured)
+            assert {k: float(v) for k, v in got.items()} == {k: float(v) for k, v in want.items()}, (total, s)
+
+
+def test_the_step_input_refuses_a_schedule_without_steps():
+    s = make_setup(micro_config())
+    assert int(step.total_steps_input(s, 7)) == 7 and step.total_steps_input(s, 7).dtype == jnp.int32
+    with pytest.raises(ValueError, match="total_steps=0"):
+        step.total_steps_input(s, 0)
+
+
 def test_optimizer_from_dict_refuses_unknown_keys():
     with pytest.raises(ValueError, match="unknown keys"):
         optimizer.from_dict({"lr": 1e-3, "betas": (0.9, 0.9)})
@@ -83,7 +102,7 @@ def frozen_run():
     it = fake_data.FakeIterator(cfg, 8)
     ms = []
     for _ in range(2):
-        st, m = fn(st, step.put_batch(s, next(it)))
+        st, m = fn(st, step.put_batch(s, next(it)), step.total_steps_input(s))
         ms.append(jax.device_get(m))
     return host0, st, ms
 

@@ -24,7 +24,7 @@ def _run(shape):
     losses = []
     with jax.set_mesh(s.mesh), nnx.logical_axis_rules(list(s.activation_rules)):
         for _ in range(STEPS):
-            st, m = fn(st, step.put_batch(s, next(it)))
+            st, m = fn(st, step.put_batch(s, next(it)), step.total_steps_input(s))
             losses.append(float(m["loss"]))
     return {"losses": losses, "state": st, "cache": fn._cache_size(), "setup": s}
 

@@ -9,11 +9,11 @@ cosine LR schedule to it.
 The clock starts with the run: data set-up and the first compile count, as they do for the CNN baseline's
 `--minutes`. The run ends at the budget or at `num_steps`, whichever comes first.
 
-How the schedule fits: a cosine schedule is defined over steps and baked into the compiled step. Once the loop
-has run `FIT_AFTER` steps and the first of `FIT_SHARES` of the budget, it measures its own steps/s (from step
-`FIT_SKIP` on: the first steps' one-off costs excluded) and sets the schedule's `total_steps` to the step that rate
-reaches when the budget ends. It recompiles the step with it in a background thread and swaps it in when ready;
-until then the old step runs. At each later share it measures the rate again, over the steps since the last fit,
+How the schedule fits: a cosine schedule is defined over steps; its length is an input of the compiled step
+(`step.total_steps_input`). Once the loop has run `FIT_AFTER` steps and the first of `FIT_SHARES` of the budget,
+it measures its own steps/s (from step `FIT_SKIP` on: the first steps' one-off costs excluded) and sets the
+schedule's `total_steps` to the step that rate reaches when the budget ends, from the next step on (nothing is
+recompiled). At each later share it measures the rate again, over the steps since the last fit,
 and refits when the predicted total moves by more than `REFIT_TOLERANCE` (a shared machine's speed swings 2x
 within minutes: one early fit left a run more than half of its steps at the final LR). A refit moves the rest of
 the cosine; the LR jumps once, the moments carry over. If the machine gets faster after the last fit, the run
@@ -30,15 +30,11 @@ from __future__ import annotations
 import dataclasses
 import time
 
-from xvla_jax.training import optimizer as _optimizer
-from xvla_jax.training import state as _state
-
 FIT_SKIP = 5  # steps after the compile not timed (first-call allocations, prefetch filling)
 FIT_AFTER = 30  # at least this many steps into the loop before the fit
 FIT_SHARES = (0.05, 0.3, 0.55)  # (re)fit once this share of the budget is spent in the loop (first: a rate over
 # more than a few seconds; later ones follow the machine's load)
-REFIT_TOLERANCE = 0.1  # a later fit recompiles only when the total moves by more than this fraction
-COMPILE_IN_BACKGROUND = True  # the refit step compiles while training goes on (tests: False, deterministic)
+REFIT_TOLERANCE = 0.1  # a later fit applies only when the total moves by more than this fraction
 
 clock = time.monotonic  # tests replace it
 
@@ -116,21 +112,13 @@ def fit_steps(step: int, steps_per_s: float, seconds_left: float, num_steps: int
     return max(min(step + more, num_steps), min(step + 1, num_steps))
 
 
-def refit_setup(setup: _state.Setup, opt: _optimizer.OptimizerConfig, total_steps: int) -> _state.Setup:
-    """`setup` with its schedule (and the optimizer that reads it) ending at `total_steps`; the optimizer
-    state's structure is unchanged, so the running state carries over."""
-    sched = dataclasses.replace(opt.schedule, total_steps=int(total_steps))
-    tx = _optimizer.make(dataclasses.replace(opt, schedule=sched), setup.abstract.params)
-    return dataclasses.replace(setup, schedule=sched, tx=tx)
-
-
 def describe(max_minutes: float, fit: bool, num_steps: int) -> str:
     """The start-up line of a budgeted run."""
     again = f", checked again at {', '.join(f'{x:.0%}' for x in FIT_SHARES[1:])}" if len(FIT_SHARES) > 1 else ""
     how = (
         f"the cosine LR schedule is fit to it once {FIT_AFTER} steps and {FIT_SHARES[0]:.0%} of it have run: "
-        f"total_steps = the step the measured steps/s reaches when it ends (the step is recompiled in the "
-        f"background){again}"
+        f"total_steps = the step the measured steps/s reaches when it ends (an input of the compiled step: "
+        f"no recompile){again}"
         if fit
         else "the LR schedule is unchanged (constant LR, or an explicit optimizer.total_steps)"
     )

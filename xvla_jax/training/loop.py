@@ -10,7 +10,6 @@ SIGTERM in the loop finishes the step, saves and stops (`Preempted`); before the
 
 from __future__ import annotations
 
-import concurrent.futures
 import os
 import signal
 import sys
@@ -108,36 +107,19 @@ def set_aside_damaged(mgr: _checkpoint.Manager, damaged, restored: int) -> None:
     mgr.reload()
 
 
-def start_fit(budget: _budget.Budget, exp, setup: _state.Setup, step: int, num_steps: int):
-    """Fit the LR schedule to the budget (`training/budget.py`; every process agrees on the smallest total) and
-    compile the step with it: (total, a future of (setup, train_fn, compile seconds)), in a background thread when
-    one process trains, else at once (all processes must swap at the same step). A later fit that moves the
-    total by less than `REFIT_TOLERANCE` keeps the running step: (total, None)."""
+def fit_schedule(budget: _budget.Budget, step: int, num_steps: int, total_now: int) -> int:
+    """The LR schedule's total steps fit to the budget (`training/budget.py`; every process agrees on the smallest
+    total): the new total, or `total_now` when a later fit moves it by less than `REFIT_TOLERANCE`."""
     first = budget.first_fit
     total, rate = budget.fit_total(step, num_steps)
     if jax.process_count() > 1:
         total = int(np.min(multihost_utils.process_allgather(np.asarray([total], np.int64))))
-    old = setup.schedule.total_steps
     head = f"budget: {rate:.2f} steps/s over the steps to {step}, {budget.left():.0f}s left -> LR schedule total_steps={total}"
-    if not _budget.worth_refit(first, old, total):
-        say(f"{head} (now {old}: within {_budget.REFIT_TOLERANCE:.0%}, kept)")
-        return old, None
-    say(f"{head} (was {old}); compiling the step with it")
-
-    def build():
-        t0 = time.time()
-        new = _budget.refit_setup(setup, exp.optimizer, total)
-        fn = _step.compile_train_step(new, exp.batch_size)
-        return new, fn, time.time() - t0
-
-    if _budget.COMPILE_IN_BACKGROUND and jax.process_count() == 1:  # several processes must swap at one step
-        pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-        fut = pool.submit(build)
-        pool.shutdown(wait=False)
-        return total, fut
-    done = concurrent.futures.Future()
-    done.set_result(build())
-    return total, done
+    if not _budget.worth_refit(first, total_now, total):
+        say(f"{head} (now {total_now}: within {_budget.REFIT_TOLERANCE:.0%}, kept)")
+        return total_now
+    say(f"{head} (was {total_now}) from step {step + 1} on")
+    return total
 
 
 def run(exp: _experiment.Experiment, workdir: str, info: Any, guard: _startup_guard.StartupGuard) -> dict[str, Any]:
@@ -216,6 +198,8 @@ def run(exp: _experiment.Experiment, workdir: str, info: Any, guard: _startup_gu
     t0 = time.time()
     train_fn = _step.compile_train_step(setup, batch_size)
     say(f"train step compiled in {time.time() - t0:.1f}s")
+    total_steps = setup.schedule.total_steps  # the LR schedule's length: a step input the budget may refit
+    total_steps_in = _step.total_steps_input(setup, total_steps)
     eval_fn = None
 
     def run_eval(step: int) -> dict[str, float]:
@@ -252,7 +236,6 @@ def run(exp: _experiment.Experiment, workdir: str, info: Any, guard: _startup_gu
     t_log, n_log = time.time(), 0
     step = start
     budget.loop_started(start)
-    refit = None  # the future of the budget-fit step (training/budget.py)
     try:
         if do_eval and ev.every and start == 0:
             last_eval = run_eval(0)  # the baseline the validation curve starts from
@@ -261,18 +244,16 @@ def run(exp: _experiment.Experiment, workdir: str, info: Any, guard: _startup_gu
                 t_data = time.time()
                 batch = _step.put_batch(setup, next(it))
                 data_wait += time.time() - t_data
-                state, m = train_fn(state, batch)
+                state, m = train_fn(state, batch, total_steps_in)
                 step += 1
                 n_log += 1
                 acc.add(step, m)
                 budget.tick(step)
-                if refit is None and budget.fit_due(step):  # not while a refit compiles
-                    total, refit = start_fit(budget, exp, setup, step, num_steps)
-                if refit is not None and refit.done():  # the budget-fit schedule's step is compiled: swap it in
-                    setup, train_fn, secs = refit.result()
-                    refit = None
-                    meta["schedule_total_steps"] = total
-                    say(f"budget: step {step}: now on the fitted schedule (compiled in {secs:.1f}s)")
+                if budget.fit_due(step):
+                    fitted = fit_schedule(budget, step, num_steps, total_steps)
+                    if fitted != total_steps:
+                        total_steps, total_steps_in = fitted, _step.total_steps_input(setup, fitted)
+                        meta["schedule_total_steps"] = fitted
                 preempted = stop_requested(preempt.flag, step, log_every)
                 out_of_time = stop_requested(budget.spent(), step, log_every)
                 stop = preempted or out_of_time

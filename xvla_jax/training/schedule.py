@@ -8,6 +8,10 @@ pos_emb, norm) and `action_heads` (action encoder/decoder) at `lr`.
 - Phase 2: every group at `base · f(step)`: a linear warm-up over `warmup_steps` from `freeze_steps`, then
   constant, or a cosine decay to `min_lr_ratio · base` at `total_steps` when `use_cosine_decay`.
   (The reference warms up only together with cosine decay; `warmup_steps=0` gives its constant variant.)
+
+`total_steps` may be a traced scalar: the train step takes it as an input (`step.total_steps_input`), so a
+budget that refits the cosine to the measured speed, or a resumed run with another `num_steps`, runs the same
+compiled program.
 """
 
 from __future__ import annotations
@@ -43,15 +47,17 @@ class ScheduleConfig:
         return {"vlm": coef, "soft_prompts": coef, "core": self.lr, "action_heads": self.lr}
 
 
-def group_lrs(step, c: ScheduleConfig) -> dict[str, jnp.ndarray]:
-    """LR of each group at `step` (traceable: `step` may be a jax scalar)."""
+def group_lrs(step, c: ScheduleConfig, total_steps=None) -> dict[str, jnp.ndarray]:
+    """LR of each group at `step` of a schedule ending at `total_steps` (default `c.total_steps`); both may be
+    jax scalars."""
     step = jnp.asarray(step, jnp.float32)
+    total = c.total_steps if total_steps is None else total_steps
     since = step - c.freeze_steps  # steps into phase 2
     factor = jnp.ones((), jnp.float32)
     if c.warmup_steps > 0:
         factor = jnp.clip((since + 1.0) / c.warmup_steps, 0.0, 1.0)
     if c.use_cosine_decay:
-        span = max(c.total_steps - c.freeze_steps - c.warmup_steps, 1)
+        span = jnp.maximum(jnp.asarray(total, jnp.float32) - (c.freeze_steps + c.warmup_steps), 1.0)
         prog = jnp.clip((since - c.warmup_steps) / span, 0.0, 1.0)
         cos = c.min_lr_ratio + (1.0 - c.min_lr_ratio) * 0.5 * (1.0 + jnp.cos(math.pi * prog))
         factor = jnp.where(since < c.warmup_steps, factor, cos)

@@ -1,7 +1,9 @@
-"""Pure train and eval steps: `(state, batch) -> (state, metrics)`, jitted once by `compile_*`.
+"""Pure train and eval steps: `(state, batch, total_steps) -> (state, metrics)`, jitted once by `compile_*`.
 
 Both are module-level functions of explicit arguments (graphdef, optimizer, schedule, assemble) so tests and
-the AOT memory planner (`xvla_jax.inspect`) compile exactly what the loop runs.
+the AOT memory planner (`xvla_jax.inspect`) compile exactly what the loop runs. The LR schedule's length is an
+input of the train step (`total_steps_input`), not a constant of its program: the budget's refits
+(training/budget.py) and a resume with another `num_steps` run the program already compiled (or cached).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import nnx
 
@@ -29,11 +32,12 @@ def train_step(
     assemble,
     state: _state.TrainState,
     batch: _batch.Batch,
+    total_steps: jax.Array,
     *,
     ema_decay: float = 0.0,
 ) -> tuple[_state.TrainState, dict[str, jax.Array]]:
-    """One optimizer update on the batch-mean flow-matching loss (+ the EMA update when `ema_decay` > 0);
-    metrics are replicated scalars."""
+    """One optimizer update on the batch-mean flow-matching loss (+ the EMA update when `ema_decay` > 0), at the
+    LR of `sched` over `total_steps` steps (int32 scalar); metrics are replicated scalars."""
     rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
 
     def loss_fn(params):
@@ -42,10 +46,11 @@ def train_step(
         return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
     (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    grad_norm = optax.tree.norm(grads)  # a metric and the clip's: traced once
+    updates, opt_state = tx.update(grads, state.opt_state, state.params, total_steps=total_steps, grad_norm=grad_norm)
     params = optax.apply_updates(state.params, updates)
-    metrics = {"loss": loss, **parts, "grad_norm": optax.tree.norm(grads), "param_norm": optax.tree.norm(params)}
-    for g, lr in _schedule.group_lrs(state.step, sched).items():
+    metrics = {"loss": loss, **parts, "grad_norm": grad_norm, "param_norm": optax.tree.norm(params)}
+    for g, lr in _schedule.group_lrs(state.step, sched, total_steps).items():
         metrics[f"lr/{g}"] = lr
     new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
     if ema_decay:
@@ -74,18 +79,28 @@ def abstract_batch(s: _state.Setup, batch_size: int) -> _batch.Batch:
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=bs), spec)
 
 
+def total_steps_input(s: _state.Setup, total_steps: int | None = None) -> jax.Array:
+    """The train step's `total_steps` argument: `total_steps` (default the config's `s.schedule.total_steps`) as
+    a replicated int32 scalar on `s.mesh` (built per process, so it works on any number of processes)."""
+    n = int(s.schedule.total_steps if total_steps is None else total_steps)
+    if not 0 < n < 2**31:
+        raise ValueError(f"the LR schedule's total_steps={n} must be in [1, 2**31)")
+    return jax.make_array_from_callback((), _sharding.replicated(s.mesh), lambda _: np.asarray(n, np.int32))
+
+
 def jit_train_step(s: _state.Setup, batch_size: int):
     """`jax.jit` of the train step with pinned in/out shardings and the state donated (not yet traced)."""
     fn = functools.partial(train_step, s.graphdef, s.tx, s.schedule, s.assemble, ema_decay=s.ema_decay)
     rep = _sharding.replicated(s.mesh)
     bsh = jax.tree.map(lambda x: x.sharding, abstract_batch(s, batch_size))
-    return jax.jit(fn, in_shardings=(s.shardings, bsh), out_shardings=(s.shardings, rep), donate_argnums=0)
+    return jax.jit(fn, in_shardings=(s.shardings, bsh, rep), out_shardings=(s.shardings, rep), donate_argnums=0)
 
 
 def lower_train_step(s: _state.Setup, batch_size: int):
     """The jitted train step lowered for `batch_size` (traced under the mesh and activation rules)."""
+    total = jax.ShapeDtypeStruct((), jnp.int32, sharding=_sharding.replicated(s.mesh))
     with jax.set_mesh(s.mesh), nnx.logical_axis_rules(list(s.activation_rules)):
-        return jit_train_step(s, batch_size).lower(s.abstract, abstract_batch(s, batch_size))
+        return jit_train_step(s, batch_size).lower(s.abstract, abstract_batch(s, batch_size), total)
 
 
 def compile_train_step(s: _state.Setup, batch_size: int):
