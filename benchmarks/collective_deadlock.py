@@ -8,8 +8,8 @@ fake devices (the test suite's mesh), 7 waiting devices can hold 7 of the 8 thre
 before the all-reduce waits for a thread. This script runs a small step-like program (a local matmul beside a
 cross-device reduction, 2000 calls) in fresh processes, with `--busy` busy loops beside it, once per pool size of
 `--threads` per round (0: XLA's default; n: `PJRT_NPROC=n`), and counts the runs XLA reports stuck (its stuck
-warning comes after 20 s; a run is killed after `--timeout` seconds). `tests/conftest.py` sets twice as many threads
-as devices. With `--json` the last line is `{"hung": {"0": k, "16": k}, "runs": n, ...}`.
+warning comes after 20 s; a run is killed after `--timeout` seconds). `xvla_jax.distributed.size_cpu_thread_pools` sets twice as many threads
+as devices (the tests, `launch/local.sh` runs). With `--json` the last line is `{"hung": {"0": k, "16": k}, "runs": n, ...}`.
 """
 
 from __future__ import annotations

@@ -11,14 +11,6 @@ if "xla_force_host_platform_device_count" not in _flags:
 if os.environ.get("XVLA_TEST_FULL_OPT") != "1" and "xla_backend_optimization_level" not in _flags:
     _flags += " --xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = _flags
-# XLA:CPU runs a program's collectives on its intra-op thread pool, sized max(cores, devices), and a device holds
-# its thread in an all-reduce until every device has arrived. With 8 fake devices on 2 cores, 7 devices waiting in
-# an all-reduce can hold 7 of the 8 threads while the 8th device's work before it waits for a thread: a deadlock
-# (two train-step variants hung so in full-suite runs; a small step-like program beside two busy loops hung in 5 of
-# 7 runs, in none of 10 with twice the threads). Twice as many threads as devices leaves every device one to reach
-# its collective. `PJRT_NPROC` sets the pools' size (XLA's `DefaultThreadPoolSize`); subprocesses inherit it.
-_devices = int(_flags.split("xla_force_host_platform_device_count=")[1].split()[0])
-os.environ.setdefault("PJRT_NPROC", str(2 * _devices))
 # One fresh persistent compilation cache per test session (subprocesses inherit it): identical programs compiled
 # by several tests (the tiny train step, samplers) are compiled once. Nothing is reused across sessions.
 if "XVLA_CACHE_DIR" not in os.environ:
@@ -36,6 +28,11 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 from xvla_jax import allocator as _allocator  # imports nothing of jax
 
 os.environ.update(_allocator.child_env())
+# 2 x 8 XLA:CPU threads, so collectives of the 8 fake devices cannot starve each other of threads on 2 cores (a
+# deadlock otherwise: distributed.size_cpu_thread_pools); subprocesses inherit it.
+from xvla_jax import distributed as _distributed  # imports jax only when it starts it
+
+_distributed.size_cpu_thread_pools(os.environ)
 
 import pytest
 

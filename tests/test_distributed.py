@@ -4,6 +4,7 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import pytest
 
 from xvla_jax import distributed
@@ -34,6 +35,33 @@ def test_incomplete_or_bad_explicit_settings_are_named():
         distributed._detect({"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "2"})
     with pytest.raises(ValueError, match="integers"):
         distributed._detect({"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "two", "JAX_PROCESS_ID": "0"})
+
+
+def test_fake_cpu_devices_get_twice_as_many_xla_threads_unless_set():
+    flags = "--xla_backend_optimization_level=0 --xla_force_host_platform_device_count=4"
+    env = {"XLA_FLAGS": flags}
+    assert distributed.size_cpu_thread_pools(env) == 8 and env["PJRT_NPROC"] == "8"
+    for kept in ({"XLA_FLAGS": flags, "PJRT_NPROC": "3"}, {"XLA_FLAGS": flags, "NPROC": "3"}):
+        assert distributed.size_cpu_thread_pools(dict(kept)) is None  # the user's own size stands
+    for none in ({}, {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}):
+        env = dict(none)
+        assert distributed.size_cpu_thread_pools(env) is None and "PJRT_NPROC" not in env
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads through Linux's /proc")
+def test_the_suites_fake_devices_run_on_twice_as_many_xla_threads():
+    # conftest.py sizes the pools; without it 7 of the 8 devices waiting in an all-reduce could hold all but one
+    # thread (benchmarks/collective_deadlock.py)
+    assert jax.device_count() == 8
+    names = []
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                names.append(f.read().strip())
+        except FileNotFoundError:  # a thread that ended meanwhile
+            continue
+    intra_op = sum(n.endswith("XLAEigen") for n in names)  # XLA:CPU's intra-op pool, where collectives wait
+    assert intra_op >= 2 * jax.device_count(), f"{intra_op} XLAEigen threads for {jax.device_count()} devices"
 
 
 def free_port() -> int:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import re
 
 log = logging.getLogger(__name__)
 
@@ -68,14 +69,36 @@ def _detect(env) -> tuple[str, dict]:
     return "single", {}
 
 
+def size_cpu_thread_pools(env=None) -> int | None:
+    """With N > 1 fake CPU devices (`--xla_force_host_platform_device_count=N` in `XLA_FLAGS`: `launch/local.sh`,
+    the tests), set XLA:CPU's thread pools to 2N threads (`PJRT_NPROC`, read by XLA's `DefaultThreadPoolSize`)
+    unless `PJRT_NPROC` / `NPROC` is set; returns the size set, or None. Must run before the backend starts.
+
+    Why: XLA:CPU runs a program's collectives on its intra-op pool, sized max(cores, devices), and a device holds
+    its thread in an all-reduce until every device has arrived. On a machine with fewer cores than devices, N − 1
+    devices waiting in an all-reduce can hold N − 1 of the N threads while the last device's work before it waits
+    for a thread: a deadlock (`benchmarks/collective_deadlock.py`: 5 of 5 runs hung beside two busy loops at 8
+    devices, 0 of 5 at 16 threads). With 2N threads every device keeps one to reach its collective.
+    """
+    env = os.environ if env is None else env
+    found = re.findall(r"--xla_force_host_platform_device_count=(\d+)", env.get("XLA_FLAGS", ""))
+    if not found or int(found[-1]) <= 1 or env.get("PJRT_NPROC") or env.get("NPROC"):
+        return None
+    threads = 2 * int(found[-1])
+    env["PJRT_NPROC"] = str(threads)
+    return threads
+
+
 def initialize(env=None) -> DistributedInfo:
-    """Start `jax.distributed` if the environment says we are one of several processes; idempotent."""
+    """Start `jax.distributed` if the environment says we are one of several processes; idempotent. Sizes the CPU
+    thread pools for fake devices first (`size_cpu_thread_pools`)."""
     global _INFO
     if _INFO is not None:
         return _INFO
+    env = os.environ if env is None else env
+    size_cpu_thread_pools(env)
     import jax
 
-    env = os.environ if env is None else env
     mode, kwargs = _detect(env)
     if mode != "single":
         platforms = env.get("JAX_PLATFORMS", "")
