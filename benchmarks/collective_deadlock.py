@@ -91,4 +91,7 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
+    from xvla_jax import allocator
+
+    allocator.use_mimalloc()  # first: re-executes this command once on mimalloc (xvla_jax/allocator.py)
     main()
