@@ -241,3 +241,20 @@ def test_bfloat16_compute_keeps_float32_params_and_close_losses():
 def test_patch_text_unknown_size_names_the_field_and_the_known_sizes():
     with pytest.raises(ValueError, match=r"model.encoder \(patch_text\): unknown size 'huge'; known: \["):
         patch_text_encoder.config_from_dict({"size": "huge"})
+
+
+def test_abstract_traces_a_config_once_and_returns_a_fresh_module_each_call():
+    cfg = config.variant("tiny", num_views=1)  # a config no other test of this file asks for
+    xvla._abstract_parts.cache_clear()
+    a = xvla.abstract(cfg)
+    with nnx.use_eager_sharding(False):
+        fresh = nnx.eval_shape(lambda: xvla.XVLA(cfg, rngs=nnx.Rngs(0)))
+    b = xvla.abstract(cfg)
+    assert xvla._abstract_parts.cache_info().misses == 1 and xvla._abstract_parts.cache_info().hits == 1
+    assert nnx.graphdef(a) == nnx.graphdef(fresh)
+    same = jax.tree.map(lambda x, y: (x.shape, x.dtype) == (y.shape, y.dtype), nnx.state(a), nnx.state(fresh))
+    assert all(jax.tree.leaves(same))
+    # a caller setting a Variable of its module changes neither the other modules nor later calls
+    a.transformer.norm.scale.value = jax.ShapeDtypeStruct((1,), jnp.int8)
+    assert b.transformer.norm.scale.value.shape == fresh.transformer.norm.scale.value.shape
+    assert xvla.abstract(cfg).transformer.norm.scale.value.dtype == jnp.float32

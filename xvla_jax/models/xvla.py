@@ -12,6 +12,7 @@ and applies ImageNet mean/std on device (the reference's CLIPImageProcessor). Th
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -185,9 +186,17 @@ def create(cfg: _config.XVLAConfig, seed: int = 0) -> XVLA:
 
 
 def abstract(cfg: _config.XVLAConfig) -> XVLA:
-    """The model with `ShapeDtypeStruct` leaves: shapes and metadata, no memory."""
+    """The model with `ShapeDtypeStruct` leaves: shapes and metadata, no memory. A fresh module each call, of one
+    trace per config (`_abstract_parts`)."""
+    return nnx.merge(*_abstract_parts(cfg), copy=True)  # copy: callers may set the Variables of theirs
+
+
+@functools.lru_cache(maxsize=8)
+def _abstract_parts(cfg: _config.XVLAConfig) -> tuple[nnx.GraphDef, nnx.State]:
+    # Tracing the constructor takes 0.2 s (tiny) to 0.6 s (0.9B) and start-up asks for it several times (the
+    # converter, the train state, parameter counts, the fine-tuning init); the tests ~100 times, 88 of them again.
     with nnx.use_eager_sharding(False):
-        return nnx.eval_shape(lambda: XVLA(cfg, rngs=nnx.Rngs(0)))
+        return nnx.split(nnx.eval_shape(lambda: XVLA(cfg, rngs=nnx.Rngs(0))))
 
 
 def param_counts(model: nnx.Module, depth: int = 2) -> dict[str, int]:
