@@ -10,6 +10,11 @@ if "xla_force_host_platform_device_count" not in _flags:
 # their run time is negligible. Same HLO, same numerics checks; XVLA_TEST_FULL_OPT=1 restores the default.
 if os.environ.get("XVLA_TEST_FULL_OPT") != "1" and "xla_backend_optimization_level" not in _flags:
     _flags += " --xla_backend_optimization_level=0"
+# At level 0 XLA:CPU's newer (MLIR) fusion emitters cost more than the LLVM optimizer they skip: the tiny train
+# step compiles in 5.1 s with them, 2.0 s with the LLVM-IR emitters. The parity tests compile with the code users
+# get (tests/test_parity_florence.py); XVLA_TEST_FULL_OPT=1 restores it everywhere.
+if os.environ.get("XVLA_TEST_FULL_OPT") != "1" and "xla_cpu_use_fusion_emitters" not in _flags:
+    _flags += " --xla_cpu_use_fusion_emitters=false"
 os.environ["XLA_FLAGS"] = _flags
 # One fresh persistent compilation cache per test session (subprocesses inherit it): identical programs compiled
 # by several tests (the tiny train step, samplers) are compiled once. Nothing is reused across sessions.

@@ -62,7 +62,9 @@ def test_a_traced_schedule_length_gives_the_lrs_of_the_schedule_configured_with_
         configured = dataclasses.replace(c, total_steps=total)
         for s in (0, 5, 7, 20, 49, 999, 2000):
             got, want = traced(s, jnp.int32(total)), schedule.group_lrs(s, configured)
-            assert {k: float(v) for k, v in got.items()} == {k: float(v) for k, v in want.items()}, (total, s)
+            # one fused program against op-by-op: equal up to the last bit of a cos
+            want = {k: pytest.approx(float(v), rel=1e-6, abs=1e-12) for k, v in want.items()}
+            assert {k: float(v) for k, v in got.items()} == want, (total, s)
 
 
 def test_the_step_input_refuses_a_schedule_without_steps():

@@ -5,6 +5,8 @@ converter's LeRobot-layout rules (native key names under `model.vlm.`), and both
 224x224 and at a non-square size. Needs the `parity` extra (torch==2.13.0, transformers>=5.4,<5.6).
 """
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -18,7 +20,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from xvla_jax import batch as _batch
-from xvla_jax import convert
+from xvla_jax import convert, xla_compile
 from xvla_jax.models import action_space, flow, weights, xvla
 from xvla_jax.models import config as _config
 from xvla_jax.models.florence import config as fconfig
@@ -26,6 +28,9 @@ from xvla_jax.models.florence import encoder as fenc
 from xvla_jax.peers import torch_xvla
 
 pytestmark = pytest.mark.parity
+# The code users' programs get (the project's CPU options and XLA:CPU's default fusion emitters), not the suite's
+# faster test code generation (tests/conftest.py): against the reference is where a code-generation error shows.
+jit = functools.partial(jax.jit, compiler_options={**xla_compile.CPU_OPTIONS, "xla_cpu_use_fusion_emitters": True})
 ATOL = 1e-4
 TEXT_LEN = 12
 
@@ -95,7 +100,7 @@ def models():
 
 @pytest.fixture(scope="module")
 def run_jax():
-    @jax.jit
+    @jit
     def run(enc, img, ids):
         _, stages = enc.vision(img, return_stages=True)
         return stages, enc.image_features(img), enc.encode(img, ids, jnp.ones((img.shape[0],), bool))
@@ -227,7 +232,7 @@ def test_whole_policy_matches_torch_after_conversion(models):
     images, ids, proprio, noise, obs = _policy_inputs(
         np.random.default_rng(7), mask, domain, TEXT["vocab_size"], tc.num_actions
     )
-    got = jax.jit(lambda m, o, x: m.sample_actions(jax.random.key(0), o, num_steps=2, noise=x))(model, obs, noise)
+    got = jit(lambda m, o, x: m.sample_actions(jax.random.key(0), o, num_steps=2, noise=x))(model, obs, noise)
 
     with torch.no_grad():  # LeRobot XVLAModel.forward_vlm + generate_actions, ee6d pre/post-processing
         mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
@@ -272,8 +277,8 @@ def test_reference_policy_matches_ours_in_train_loss_and_sampling():
         ref_loss = float(tm.compute_loss(*targs))
     ref = tm.sample_actions(*targs[:5], targs[-1], num_steps=3).numpy()
 
-    got_loss = float(jax.jit(our_loss)(model))
-    got = jax.jit(lambda m, o, x: m.sample_actions(jax.random.key(0), o, num_steps=3, noise=x))(model, obs, noise)
+    got_loss = float(jit(our_loss)(model))
+    got = jit(lambda m, o, x: m.sample_actions(jax.random.key(0), o, num_steps=3, noise=x))(model, obs, noise)
     assert got_loss == pytest.approx(ref_loss, rel=1e-5)
     np.testing.assert_allclose(np.asarray(got), ref, atol=ATOL, rtol=0)
 
@@ -303,7 +308,7 @@ def test_whole_policy_gradients_match_torch():
     ref, _ = weights.convert_tensors(tensors, cfg)
 
     graphdef, _ = nnx.split(xvla.abstract(cfg))
-    got = jax.jit(jax.grad(lambda p: our_loss(nnx.merge(graphdef, nnx.State(p)))))(jax.tree.map(jnp.asarray, params))
+    got = jit(jax.grad(lambda p: our_loss(nnx.merge(graphdef, nnx.State(p)))))(jax.tree.map(jnp.asarray, params))
     flat_ref = dict(jax.tree_util.tree_flatten_with_path(ref)[0])
     checked = 0
     for path, g in jax.tree_util.tree_flatten_with_path(got)[0]:
