@@ -6,6 +6,7 @@ converter's LeRobot-layout rules (native key names under `model.vlm.`), and both
 """
 
 import functools
+import os
 
 import numpy as np
 import pytest
@@ -96,6 +97,16 @@ def models():
     params = weights.to_params(sd, rules, shapes, ignore={f"{mm}visual_temporal_embed.pos_idx_to_embed": (None, 64)})
     nnx.replace_by_pure_dict(state, jax.tree.map(jnp.asarray, params))
     return tm, nnx.merge(graphdef, state)
+
+
+def test_these_tests_compile_with_the_fusion_emitters_users_get():
+    """The suite's XLA_FLAGS pick the LLVM-IR fusion emitters (conftest); this module's `jit` must override them. A
+    scatter shows which: a while loop with the LLVM-IR emitters, fused kernels only with XLA's default ones."""
+    f = lambda x, i: x.at[i].add(1.0)
+    args = (jnp.ones((64, 32)), jnp.arange(8))
+    if "--xla_cpu_use_fusion_emitters=false" in os.environ.get("XLA_FLAGS", ""):
+        assert " while(" in jax.jit(f).lower(*args).compile().as_text()
+    assert " while(" not in jit(f).lower(*args).compile().as_text()
 
 
 @pytest.fixture(scope="module")
