@@ -193,8 +193,8 @@ def abstract(cfg: _config.XVLAConfig) -> XVLA:
 
 @functools.lru_cache(maxsize=8)
 def _abstract_parts(cfg: _config.XVLAConfig) -> tuple[nnx.GraphDef, nnx.State]:
-    # Tracing the constructor takes 0.2 s (tiny) to 0.6 s (0.9B) and start-up asks for it several times (the
-    # converter, the train state, parameter counts, the fine-tuning init); the tests ~100 times, 88 of them again.
+    # Tracing the constructor takes 0.2 s (tiny) to 0.6 s (0.9B), and start-up asks for it several times (the
+    # converter, the train state, parameter counts, the fine-tuning init), the tests many more.
     with nnx.use_eager_sharding(False):
         return nnx.split(nnx.eval_shape(lambda: XVLA(cfg, rngs=nnx.Rngs(0))))
 
