@@ -48,6 +48,37 @@ def test_fake_cpu_devices_get_twice_as_many_xla_threads_unless_set():
         assert distributed.size_cpu_thread_pools(env) is None and "PJRT_NPROC" not in env
 
 
+def test_the_device_count_is_read_as_jax_reads_it():
+    flags = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    assert distributed.fake_cpu_device_count({}) == 1
+    assert distributed.fake_cpu_device_count(flags) == 4
+    env = {"JAX_NUM_CPU_DEVICES": "3"}
+    assert distributed.size_cpu_thread_pools(env) == 6 and env["PJRT_NPROC"] == "6"
+    # jax_num_cpu_devices wins over the XLA flag when it is set, as in JAX's CPU client
+    assert distributed.fake_cpu_device_count({**flags, "JAX_NUM_CPU_DEVICES": "2"}) == 2
+    assert distributed.fake_cpu_device_count({**flags, "JAX_NUM_CPU_DEVICES": "-1"}) == 4
+    with pytest.raises(ValueError, match="JAX_NUM_CPU_DEVICES must be an integer, got 'eight'"):
+        distributed.fake_cpu_device_count({"JAX_NUM_CPU_DEVICES": "eight"})
+
+
+def test_devices_set_by_jax_config_get_their_threads_too():
+    # a user's script: jax imported, `jax_num_cpu_devices` set in code, then the project's start-up
+    code = textwrap.dedent(
+        """
+        import jax
+        jax.config.update("jax_num_cpu_devices", 5)
+        from xvla_jax import distributed
+        info = distributed.initialize()
+        import os
+        print(os.environ["PJRT_NPROC"], info.local_devices)
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("PJRT_NPROC", "NPROC", "XLA_FLAGS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["10", "5"]
+
+
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads through Linux's /proc")
 def test_the_suites_fake_devices_run_on_twice_as_many_xla_threads():
     # conftest.py sizes the pools; without it 7 of the 8 devices waiting in an all-reduce could hold all but one

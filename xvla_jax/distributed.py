@@ -19,6 +19,7 @@ import dataclasses
 import logging
 import os
 import re
+import sys
 
 log = logging.getLogger(__name__)
 
@@ -69,10 +70,29 @@ def _detect(env) -> tuple[str, dict]:
     return "single", {}
 
 
+def fake_cpu_device_count(env=None) -> int:
+    """How many CPU devices the backend will create, as JAX decides it: `jax_num_cpu_devices` (set by
+    `jax.config.update` once jax is imported, or by `JAX_NUM_CPU_DEVICES`) when it is set (≥ 0), else the last
+    `--xla_force_host_platform_device_count=N` of `XLA_FLAGS`, else 1."""
+    env = os.environ if env is None else env
+    jax = sys.modules.get("jax")
+    configured = getattr(getattr(jax, "config", None), "jax_num_cpu_devices", -1) if jax is not None else -1
+    if configured < 0 and env.get("JAX_NUM_CPU_DEVICES", "").strip():
+        try:
+            configured = int(env["JAX_NUM_CPU_DEVICES"])
+        except ValueError:
+            raise ValueError(f"JAX_NUM_CPU_DEVICES must be an integer, got {env['JAX_NUM_CPU_DEVICES']!r}") from None
+    if configured >= 0:
+        return configured
+    found = re.findall(r"--xla_force_host_platform_device_count=(\d+)", env.get("XLA_FLAGS", ""))
+    return int(found[-1]) if found else 1
+
+
 def size_cpu_thread_pools(env=None) -> int | None:
-    """With N > 1 fake CPU devices (`--xla_force_host_platform_device_count=N` in `XLA_FLAGS`: `launch/local.sh`,
-    the tests), set XLA:CPU's thread pools to 2N threads (`PJRT_NPROC`, read by XLA's `DefaultThreadPoolSize`)
-    unless `PJRT_NPROC` / `NPROC` is set; returns the size set, or None. Must run before the backend starts.
+    """With N > 1 fake CPU devices (`fake_cpu_device_count`: `--xla_force_host_platform_device_count=N` in
+    `XLA_FLAGS` as `launch/local.sh` and the tests set it, or `jax_num_cpu_devices`), set XLA:CPU's thread pools to
+    2N threads (`PJRT_NPROC`, read by XLA's `DefaultThreadPoolSize`) unless `PJRT_NPROC` / `NPROC` is set; returns
+    the size set, or None. Must run before the backend starts.
 
     Why: XLA:CPU runs a program's collectives on its intra-op pool, sized max(cores, devices), and a device holds
     its thread in an all-reduce until every device has arrived. On a machine with fewer cores than devices, N − 1
@@ -81,10 +101,10 @@ def size_cpu_thread_pools(env=None) -> int | None:
     devices, 0 of 5 at 16 threads). With 2N threads every device keeps one to reach its collective.
     """
     env = os.environ if env is None else env
-    found = re.findall(r"--xla_force_host_platform_device_count=(\d+)", env.get("XLA_FLAGS", ""))
-    if not found or int(found[-1]) <= 1 or env.get("PJRT_NPROC") or env.get("NPROC"):
+    devices = fake_cpu_device_count(env)
+    if devices <= 1 or env.get("PJRT_NPROC") or env.get("NPROC"):
         return None
-    threads = 2 * int(found[-1])
+    threads = 2 * devices
     env["PJRT_NPROC"] = str(threads)
     return threads
 
