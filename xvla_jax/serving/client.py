@@ -7,14 +7,19 @@
 `act_payload` builds the request exactly as the original LIBERO client (`evaluation/libero/libero_client.py:
 ClientModel._format_query`) does: every array field is a json-numpy *string* (`json_numpy.dumps(arr)`), the
 rest plain JSON. Imports nothing from xvla_jax, so the wire format is re-implemented here (10 lines).
+
+Requests go over one kept-alive HTTP/1.1 connection per thread (the original client opens one per request:
+a TCP handshake, and on the server an accept, each time), with `TCP_NODELAY`; a connection the server has closed
+while idle (uvicorn after 5 s) is replaced and the request sent once more.
 """
 
 from __future__ import annotations
 
 import base64
+import http.client
 import json
-import urllib.error
-import urllib.request
+import socket
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -56,26 +61,57 @@ class Client:
     """HTTP client of one action server."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8010, *, timeout: float = 60.0):
+        self.host, self.port = host, int(port)
         self.base = f"http://{host}:{port}"
         self.timeout = timeout
+        self._local = threading.local()  # one connection per thread: an HTTPConnection serves one request at a time
+
+    def close(self) -> None:
+        """Close this thread's connection (the next request opens a new one)."""
+        conn = getattr(self._local, "conn", None)
+        self._local.conn = None
+        if conn is not None:
+            conn.close()
+
+    def _connection(self) -> http.client.HTTPConnection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout)
+            conn.connect()
+            # a request's headers and body leave at once, not after the server's delayed ACK of the first segment
+            conn.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._local.conn = conn
+        return conn
 
     def _request(self, path: str, body: bytes | None = None) -> tuple[Any, dict[str, str]]:
-        req = urllib.request.Request(
-            self.base + path,
-            data=body,
-            method="POST" if body is not None else "GET",
-            headers={"Content-Type": "application/json"} if body is not None else {},
-        )
-        try:
-            with urllib.request.urlopen(req, timeout=self.timeout) as resp:
-                return json.loads(resp.read()), {k.lower(): v for k, v in resp.headers.items()}
-        except urllib.error.HTTPError as e:
-            raw = e.read()
+        method = "POST" if body is not None else "GET"
+        headers = {"Content-Type": "application/json"} if body is not None else {}
+        for attempt in range(2):
+            reused = getattr(self._local, "conn", None) is not None
+            conn = self._connection()
+            try:
+                conn.request(method, path, body=body, headers=headers)
+                resp = conn.getresponse()
+                raw = resp.read()
+            except (http.client.RemoteDisconnected, BrokenPipeError, ConnectionResetError):
+                self.close()
+                if reused and attempt == 0:
+                    continue  # the server closed the idle connection before this request reached it
+                raise
+            except BaseException:
+                self.close()  # a timeout or an interrupt leaves the connection mid-response
+                raise
+            if resp.will_close:
+                self.close()
+            break
+        response_headers = {k.lower(): v for k, v in resp.getheaders()}
+        if resp.status >= 400:
             try:
                 msg = json.loads(raw).get("error", raw.decode(errors="replace"))
             except (ValueError, AttributeError):
                 msg = raw.decode(errors="replace")
-            raise ClientError(e.code, msg) from None
+            raise ClientError(resp.status, msg)
+        return json.loads(raw), response_headers
 
     def post_act(self, payload: dict[str, Any]) -> tuple[np.ndarray, dict[str, str]]:
         """POST a ready payload → (actions [t, a], response headers with lower-case names)."""

@@ -377,7 +377,9 @@ class BackgroundServer:
     ):
         import uvicorn
 
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        # IPPROTO_TCP named: asyncio sets TCP_NODELAY on accepted connections only then (proto 0 is skipped), and
+        # without it a kept-alive client waits for a 40-ms delayed ACK between a response's headers and body
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._sock.bind((host, port))  # bound here, so the port is known and cannot be taken in between
         self.host, self.port = self._sock.getsockname()[:2]
