@@ -321,3 +321,48 @@ def test_layer_norm_closed_form_backward_matches_autodiff_of_the_forward():
     # a bf16 activation gets a bf16 gradient (statistics still in float32)
     gx = jax.grad(lambda x: jnp.sum(layers.layer_norm(x, scale, bias, 1e-5)))(x.astype(jnp.bfloat16))
     assert gx.dtype == jnp.bfloat16
+
+
+def test_bf16_bias_gradients_are_summed_in_float32():
+    # a DaViT stage-0 MLP map: 25088 tokens. Autodiff of `y + b.astype(bf16)` sums the cotangent in bf16, ~11 %
+    # off on average here; PyTorch's bf16 sum (and now ours) accumulates in float32.
+    rng = np.random.default_rng(0)
+    g = jnp.asarray(rng.standard_normal((8, 56, 56, 128)) + 0.1, jnp.bfloat16)
+    exact = np.asarray(g, np.float64).sum(axis=(0, 1, 2))
+    y = jnp.zeros(g.shape, jnp.bfloat16)
+
+    def bias_grad(add):
+        return jax.grad(lambda b: jnp.vdot(add(y, b).astype(jnp.float32), g.astype(jnp.float32)))(
+            jnp.zeros((128,), jnp.float32)
+        )
+
+    plain = bias_grad(lambda y, b: y + b.astype(y.dtype))
+    ours = bias_grad(layers.add_bias)
+    assert ours.dtype == jnp.float32
+    assert np.mean(np.abs(np.asarray(plain) - exact)) > 0.05 * np.mean(np.abs(exact))  # the failure it replaces
+    np.testing.assert_allclose(ours, exact, rtol=1e-5, atol=1e-3)
+    # the forward is unchanged: y + bias in bf16
+    b = jnp.asarray(rng.standard_normal(128), jnp.float32)
+    x = jnp.asarray(rng.standard_normal((4, 128)), jnp.bfloat16)
+    assert layers.add_bias(x, b).dtype == jnp.bfloat16
+    np.testing.assert_array_equal(layers.add_bias(x, b), x + b.astype(jnp.bfloat16))
+
+
+def test_add_bias_reduces_leading_and_size_one_dims_and_is_plain_addition_in_float32():
+    rng = np.random.default_rng(1)
+    y = jnp.asarray(rng.standard_normal((3, 30, 5)), jnp.float32)
+    cot = jnp.asarray(rng.standard_normal((3, 30, 5)), jnp.float32)
+    b = jnp.asarray(rng.standard_normal((3, 1, 5)), jnp.float32)  # per-sample biases over 30 tokens (domain.py)
+    f32 = jax.grad(lambda y, b: jnp.vdot(layers.add_bias(y, b), cot), (0, 1))(y, b)
+    ref = jax.grad(lambda y, b: jnp.vdot(y + b, cot), (0, 1))(y, b)
+    for got, want in zip(f32, ref):
+        np.testing.assert_array_equal(got, want)
+    gy, gb = jax.grad(lambda y, b: jnp.vdot(layers.add_bias(y, b).astype(jnp.float32), cot), (0, 1))(
+        y.astype(jnp.bfloat16), b
+    )
+    assert gy.dtype == jnp.bfloat16 and gb.dtype == jnp.float32 and gb.shape == (3, 1, 5)
+    want = np.asarray(cot.astype(jnp.bfloat16), np.float64).sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(gb, want, rtol=1e-5, atol=1e-5)
+    pos = jnp.asarray(rng.standard_normal((30, 5)), jnp.float32)  # a position table over the batch
+    gp = jax.grad(lambda p: jnp.vdot(layers.add_bias(y.astype(jnp.bfloat16), p).astype(jnp.float32), cot))(pos)
+    np.testing.assert_allclose(gp, np.asarray(cot.astype(jnp.bfloat16), np.float64).sum(0), rtol=1e-5, atol=1e-5)

@@ -161,7 +161,7 @@ class Conv(nnx.Module):
 
     def __call__(self, x: jax.Array) -> jax.Array:
         y = conv2d(x.astype(self.dtype), self.kernel[...].astype(self.dtype), self.stride)
-        return y + self.bias[...].astype(self.dtype)
+        return layers.add_bias(y, self.bias[...])
 
 
 class GroupNorm(nnx.Module):
@@ -232,12 +232,12 @@ class Encoder(text_tower.JointTextEncoder):
         if cfg.keypoints:
             xy, feat = spatial_softmax(self.kp_logits(f), f)
             kp = self.kp_pos_proj(fourier(xy, cfg.fourier_bands)) + self.kp_feat_proj(feat)
-            toks.append(kp + self.kp_embed[...].astype(self.dtype))
+            toks.append(layers.add_bias(kp, self.kp_embed[...]))
         if cfg.map_grid:
             g = cfg.map_grid
             pooled = f.reshape(n, g, h // g, g, w // g, c).mean(axis=(2, 4)).reshape(n, g * g, c)
             pos = (self.map_row[...][:, None] + self.map_col[...][None, :]).reshape(g * g, -1)
-            toks.append(self.map_proj(pooled) + pos.astype(self.dtype))
+            toks.append(layers.add_bias(self.map_proj(pooled), pos))
         return self.image_norm(jnp.concatenate(toks, axis=1)), xy
 
     def _views(self, images: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -48,8 +48,8 @@ class DomainAwareLinear(nnx.Module):
     def __call__(self, x: jax.Array, domain_id: jax.Array) -> jax.Array:
         """x `[b t in]`, domain_id `[b]` → `[b t out]`."""
         w = jnp.take(self.kernel[...], domain_id, axis=0).astype(self.dtype)  # [b in out]
-        b = jnp.take(self.bias[...], domain_id, axis=0).astype(self.dtype)  # [b out]
-        return jnp.einsum("bti,bio->bto", x.astype(self.dtype), w) + b[:, None, :]
+        b = jnp.take(self.bias[...], domain_id, axis=0)  # [b out]
+        return layers.add_bias(jnp.einsum("bti,bio->bto", x.astype(self.dtype), w), b[:, None, :])
 
 
 class SoftPrompts(nnx.Module):

@@ -197,6 +197,41 @@ def _gelu_exact_bwd(x, g):
 gelu_exact.defvjp(_gelu_exact_fwd, _gelu_exact_bwd)
 
 
+def add_bias(y: jax.Array, bias: jax.Array) -> jax.Array:
+    """`y + bias` for a parameter `bias` broadcast over y's leading (or size-1) dims, computed in y's dtype.
+
+    In float32 it is exactly `y + bias`. With lower-precision compute (bf16 activations, float32 parameters) the
+    forward is `y + bias.astype(y.dtype)` as before, but the bias gradient is summed in float32: autodiff of that
+    expression sums the cotangent over every token in bf16, which over a DaViT stage-0 map (25088 tokens) is off by
+    ~11 % on average, where PyTorch's bf16 `sum` accumulates in float32. (On XLA:CPU the bf16 sum is also a slow
+    reduce-window tree: 11.5 ms against 0.2 ms for `[8, 56, 56, 128]`.)
+    """
+    if y.dtype == bias.dtype:
+        return y + bias
+    return _add_bias_mixed(y, bias)
+
+
+@jax.custom_vjp
+def _add_bias_mixed(y, bias):
+    return y + bias.astype(y.dtype)
+
+
+def _add_bias_mixed_fwd(y, bias):
+    return _add_bias_mixed(y, bias), bias
+
+
+def _add_bias_mixed_bwd(bias, g):
+    lead = g.ndim - bias.ndim
+    db = jnp.sum(g, axis=tuple(range(lead)), dtype=jnp.float32)
+    inner = tuple(i for i, d in enumerate(bias.shape) if d == 1 and db.shape[i] != 1)
+    if inner:
+        db = jnp.sum(db, axis=inner, keepdims=True)
+    return g, db.astype(bias.dtype)
+
+
+_add_bias_mixed.defvjp(_add_bias_mixed_fwd, _add_bias_mixed_bwd)
+
+
 def gelu(x: jax.Array, approximate: bool) -> jax.Array:
     return jax.nn.gelu(x, approximate=True) if approximate else gelu_exact(x)
 
@@ -222,7 +257,7 @@ class Linear(nnx.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         y = dense(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
         if self.bias is not None:
-            y = y + self.bias[...].astype(self.dtype)
+            y = add_bias(y, self.bias[...])
         return y
 
 
@@ -400,14 +435,14 @@ class Attention(nnx.Module):
         """Self-attention over x `[b s d]`; with `queries`, the outputs of the first `queries` tokens only (keys
         and values from all s), the same numbers as the full output's leading rows."""
         dt = self.dtype
-        kernel, bias = self.qkv_kernel[...].astype(dt), self.qkv_bias[...].astype(dt)
+        kernel, bias = self.qkv_kernel[...].astype(dt), self.qkv_bias[...]
         x = x.astype(dt)
         if queries is None:
-            qkv = dense(x, kernel) + bias  # [b s 3 n h]
+            qkv = add_bias(dense(x, kernel), bias)  # [b s 3 n h]
             q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
         else:
-            q = dense(x[:, :queries], kernel[:, 0]) + bias[0]
-            kv = dense(x, kernel[:, 1:]) + bias[1:]
+            q = add_bias(dense(x[:, :queries], kernel[:, 0]), bias[0])
+            kv = add_bias(dense(x, kernel[:, 1:]), bias[1:])
             k, v = kv[:, :, 0], kv[:, :, 1]
         o = dot_product_attention(
             q,
@@ -418,7 +453,7 @@ class Attention(nnx.Module):
             rng=rng,
             full_queries=None if queries is None else x.shape[1],
         )
-        return dense(o, self.out_kernel[...].astype(dt), 2) + self.out_bias[...].astype(dt)
+        return add_bias(dense(o, self.out_kernel[...].astype(dt), 2), self.out_bias[...])
 
 
 class Mlp(nnx.Module):

@@ -105,7 +105,7 @@ class Encoder(text_tower.JointTextEncoder):
         p = self.patch_size
         x = images.reshape(b * v, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5)
         x = x.reshape(b * v, (h // p) * (w // p), p * p * c)
-        x = self.patch_embed(x) + self.patch_pos[...].astype(self.dtype)
+        x = layers.add_bias(self.patch_embed(x), self.patch_pos[...])
         x = self.vision_norm(self.vision(x, train=train, rng=rng))
         x = jnp.concatenate([x.mean(axis=1, keepdims=True), x], axis=1)
         x = self.image_proj_norm(self.image_proj(x))

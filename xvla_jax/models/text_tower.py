@@ -43,7 +43,7 @@ class JointTextEncoder(nnx.Module):
     def encode_joint(self, image_tokens: jax.Array, text_ids: jax.Array, *, train: bool, rng) -> jax.Array:
         """Main-view tokens `[b n d]` + text ids `[b l]` → `[b n+l d]` VL tokens."""
         txt = jnp.take(self.token_embed[...], text_ids, axis=0).astype(self.dtype)
-        x = jnp.concatenate([image_tokens, txt], axis=1) + self.text_pos[...].astype(self.dtype)
+        x = layers.add_bias(jnp.concatenate([image_tokens, txt], axis=1), self.text_pos[...])
         return self.text_norm(x if self.text is None else self.text(x, train=train, rng=rng))
 
     def encode_aux(self, aux_images, aux_mask, *, train: bool = False, rng=None) -> jax.Array:

@@ -76,7 +76,7 @@ class SoftPromptedTransformer(nnx.Module):
                 f"sequence of {seq} action+VL+aux tokens exceeds transformer.max_len_seq="
                 f"{cfg.max_len_seq} (positional table); raise max_len_seq or use fewer views/text"
             )
-        x = x + self.pos_emb[:seq].astype(self.dtype)
+        x = layers.add_bias(x, self.pos_emb[:seq])
         x = jnp.concatenate([x, self.soft_prompts(domain_id).astype(self.dtype)], axis=1)
         x = layers.constrain(x, act)
         # Only the action tokens' outputs are used: the last block computes just those where it runs unrolled.

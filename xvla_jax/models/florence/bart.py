@@ -72,7 +72,7 @@ class BartEncoder(nnx.Module):
         if s > self.max_positions:
             raise ValueError(f"BART encoder input of {s} tokens exceeds max_position_embeddings={self.max_positions}")
         r1, r2 = layers.split_rng(rng, 2)
-        pos = self.embed_positions[POSITION_OFFSET : POSITION_OFFSET + s].astype(self.dtype)
-        x = self.layernorm_embedding(inputs_embeds.astype(self.dtype) + pos)
+        pos = self.embed_positions[POSITION_OFFSET : POSITION_OFFSET + s]
+        x = self.layernorm_embedding(layers.add_bias(inputs_embeds.astype(self.dtype), pos))
         x = layers.dropout(x, self.dropout, train=train, rng=r1)
         return self.layers(x, train=train, rng=r2)

@@ -166,7 +166,7 @@ class Conv(nnx.Module):
             y = dense_conv(x, kernel, self.stride, p)
         else:
             y = _lax_conv(x, kernel, self.stride, p, groups=self.groups)
-        return y + self.bias[...].astype(self.dtype)
+        return layers.add_bias(y, self.bias[...])
 
 
 class ConvEmbed(nnx.Module):
@@ -208,7 +208,7 @@ class WindowAttention(nnx.Module):
             return o.reshape(b, h // ws, w // ws, ws, ws, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, h, w, c)
         qkv = layers.dense(x.astype(dt), a.qkv_kernel[...].astype(dt))  # [b x y 3 n k]
         qkv = jnp.pad(qkv, ((0, 0), (0, -h % ws), (0, -w % ws), (0, 0), (0, 0), (0, 0)))
-        qkv = qkv + a.qkv_bias[...].astype(dt)
+        qkv = layers.add_bias(qkv, a.qkv_bias[...])
         hp, wp, n, hd = qkv.shape[1], qkv.shape[2], qkv.shape[4], qkv.shape[5]
         win = qkv.reshape(b, hp // ws, ws, wp // ws, ws, 3, n, hd).transpose(0, 1, 3, 2, 4, 5, 6, 7)
         win = win.reshape(-1, ws * ws, 3, n, hd)
@@ -217,7 +217,7 @@ class WindowAttention(nnx.Module):
         )  # [windows, ws*ws, n, hd]
         o = o.reshape(b, hp // ws, wp // ws, ws, ws, n, hd).transpose(0, 1, 3, 2, 4, 5, 6).reshape(b, hp, wp, n, hd)
         o = o[:, :h, :w]
-        return layers.dense(o, a.out_kernel[...].astype(dt), 2) + a.out_bias[...].astype(dt)
+        return layers.add_bias(layers.dense(o, a.out_kernel[...].astype(dt), 2), a.out_bias[...])
 
 
 class ChannelAttention(nnx.Module):
@@ -237,12 +237,12 @@ class ChannelAttention(nnx.Module):
         n = h * w
         dt = self.dtype
         x = x.reshape(b, n, c).astype(dt)
-        qkv = layers.dense(x, self.qkv_kernel[...].astype(dt)) + self.qkv_bias[...].astype(dt)  # [b s 3 g k]
+        qkv = layers.add_bias(layers.dense(x, self.qkv_kernel[...].astype(dt)), self.qkv_bias[...])  # [b s 3 g k]
         q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]  # [b n g k]
         logits = jnp.einsum("bsgi,bsgj->bgij", q * (float(n) ** -0.5), k).astype(jnp.float32)
         probs = jax.nn.softmax(logits, axis=-1).astype(dt)
         o = jnp.einsum("bgij,bsgj->bsgi", probs, v)
-        y = layers.dense(o, self.out_kernel[...].astype(dt), 2) + self.out_bias[...].astype(dt)
+        y = layers.add_bias(layers.dense(o, self.out_kernel[...].astype(dt), 2), self.out_bias[...])
         return y.reshape(b, h, w, c)
 
 
