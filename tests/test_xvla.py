@@ -1,4 +1,5 @@
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -236,6 +237,33 @@ def test_bfloat16_compute_keeps_float32_params_and_close_losses():
     l16, _ = _loss(m16, jax.random.key(0), b, train=False)
     assert l16.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(l16), np.asarray(l32), rtol=0.05)
+
+
+def _bf16_reductions(jaxpr) -> list[tuple[tuple[int, ...], int]]:
+    """(input shape, terms per output element) of every reduction of bf16 values in a jaxpr, nested ones too."""
+    found = []
+    for e in jaxpr.eqns:
+        if e.primitive.name.startswith("reduce_") and e.invars[0].aval.dtype == jnp.bfloat16:
+            shape = e.invars[0].aval.shape
+            found.append((shape, math.prod(shape) // max(1, math.prod(e.outvars[0].aval.shape))))
+        for p in e.params.values():
+            sub = getattr(p, "jaxpr", p)
+            if hasattr(sub, "eqns"):
+                found += _bf16_reductions(sub)
+    return found
+
+
+def test_bfloat16_gradients_sum_nothing_large_in_bfloat16():
+    # Every bias and position table is added through `layers.add_bias`, whose gradient is summed in float32.
+    # Autodiff of `y + b.astype(bf16)` sums over every token in bf16 (172 such sums here, up to 6272 terms each;
+    # at shape a up to 37 % off the fp32 gradients); PyTorch's bf16 sums accumulate in float32.
+    enc = dict(kind="florence2", size="tiny", window_size=7)
+    cfg = config.variant("tiny", encoder=enc, image_size=224, text_len=8, num_views=1, dtype="bfloat16")
+    graphdef, params = nnx.split(xvla.abstract(cfg), nnx.Param)
+    b = fake_data.make_batch(cfg, 2)
+    loss = lambda p: jnp.mean(_loss(nnx.merge(graphdef, p), jax.random.key(0), b, train=True)[0])
+    sums = _bf16_reductions(jax.make_jaxpr(jax.grad(loss))(params).jaxpr)
+    assert all(terms <= 2 for _, terms in sums), sorted(sums, key=lambda s: -s[1])[:5]  # batch-2 sums at most
 
 
 def test_patch_text_unknown_size_names_the_field_and_the_known_sizes():
