@@ -3,6 +3,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import model_fixtures
 import numpy as np
 import optax
 import pytest
@@ -253,12 +254,18 @@ def _bf16_reductions(jaxpr) -> list[tuple[tuple[int, ...], int]]:
     return found
 
 
-def test_bfloat16_gradients_sum_nothing_large_in_bfloat16():
+@pytest.mark.parametrize("encoder", ["florence2", "conv_text", "patch_text"])
+def test_bfloat16_gradients_sum_nothing_large_in_bfloat16(encoder):
     # Every bias and position table is added through `layers.add_bias`, whose gradient is summed in float32.
-    # Autodiff of `y + b.astype(bf16)` sums over every token in bf16 (172 such sums here, up to 6272 terms each;
-    # at shape a up to 37 % off the fp32 gradients); PyTorch's bf16 sums accumulate in float32.
-    enc = dict(kind="florence2", size="tiny", window_size=7)
-    cfg = config.variant("tiny", encoder=enc, image_size=224, text_len=8, num_views=1, dtype="bfloat16")
+    # Autodiff of `y + b.astype(bf16)` sums over every token in bf16 (172 such sums in the Florence-2 case, up to
+    # 6272 terms each; at shape a up to 37 % off the fp32 gradients); PyTorch's bf16 sums accumulate in float32.
+    if encoder == "florence2":
+        enc = dict(kind="florence2", size="tiny", window_size=7)
+        cfg = config.variant("tiny", encoder=enc, image_size=224, text_len=8, num_views=1, dtype="bfloat16")
+    elif encoder == "conv_text":
+        cfg = model_fixtures.tiny_conv_config(image_size=64, num_views=2, dtype="bfloat16")
+    else:
+        cfg = config.variant("tiny", num_views=2, dtype="bfloat16")
     graphdef, params = nnx.split(xvla.abstract(cfg), nnx.Param)
     b = fake_data.make_batch(cfg, 2)
     loss = lambda p: jnp.mean(_loss(nnx.merge(graphdef, p), jax.random.key(0), b, train=True)[0])
