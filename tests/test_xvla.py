@@ -248,9 +248,10 @@ def _bf16_reductions(jaxpr) -> list[tuple[tuple[int, ...], int]]:
             shape = e.invars[0].aval.shape
             found.append((shape, math.prod(shape) // max(1, math.prod(e.outvars[0].aval.shape))))
         for p in e.params.values():
-            sub = getattr(p, "jaxpr", p)
-            if hasattr(sub, "eqns"):
-                found += _bf16_reductions(sub)
+            for sub in p if isinstance(p, (tuple, list)) else (p,):  # cond branches come as a tuple
+                sub = getattr(sub, "jaxpr", sub)
+                if hasattr(sub, "eqns"):
+                    found += _bf16_reductions(sub)
     return found
 
 

@@ -75,8 +75,7 @@ def fake_cpu_device_count(env=None) -> int:
     `jax.config.update` once jax is imported, or by `JAX_NUM_CPU_DEVICES`) when it is set (≥ 0), else the last
     `--xla_force_host_platform_device_count=N` of `XLA_FLAGS`, else 1."""
     env = os.environ if env is None else env
-    jax = sys.modules.get("jax")
-    configured = getattr(getattr(jax, "config", None), "jax_num_cpu_devices", -1) if jax is not None else -1
+    configured = getattr(getattr(sys.modules.get("jax"), "config", None), "jax_num_cpu_devices", -1)
     if configured < 0 and env.get("JAX_NUM_CPU_DEVICES", "").strip():
         try:
             configured = int(env["JAX_NUM_CPU_DEVICES"])
