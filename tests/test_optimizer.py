@@ -9,6 +9,7 @@ import optax
 import pytest
 from training_fixtures import make_setup, micro_config
 
+from xvla_jax import sharding
 from xvla_jax.training import fake_data, optimizer, schedule, state, step
 
 
@@ -153,3 +154,68 @@ def test_clip_scales_by_torch_clip_grad_norm_coefficient(scale):
         np.testing.assert_allclose(clipped[k], grads[k] * coef, rtol=1e-6)
     total = np.sqrt(sum(np.sum(np.asarray(v, np.float64) ** 2) for v in clipped.values()))
     assert total <= 1.0 + 1e-6 and (scale < 1 or abs(total - 1.0) < 1e-5)
+
+
+def _norm_tree():
+    rng = np.random.default_rng(0)
+    return {
+        "big": rng.normal(size=(64, 1100)).astype(np.float32),  # 275 KB: over the threshold, alone
+        "bias": rng.normal(size=16).astype(np.float32),
+        "scale": rng.normal(size=(8, 4)).astype(jnp.bfloat16),
+        "table": rng.normal(size=(8, 8)).astype(np.float32),  # small but sharded below
+    }
+
+
+def _reductions(jaxpr) -> tuple[int, list[int]]:
+    eqns = jaxpr.jaxpr.eqns
+    sums = sum(e.primitive.name == "reduce_sum" for e in eqns)
+    concats = [len(e.invars) for e in eqns if e.primitive.name == "concatenate"]
+    return sums, concats
+
+
+def test_global_norm_sums_the_small_replicated_leaves_in_one_pass():
+    """Equal to the float64 norm either way; with shardings, the small replicated leaves are one concatenated sum
+    (a sharded one and a large one are summed alone), without them every leaf is its own sum (optax's form)."""
+    tree = _norm_tree()
+    want = np.sqrt(sum(np.sum(np.asarray(x, np.float64) ** 2) for x in tree.values()))
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:8]).reshape(8), ("fsdp",))
+    rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    shardings = {
+        "big": jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("fsdp")),
+        "bias": rep,
+        "scale": rep,
+        "table": jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("fsdp")),
+    }
+    placed = jax.device_put(tree, shardings)
+    with_sh = jax.jit(lambda t: optimizer.global_norm(t, shardings))
+    without = jax.jit(optimizer.global_norm)
+    np.testing.assert_allclose(float(with_sh(placed)), want, rtol=1e-6)
+    np.testing.assert_allclose(float(without(placed)), want, rtol=1e-6)
+    np.testing.assert_allclose(float(optax.tree.norm(tree)), want, rtol=1e-6)
+    assert _reductions(jax.make_jaxpr(lambda t: optimizer.global_norm(t, shardings))(placed)) == (3, [2])
+    assert _reductions(jax.make_jaxpr(optimizer.global_norm)(placed)) == (4, [])
+
+
+def _collectives(s) -> dict[str, int]:
+    import re
+
+    txt = step.compile_train_step(s, 8).as_text()
+    op = r"(all-gather|all-reduce|reduce-scatter|all-to-all|collective-permute)"
+    kinds = re.findall(rf"^\s*(?:ROOT )?%\S+ = .*? {op}(?:-start)?\(", txt, re.M)
+    return {k: kinds.count(k) for k in set(kinds)}
+
+
+def test_the_one_pass_norm_adds_no_collectives_to_a_sharded_step(monkeypatch):
+    """On data 2 × fsdp 2 × tensor 2, leaves under 4 KB replicated and the others sharded, the train step with the
+    one-pass norms runs no more collectives than with every leaf summed alone. Left to choose the concatenated
+    leaves' shardings, GSPMD re-sharded the gradients: 70 → 321 collectives here, 104 → 878 all-gathers at
+    shape a."""
+    s = make_setup(micro_config(), (2, 2, 2), min_bytes=4096)
+    ours = _collectives(s)
+    per_leaf = optimizer.global_norm
+    monkeypatch.setattr(optimizer, "global_norm", lambda tree, shardings=None, **kw: per_leaf(tree, **kw))
+    monkeypatch.setattr(step, "train_step", lambda *a, _f=step.train_step, **k: _f(*a, **k))  # a fresh trace
+    alone = _collectives(s)
+    assert sum(alone.values()) > 0
+    for kind, n in ours.items():
+        assert n <= alone.get(kind, 0), (kind, ours, alone)

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import optax
 
 from xvla_jax import pytree
+from xvla_jax import sharding as _sharding
 from xvla_jax.models import domain as _domain
 from xvla_jax.training import schedule as _schedule
 
@@ -80,6 +81,31 @@ def scale_by_group_lr(
     return optax.GradientTransformationExtraArgs(init, update)
 
 
+def global_norm(tree: Any, shardings: Any = None, *, small_bytes: int = _sharding.DEFAULT_MIN_BYTES) -> jax.Array:
+    """‖tree‖₂ in float32. With `shardings` (a tree of `NamedSharding` like `tree`), the leaves under `small_bytes`
+    that are replicated are summed as one concatenated vector and the others one by one; without, every leaf
+    alone (as `optax.tree.norm`).
+
+    On XLA:CPU a sum of squares is two or three kernels per leaf (a reduce-window tree, then a reduce): the train
+    step's two norms were ~700 of shape a's 2882 kernels, for 189 leaves of which 160 are biases, norm scales and
+    small tables (1.8 MB in all). Concatenating only the small ones keeps the copy negligible at any model size (the
+    whole tree would be written out once more: 3.5 GB at 0.9B). Only replicated leaves, each pinned to its
+    sharding: a concatenation of sharded ones, or one whose sharding GSPMD is left to choose, makes it re-shard
+    the gradients (878 all-gathers instead of 104 at shape a on data 2 × fsdp 2 × tensor 2).
+    """
+    leaves, treedef = jax.tree.flatten(tree)
+    shards = [None] * len(leaves) if shardings is None else treedef.flatten_up_to(shardings)
+    small, parts = [], []
+    for x, sh in zip(leaves, shards, strict=True):
+        if sh is not None and sh.is_fully_replicated and x.size * x.dtype.itemsize < small_bytes:
+            small.append(jax.lax.with_sharding_constraint(x, sh).astype(jnp.float32).ravel())
+        else:
+            parts.append(jnp.sum(jnp.square(x.astype(jnp.float32))))
+    if small:
+        parts.append(jnp.sum(jnp.square(jnp.concatenate(small))))
+    return jnp.sqrt(sum(parts, jnp.zeros((), jnp.float32)))
+
+
 def clip_by_global_norm(max_norm: float) -> optax.GradientTransformationExtraArgs:
     """torch `clip_grad_norm_(params, max_norm)`, which X-VLA calls: g ← g · min(1, max_norm / (‖g‖ + 1e-6)).
 
@@ -90,7 +116,7 @@ def clip_by_global_norm(max_norm: float) -> optax.GradientTransformationExtraArg
 
     def update(updates, state, params=None, *, grad_norm=None, **extra_args):
         del params, extra_args
-        norm = optax.tree.norm(updates) if grad_norm is None else grad_norm  # the train step passes its metric's
+        norm = global_norm(updates) if grad_norm is None else grad_norm  # the train step passes its metric's
         coef = jnp.minimum(1.0, max_norm / (norm + 1e-6))
         return jax.tree.map(lambda g: g * coef.astype(g.dtype), updates), state
 

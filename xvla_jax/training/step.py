@@ -21,6 +21,7 @@ from xvla_jax import batch as _batch
 from xvla_jax import sharding as _sharding
 from xvla_jax import xla_compile
 from xvla_jax.training import ema as _ema
+from xvla_jax.training import optimizer as _optimizer
 from xvla_jax.training import schedule as _schedule
 from xvla_jax.training import state as _state
 
@@ -30,6 +31,7 @@ def train_step(
     tx: optax.GradientTransformation,
     sched: _schedule.ScheduleConfig,
     assemble,
+    param_shardings: Any,
     state: _state.TrainState,
     batch: _batch.Batch,
     total_steps: jax.Array,
@@ -37,7 +39,8 @@ def train_step(
     ema_decay: float = 0.0,
 ) -> tuple[_state.TrainState, dict[str, jax.Array]]:
     """One optimizer update on the batch-mean flow-matching loss (+ the EMA update when `ema_decay` > 0), at the
-    LR of `sched` over `total_steps` steps (int32 scalar); metrics are replicated scalars."""
+    LR of `sched` over `total_steps` steps (int32 scalar); metrics are replicated scalars. `param_shardings`
+    (those of `state.params`) lets the two global norms sum the small replicated leaves in one pass."""
     rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
 
     def loss_fn(params):
@@ -46,10 +49,15 @@ def train_step(
         return jnp.mean(loss), {k: jnp.mean(v) for k, v in parts.items()}
 
     (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-    grad_norm = optax.tree.norm(grads)  # a metric and the clip's: traced once
+    grad_norm = _optimizer.global_norm(grads, param_shardings)  # a metric and the clip's: traced once
     updates, opt_state = tx.update(grads, state.opt_state, state.params, total_steps=total_steps, grad_norm=grad_norm)
     params = optax.apply_updates(state.params, updates)
-    metrics = {"loss": loss, **parts, "grad_norm": grad_norm, "param_norm": optax.tree.norm(params)}
+    metrics = {
+        "loss": loss,
+        **parts,
+        "grad_norm": grad_norm,
+        "param_norm": _optimizer.global_norm(params, param_shardings),
+    }
     for g, lr in _schedule.group_lrs(state.step, sched, total_steps).items():
         metrics[f"lr/{g}"] = lr
     new = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
@@ -90,7 +98,9 @@ def total_steps_input(s: _state.Setup, total_steps: int | None = None) -> jax.Ar
 
 def jit_train_step(s: _state.Setup, batch_size: int):
     """`jax.jit` of the train step with pinned in/out shardings and the state donated (not yet traced)."""
-    fn = functools.partial(train_step, s.graphdef, s.tx, s.schedule, s.assemble, ema_decay=s.ema_decay)
+    fn = functools.partial(
+        train_step, s.graphdef, s.tx, s.schedule, s.assemble, s.shardings.params, ema_decay=s.ema_decay
+    )
     rep = _sharding.replicated(s.mesh)
     bsh = jax.tree.map(lambda x: x.sharding, abstract_batch(s, batch_size))
     return jax.jit(fn, in_shardings=(s.shardings, bsh, rep), out_shardings=(s.shardings, rep), donate_argnums=0)
