@@ -58,7 +58,7 @@ def host_batch(cfg, batch: int, seed: int = 0):
 
     b = fake_data.make_batch(cfg, batch, seed, 0, num_domains=cfg.transformer.num_domains)
     rng = np.random.default_rng(seed)
-    vocab = int(cfg.encoder.get("vocab_size", 51289))
+    vocab = fake_data.vocab_size(cfg) or 100  # the token embedding's rows: a larger id would embed as NaN
     text = rng.integers(0, vocab, b.observation.text_ids.shape).astype(np.int32)
     actions = b.actions.copy()
     if cfg.action_mode == "ee6d":

@@ -6,6 +6,9 @@ import base64
 import concurrent.futures
 import io
 import json
+import os
+import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -287,7 +290,12 @@ def test_concurrent_requests_are_serialized(server, tiny_policy, monkeypatch):
 
 def test_serve_cli_writes_the_info_file_and_batches_by_default(tiny_ckpt, tmp_path, monkeypatch, capsys):
     calls = []
-    monkeypatch.setattr(_server, "serve", lambda app, host, port, log_level: calls.append((app, host, port)))
+
+    def fake_serve(app, sock, log_level, on_listening):
+        calls.append((app, sock.getsockname()[1]))
+        on_listening(*sock.getsockname()[:2])
+
+    monkeypatch.setattr(_server, "serve", fake_serve)
     info = tmp_path / "info" / "info.json"
     assert (
         serve.main(
@@ -295,7 +303,7 @@ def test_serve_cli_writes_the_info_file_and_batches_by_default(tiny_ckpt, tmp_pa
                 "--checkpoint",
                 tiny_ckpt[0],
                 "--port",
-                "8123",
+                "0",
                 "--warmup-steps",
                 "--info-file",
                 str(info),
@@ -307,10 +315,9 @@ def test_serve_cli_writes_the_info_file_and_batches_by_default(tiny_ckpt, tmp_pa
         )
         == 0
     )
-    ((app, host, port),) = calls
+    ((app, port),) = calls
     assert app.state.batcher.policy.sampler.noise_scale == 0.5
-    assert (host, port) == ("127.0.0.1", 8123)
-    assert json.loads(info.read_text()) == {"host": "127.0.0.1", "port": 8123}
+    assert port > 0 and json.loads(info.read_text()) == {"host": "127.0.0.1", "port": port}
     assert {r.path for r in app.routes} >= {"/act", "/health", "/metadata"}
     # Batching is on by default (max batch 16), says so at start-up, and the batcher is closed when serving ends.
     assert app.state.batcher.config == _batching.BatchConfig(window_ms=5.0, max_batch=16, hold_ms=25.0)
@@ -346,3 +353,49 @@ def test_server_without_the_serve_extra_names_the_extra():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120).stdout
     assert "needs the 'serve' extra" in out and "pip install -e '.[serve]'" in out
+
+
+def test_a_taken_port_fails_before_the_model_loads(tiny_ckpt, capsys):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(SystemExit) as e:
+            serve.main(["--checkpoint", "/nonexistent/ckpt", "--port", str(port)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert f"cannot listen on 127.0.0.1:{port}" in err and "ckpt" not in err
+
+
+@pytest.mark.slow
+def test_the_serve_command_answers_over_http_and_stops_on_sigint(tiny_ckpt, tmp_path):
+    """`python -m xvla_jax.serve` as users run it: the info file appears once the port accepts connections and
+    names the port picked (`--port 0`), `/health` and `/act` answer on kept-alive connections, SIGINT exits 0."""
+    info = tmp_path / "info.json"
+    cmd = [sys.executable, "-m", "xvla_jax.serve", "--checkpoint", tiny_ckpt[0], "--port", "0"]
+    cmd += ["--info-file", str(info), "--max-batch", "2", "--warmup-steps", "10", "--log-level", "warning"]
+    env = dict(os.environ, XVLA_JAX_MALLOC="system")
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 240
+        while not info.exists():
+            assert proc.poll() is None, proc.stderr.read()
+            assert time.monotonic() < deadline, "no info file after 240 s"
+            time.sleep(0.2)
+        where = json.loads(info.read_text())
+        assert where["host"] == "127.0.0.1" and where["port"] > 0
+        c = _client.Client(where["host"], where["port"])
+        assert c.health()["status"] == "ok"
+        actions, _ = c.post_act(libero_query(libero_obs(0), "open the top drawer"))
+        again, _ = c.post_act(libero_query(libero_obs(1), "open the top drawer"))
+        assert actions.shape == again.shape == (30, 20) and np.all(np.isfinite(actions))
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            code = proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise
+    err = proc.stderr.read()
+    assert code == 0, err
+    assert f"listening on http://127.0.0.1:{where['port']}" in err

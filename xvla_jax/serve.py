@@ -1,8 +1,9 @@
 """Action server entry point: `python -m xvla_jax.serve --checkpoint DIR [--host 127.0.0.1] [--port 8010]`.
 
 Serves `POST /act` (the original X-VLA protocol), `GET /health`, `GET /metadata`; see `serving/server.py`.
-`--info-file PATH` writes `{"host", "port"}` once the model is compiled, like the original `deploy.py`'s
-`info.json` that the LIBERO/Calvin clients wait for with `--connection_info`.
+`--info-file PATH` writes `{"host", "port"}` once the model is compiled and the port accepts connections, like the
+original `deploy.py`'s `info.json` that the LIBERO/Calvin clients wait for with `--connection_info`; `--port 0`
+picks a free port and the file names it. A port already taken fails at start-up, before the model is loaded.
 
 Requests are batched dynamically by default (`serving/batching.py`): concurrent requests arriving within
 `--batch-window-ms` of each other, up to `--max-batch`, share one call of the compiled sampler (batch sizes 1, 2,
@@ -32,7 +33,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--checkpoint", required=True, help="workdir (with checkpoints/), or checkpoints/<step>")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: latest)")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; 0.0.0.0 exposes it)")
-    p.add_argument("--port", type=int, default=8010)
+    p.add_argument("--port", type=int, default=8010, help="TCP port (0: a free one, named in --info-file)")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default=None, help="compute dtype (default: as trained)")
     p.add_argument("--tokenizer", default=None, help="tokenizer path overriding the checkpoint's")
     p.add_argument("--seed", type=int, default=0, help="seed of the sampling noise stream")
@@ -108,26 +109,37 @@ def main(argv=None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    pol = load_policy(
-        args.checkpoint,
-        args.step,
-        dtype=args.dtype,
-        tokenizer=args.tokenizer,
-        seed=args.seed,
-        noise_scale=args.noise_scale,
-    )
-    limits = _server.Limits(max_steps=args.max_steps)
-    batching = batch_config(args)
-    print(f"xvla_jax.serve: {describe_batching(batching)}", file=sys.stderr, flush=True)
-    app = _server.create_app(
-        pol, limits=limits, encoded_bgr=args.encoded_bgr, warmup_steps=tuple(args.warmup_steps), batching=batching
-    )
-    if args.info_file:
-        os.makedirs(os.path.dirname(os.path.abspath(args.info_file)), exist_ok=True)
-        with open(args.info_file, "w") as f:
-            json.dump({"host": args.host, "port": args.port}, f)
+    sock = _server.bind_socket(args.host, args.port)  # a taken port fails now, not after the compiles
     try:
-        _server.serve(app, args.host, args.port, log_level=args.log_level.lower())
+        pol = load_policy(
+            args.checkpoint,
+            args.step,
+            dtype=args.dtype,
+            tokenizer=args.tokenizer,
+            seed=args.seed,
+            noise_scale=args.noise_scale,
+        )
+        limits = _server.Limits(max_steps=args.max_steps)
+        batching = batch_config(args)
+        print(f"xvla_jax.serve: {describe_batching(batching)}", file=sys.stderr, flush=True)
+        app = _server.create_app(
+            pol, limits=limits, encoded_bgr=args.encoded_bgr, warmup_steps=tuple(args.warmup_steps), batching=batching
+        )
+    except BaseException:
+        sock.close()
+        raise
+
+    def write_info(host: str, port: int) -> None:
+        print(f"xvla_jax.serve: listening on http://{args.host}:{port}", file=sys.stderr, flush=True)
+        if args.info_file:  # written once connections are accepted, with the port bound (--port 0 picks one)
+            os.makedirs(os.path.dirname(os.path.abspath(args.info_file)), exist_ok=True)
+            tmp = f"{args.info_file}.tmp"
+            with open(tmp, "w") as f:
+                json.dump({"host": args.host, "port": port}, f)
+            os.replace(tmp, args.info_file)  # a client polling for the file never reads half of it
+
+    try:
+        _server.serve(app, sock, log_level=args.log_level.lower(), on_listening=write_info)
     finally:
         if app.state.batcher is not None:
             app.state.batcher.close()

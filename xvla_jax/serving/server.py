@@ -33,7 +33,7 @@ import logging
 import socket
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any, Self
 
 import numpy as np
@@ -356,11 +356,43 @@ async def _read_body(request: Request, limits: Limits) -> bytes:
     return b"".join(chunks)
 
 
-def serve(app: FastAPI, host: str = "127.0.0.1", port: int = 8010, log_level: str = "info") -> None:
-    """Run the app in the foreground (blocks until interrupted)."""
+def bind_socket(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to `(host, port)`, not yet listening (connections are refused until `serve` runs), so a
+    taken port fails before a model is loaded and compiled; port 0 picks a free one (`getsockname()`)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    # IPPROTO_TCP named: asyncio sets TCP_NODELAY on accepted connections only then (proto 0 is skipped), and
+    # without it a kept-alive client waits for a 40-ms delayed ACK between a response's headers and body
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        raise ValueError(f"cannot listen on {host}:{port}: {e.strerror} (another server there? choose --port)") from e
+    return sock
+
+
+def serve(
+    app: FastAPI,
+    sock: socket.socket,
+    log_level: str = "info",
+    on_listening: Callable[[str, int], None] | None = None,
+) -> None:
+    """Run the app on the bound `sock` in the foreground until SIGINT/SIGTERM. `on_listening(host, port)` runs
+    once the socket accepts connections (they queue until the event loop serves them), with the port bound."""
     import uvicorn
 
-    uvicorn.run(app, host=host, port=port, log_level=log_level)
+    host, port = sock.getsockname()[:2]
+    sock.listen(2048)  # uvicorn's default backlog
+    if on_listening is not None:
+        on_listening(host, port)
+    server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level=log_level))
+    try:
+        server.run(sockets=[sock])
+    except KeyboardInterrupt:  # a second Ctrl-C while shutting down
+        pass
+    finally:
+        sock.close()
 
 
 class BackgroundServer:
@@ -377,11 +409,7 @@ class BackgroundServer:
     ):
         import uvicorn
 
-        # IPPROTO_TCP named: asyncio sets TCP_NODELAY on accepted connections only then (proto 0 is skipped), and
-        # without it a kept-alive client waits for a 40-ms delayed ACK between a response's headers and body
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self._sock.bind((host, port))  # bound here, so the port is known and cannot be taken in between
+        self._sock = bind_socket(host, port)  # bound here, so the port is known and cannot be taken in between
         self.host, self.port = self._sock.getsockname()[:2]
         self._server = uvicorn.Server(uvicorn.Config(app, log_level=log_level, lifespan="off"))
         self._thread = threading.Thread(target=self._run, name=f"xvla-server-{self.port}", daemon=True)
