@@ -205,6 +205,7 @@ def _collectives(s) -> dict[str, int]:
     return {k: kinds.count(k) for k in set(kinds)}
 
 
+@pytest.mark.slow  # two compiles on 8 devices
 def test_the_one_pass_norm_adds_no_collectives_to_a_sharded_step(monkeypatch):
     """On data 2 × fsdp 2 × tensor 2, leaves under 4 KB replicated and the others sharded, the train step with the
     one-pass norms runs no more collectives than with every leaf summed alone. Left to choose the concatenated
