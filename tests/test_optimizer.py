@@ -9,7 +9,6 @@ import optax
 import pytest
 from training_fixtures import make_setup, micro_config
 
-from xvla_jax import sharding
 from xvla_jax.training import fake_data, optimizer, schedule, state, step
 
 
