@@ -292,11 +292,14 @@ def test_serve_cli_writes_the_info_file_and_batches_by_default(tiny_ckpt, tmp_pa
     calls = []
 
     def fake_serve(app, sock, log_level, on_listening):
+        assert not info.exists(), "a stale info file was left while the model loaded"
         calls.append((app, sock.getsockname()[1]))
         on_listening(*sock.getsockname()[:2])
 
     monkeypatch.setattr(_server, "serve", fake_serve)
     info = tmp_path / "info" / "info.json"
+    info.parent.mkdir()
+    info.write_text('{"host": "127.0.0.1", "port": 1}')  # a previous run's
     assert (
         serve.main(
             [

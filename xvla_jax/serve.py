@@ -3,7 +3,8 @@
 Serves `POST /act` (the original X-VLA protocol), `GET /health`, `GET /metadata`; see `serving/server.py`.
 `--info-file PATH` writes `{"host", "port"}` once the model is compiled and the port accepts connections, like the
 original `deploy.py`'s `info.json` that the LIBERO/Calvin clients wait for with `--connection_info`; `--port 0`
-picks a free port and the file names it. A port already taken fails at start-up, before the model is loaded.
+picks a free port and the file names it; a previous run's file is removed at start-up. A port already taken fails at
+start-up, before the model is loaded.
 
 Requests are batched dynamically by default (`serving/batching.py`): concurrent requests arriving within
 `--batch-window-ms` of each other, up to `--max-batch`, share one call of the compiled sampler (batch sizes 1, 2,
@@ -110,6 +111,8 @@ def main(argv=None) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     sock = _server.bind_socket(args.host, args.port)  # a taken port fails now, not after the compiles
+    if args.info_file and os.path.exists(args.info_file):
+        os.remove(args.info_file)  # a previous run's file would send clients to its port while this one compiles
     try:
         pol = load_policy(
             args.checkpoint,
