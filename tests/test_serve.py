@@ -370,6 +370,20 @@ def test_a_taken_port_fails_before_the_model_loads(tiny_ckpt, capsys):
     assert f"cannot listen on 127.0.0.1:{port}" in err and "ckpt" not in err
 
 
+def test_a_taken_ipv6_port_is_named_with_brackets():
+    if not socket.has_ipv6:
+        pytest.skip("no IPv6 in this Python")
+    with socket.socket(socket.AF_INET6) as taken:
+        try:
+            taken.bind(("::1", 0))
+        except OSError as e:
+            pytest.skip(f"no IPv6 loopback here: {e}")
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(ValueError, match=rf"cannot listen on \[::1\]:{port}: "):
+            _server.bind_socket("::1", port)
+
+
 @pytest.mark.slow
 def test_the_serve_command_answers_over_http_and_stops_on_sigint(tiny_ckpt, tmp_path):
     """`python -m xvla_jax.serve` as users run it: the info file appears once the port accepts connections and

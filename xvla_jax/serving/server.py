@@ -368,7 +368,8 @@ def bind_socket(host: str, port: int) -> socket.socket:
         sock.bind((host, port))
     except OSError as e:
         sock.close()
-        raise ValueError(f"cannot listen on {host}:{port}: {e.strerror} (another server there? choose --port)") from e
+        where = f"[{host}]:{port}" if family == socket.AF_INET6 else f"{host}:{port}"  # as a URL writes it
+        raise ValueError(f"cannot listen on {where}: {e.strerror} (another server there? choose --port)") from e
     return sock
 
 
