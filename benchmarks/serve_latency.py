@@ -13,7 +13,10 @@ decode (JSON + base64 + image arrays), preprocess (resize to the model's image s
 `--sweep` runs a concurrency sweep instead: for each client count, that many client processes (each with its body
 JSON-encoded once) send `--requests-per-client` requests back to back (a closed loop), against the server with one request at a time
 under a lock ("lock") and with dynamic batching ("batch"); it prints throughput (requests/s), p50/p95 latency and
-the mean batch size per row, and the ratios the batching targets refer to (at 8 clients vs 1 client).
+the mean batch size per row, and the ratios the batching targets refer to (at 8 clients vs 1 client). Each row
+also splits the server's CPU time per request by thread (XLA's pool, the request workers, the event loop, the
+batcher; from /proc on Linux), adds the clients' own, and prints what the machine's cores could serve at that
+cost (`cpu_bound_rps`): on a CPU-only machine that, not the batching, caps the throughput.
 """
 
 from __future__ import annotations
@@ -190,15 +193,17 @@ def _client_process(host, port, image_size, steps, seed, n_req, barrier, results
     c.post_act_body(body)  # connection and server code paths warm
     barrier.wait()
     lat = []
+    cpu0 = time.process_time()
     for _ in range(n_req):
         t0 = time.perf_counter()
         c.post_act_body(body)
         lat.append(1e3 * (time.perf_counter() - t0))
-    results.put(lat)
+    results.put((lat, time.process_time() - cpu0))
 
 
-def _closed_loop(srv, args, n: int) -> tuple[list[float], float]:
-    """`n` client processes each sending `--requests-per-client` requests → (latencies in ms, wall seconds)."""
+def _closed_loop(srv, args, n: int) -> tuple[list[float], float, float]:
+    """`n` client processes each sending `--requests-per-client` requests → (latencies in ms, wall seconds, the
+    clients' CPU seconds)."""
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")  # no fork of a process running JAX threads
@@ -214,11 +219,11 @@ def _closed_loop(srv, args, n: int) -> tuple[list[float], float]:
         pr.start()
     barrier.wait(timeout=300)
     t0 = time.perf_counter()
-    lat = [x for _ in procs for x in results.get(timeout=600)]
+    got = [results.get(timeout=600) for _ in procs]
     wall = time.perf_counter() - t0
     for pr in procs:
         pr.join()
-    return lat, wall
+    return [x for lat, _ in got for x in lat], wall, sum(cpu for _, cpu in got)
 
 
 def _in_process_loop(pol, batcher, args, n: int) -> tuple[list[float], float]:
@@ -262,6 +267,47 @@ def _in_process_loop(pol, batcher, args, n: int) -> tuple[list[float], float]:
     return lat, time.perf_counter() - t0
 
 
+# Threads of this process by what they do (Python thread names, else the OS name): XLA's intra-op pool runs the
+# sampler, AnyIO's workers parse and preprocess requests, the server thread runs the event loop (HTTP).
+_THREAD_GROUPS = (
+    ("xla_pool", "tf_"),
+    ("request_workers", "AnyIO"),
+    ("batcher", "xvla-batcher"),
+    ("event_loop", "xvla-server"),
+)
+
+
+def _thread_cpu() -> dict[int, tuple[str, float]]:
+    """{thread id: (group, CPU seconds)} of this process from /proc (empty where there is no /proc)."""
+    import threading
+
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    tick, out = os.sysconf("SC_CLK_TCK"), {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = names.get(int(tid), f.read().strip())
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:  # the thread ended
+            continue
+        group = next((g for g, prefix in _THREAD_GROUPS if name.startswith(prefix)), "other")
+        out[int(tid)] = (group, (int(fields[11]) + int(fields[12])) / tick)  # utime + stime
+    return out
+
+
+def _cpu_by_group(before: dict, after: dict, n_requests: int) -> dict[str, float]:
+    """CPU ms per request of each thread group between two `_thread_cpu` snapshots."""
+    by = {g: 0.0 for g, _ in _THREAD_GROUPS} | {"other": 0.0}
+    for tid, (group, sec) in after.items():
+        by[group] += sec - before.get(tid, (group, 0.0))[1]
+    return {g: round(1e3 * v / n_requests, 2) for g, v in by.items()}
+
+
 def _sweep(args, pol, server) -> dict:
     """Throughput and latency for each client count, unbatched and batched."""
     from xvla_jax.serving import batching
@@ -281,11 +327,14 @@ def _sweep(args, pol, server) -> dict:
             for n in counts:
                 batches_before = len(app.state.batcher.batch_sizes) if app.state.batcher else 0
                 cpu0 = time.process_time()  # this process: the server (and, in process, the client threads)
+                threads0 = _thread_cpu()
+                client_cpu = None
                 if args.transport == "http":
-                    lat, wall = _closed_loop(srv, args, n)
+                    lat, wall, client_cpu = _closed_loop(srv, args, n)
                 else:
                     lat, wall = _in_process_loop(pol, app.state.batcher, args, n)
                 cpu_ms = 1e3 * (time.process_time() - cpu0) / len(lat)
+                by_thread = _cpu_by_group(threads0, _thread_cpu(), len(lat))
                 sizes = app.state.batcher.batch_sizes[batches_before:] if app.state.batcher else [1]
                 row = {
                     "mode": mode,
@@ -296,14 +345,27 @@ def _sweep(args, pol, server) -> dict:
                     "p95_ms": round(float(np.percentile(lat, 95)), 1),
                     "mean_batch": round(float(np.mean(sizes)), 2),
                     "server_cpu_ms_per_request": round(cpu_ms, 2),
+                    "server_cpu_ms_by_thread": by_thread,
                     "warmup_s": round(t_warm, 1),
                     "load_avg_1m": round(os.getloadavg()[0], 1),
                 }
+                if client_cpu is not None:
+                    row["client_cpu_ms_per_request"] = round(1e3 * client_cpu / len(lat), 2)
+                # What the machine's cores allow at this CPU cost per request, whatever the batching does
+                per_request = cpu_ms + row.get("client_cpu_ms_per_request", 0.0)
+                row["cpu_bound_rps"] = round(1e3 * (os.cpu_count() or 1) / per_request, 1)
                 rows.append(row)
                 print(
                     f"{mode:5s} clients {n:3d}: {row['throughput_rps']:7.1f} req/s  p50 {row['p50_ms']:7.1f} ms  "
                     f"p95 {row['p95_ms']:7.1f} ms  mean batch {row['mean_batch']:5.2f}  server CPU "
                     f"{cpu_ms:5.1f} ms/request  (load {row['load_avg_1m']})",
+                    flush=True,
+                )
+                shown = ", ".join(f"{g} {v}" for g, v in by_thread.items() if v >= 0.05)
+                client = f", clients {row['client_cpu_ms_per_request']}" if client_cpu is not None else ""
+                print(
+                    f"      CPU ms/request: {shown}{client}; {os.cpu_count()} cores allow "
+                    f"{row['cpu_bound_rps']:.0f} req/s at that cost",
                     flush=True,
                 )
         if app.state.batcher:
@@ -315,10 +377,13 @@ def _sweep(args, pol, server) -> dict:
             ratios[mode] = {
                 "throughput_8_over_1": round(by_n[8]["throughput_rps"] / by_n[1]["throughput_rps"], 2),
                 "p95_8_over_1": round(by_n[8]["p95_ms"] / by_n[1]["p95_ms"], 2),
+                # the most the 8-client row's CPU cost per request lets the cores serve, over one client's rate
+                "cpu_bound_8_over_1": round(by_n[8]["cpu_bound_rps"] / by_n[1]["throughput_rps"], 2),
             }
             print(
                 f"{mode}: at 8 clients throughput x{ratios[mode]['throughput_8_over_1']} and p95 "
-                f"x{ratios[mode]['p95_8_over_1']} of one client's"
+                f"x{ratios[mode]['p95_8_over_1']} of one client's; its CPU cost per request caps it at "
+                f"x{ratios[mode]['cpu_bound_8_over_1']}"
             )
     import jax
 
