@@ -133,8 +133,7 @@ def _run(args: argparse.Namespace) -> int:
         raise
 
     def write_info(host: str, port: int) -> None:
-        shown = f"[{args.host}]" if ":" in args.host else args.host  # an IPv6 address in a URL is bracketed
-        print(f"xvla_jax.serve: listening on http://{shown}:{port}", file=sys.stderr, flush=True)
+        print(f"xvla_jax.serve: listening on http://{_server.netloc(args.host, port)}", file=sys.stderr, flush=True)
         if args.info_file:  # written once connections are accepted, with the port bound (--port 0 picks one)
             os.makedirs(os.path.dirname(os.path.abspath(args.info_file)), exist_ok=True)
             tmp = f"{args.info_file}.tmp"

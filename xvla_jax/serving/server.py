@@ -356,6 +356,11 @@ async def _read_body(request: Request, limits: Limits) -> bytes:
     return b"".join(chunks)
 
 
+def netloc(host: str, port: int) -> str:
+    """`host:port` as a URL writes it: an IPv6 address in brackets."""
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+
 def bind_socket(host: str, port: int) -> socket.socket:
     """A TCP socket bound to `(host, port)`, not yet listening (connections are refused until `serve` runs), so a
     taken port fails before a model is loaded and compiled; port 0 picks a free one (`getsockname()`)."""
@@ -368,8 +373,8 @@ def bind_socket(host: str, port: int) -> socket.socket:
         sock.bind((host, port))
     except OSError as e:
         sock.close()
-        where = f"[{host}]:{port}" if family == socket.AF_INET6 else f"{host}:{port}"  # as a URL writes it
-        raise ValueError(f"cannot listen on {where}: {e.strerror} (another server there? choose --port)") from e
+        msg = f"cannot listen on {netloc(host, port)}: {e.strerror} (another server there? choose --port)"
+        raise ValueError(msg) from e
     return sock
 
 
@@ -425,7 +430,7 @@ class BackgroundServer:
 
     @property
     def url(self) -> str:
-        return f"http://{self.host}:{self.port}"
+        return f"http://{netloc(self.host, self.port)}"
 
     def start(self) -> Self:
         self._thread.start()
