@@ -20,8 +20,11 @@ jitted 2048² fp32 matmul measured before each of our rounds (median; a shared m
 `ratio_load_adjusted` = (ours × our peak) / (torch × torch's peak) compares the two sides as if both had run at
 the same machine speed (what the 0.9B rows need, whose sides run minutes apart), and `ratio_floor` = the ratio
 our step would have at 100 % MFU (model FLOPs ÷ the peak measured next to torch's steps ÷ torch's time): no
-formulation of the same FLOPs gets below it on this machine. With `--json` each result is one JSON line. Needs
-the `parity` extra.
+formulation of the same FLOPs gets below it on this machine. Sampling (a 10-step chunk at each of
+`--sample-batches`): at a the two sides' calls interleave, `max(2 × steps, 6)` each with the order reversed every
+round, one peak measured for both, and the row adds `paired_ratio` (the median of per-round ratios) and
+`ours_faster_in`; at b one side samples after the other, each after its own peak. With `--json` each result is
+one JSON line. Needs the `parity` extra.
 """
 
 from __future__ import annotations
@@ -89,6 +92,25 @@ def _timed(fn) -> float:
     t = time.perf_counter()
     fn()
     return time.perf_counter() - t
+
+
+def alternate_timings(fns: dict, reps: int) -> dict:
+    """Wall times of `reps` calls of each callable, the calls interleaved and the order reversed every round, so a
+    load that comes and goes during the measurement falls on both sides alike."""
+    names = list(fns)
+    ts = {n: [] for n in names}
+    for r in range(reps):
+        for n in names if r % 2 == 0 else names[::-1]:
+            ts[n].append(_timed(fns[n]))
+    return ts
+
+
+def paired_ratio(ours: list, theirs: list) -> tuple[float, int]:
+    """The median of the per-round ratios ours / theirs (calls of one round ran back to back), and in how many
+    rounds ours was faster."""
+    if len(ours) != len(theirs) or not ours:
+        raise ValueError(f"paired_ratio needs two equally long non-empty lists, got {len(ours)} and {len(theirs)}")
+    return _median([a / b for a, b in zip(ours, theirs)]), sum(a < b for a, b in zip(ours, theirs))
 
 
 def _median(xs):
@@ -248,12 +270,24 @@ def compare(
         sample_peaks[name] = matmul_peak_flops()
         measure_sampling(name, side)
 
+    def sampling_alternating(sides):  # both sides in memory: their calls interleaved, one peak for both
+        peak = matmul_peak_flops()
+        for b in sample_batches:
+            made = {name: side.sampler(b) for name, side in sides.items()}
+            ts = alternate_timings({name: fn for name, (_, fn) in made.items()}, max(2 * steps, 6))
+            for name, (c, _) in made.items():
+                samp[(name, b)] = (c, _median(ts[name]))
+            samp[("paired", b)] = paired_ratio(ts["ours"], ts["torch"])
+        sample_peaks.update(ours=peak, torch=peak)
+
     for _ in range(rounds):
         for name, side in sides.items():
             peaks[name].append(matmul_peak_flops())
             measure(name, side)
-    for name, side in sides.items():
-        sampling_with_peak(name, side)
+    if alternate:
+        sampling_alternating(sides)
+    else:
+        sampling_with_peak("ours", ours)
     if not alternate:  # free our state before building the torch optimizer state (0.9B: memory)
         del sides, ours.state, ours
         gc.collect()
@@ -316,8 +350,12 @@ def compare(
                 "peak_gflops": round(sample_peaks["ours"] / 1e9, 1),
                 "torch_peak_gflops": round(sample_peaks["torch"] / 1e9, 1),
                 "compile_s": round(c, 1),
+                "alternating": alternate,
             }
         )
+        if alternate:
+            ratio, won = samp[("paired", b)]
+            res[-1].update(paired_ratio=round(ratio, 3), ours_faster_in=f"{won} of {max(2 * steps, 6)}")
     return res
 
 

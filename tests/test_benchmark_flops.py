@@ -52,3 +52,19 @@ def test_load_adjusted_ratio_counts_a_slowed_side_at_the_speed_it_had():
     assert peer_speed.load_adjusted_ratio(0.45, 0.5, 150e9, 150e9) == pytest.approx(0.9)
     # torch timed on a slowed machine: its time counts less, so ours compares worse than the raw 0.9
     assert peer_speed.load_adjusted_ratio(0.45, 0.5, 150e9, 100e9) == pytest.approx(1.35)
+
+
+def test_sampling_timings_interleave_the_sides_and_reverse_the_order_every_round():
+    calls = []
+    fns = {"ours": lambda: calls.append("ours"), "torch": lambda: calls.append("torch")}
+    ts = peer_speed.alternate_timings(fns, 4)
+    assert calls == ["ours", "torch", "torch", "ours", "ours", "torch", "torch", "ours"]
+    assert {k: len(v) for k, v in ts.items()} == {"ours": 4, "torch": 4}
+
+
+def test_paired_ratio_is_the_median_of_per_round_ratios_and_counts_the_rounds_won():
+    ratio, won = peer_speed.paired_ratio([1.0, 3.0, 2.0, 0.5], [2.0, 2.0, 2.0, 2.0])
+    assert ratio == pytest.approx(0.75)  # per-round 0.5, 1.5, 1.0, 0.25 -> median of 0.25, 0.5, 1.0, 1.5
+    assert won == 2
+    with pytest.raises(ValueError, match="equally long"):
+        peer_speed.paired_ratio([1.0], [1.0, 2.0])
