@@ -58,6 +58,12 @@ def _args():
         "of state + 7.9 GB of temporaries by XLA's memory analysis; the PyTorch reference does not checkpoint "
         "either), on above",
     )
+    p.add_argument(
+        "--unroll-layers",
+        action="store_true",
+        help="at shape b, our train step with transformer.unroll_layers (stacks deeper than 4 layers unrolled "
+        "instead of scanned; shape a has none)",
+    )
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--sample-batches", default="1,8")
@@ -218,7 +224,15 @@ class Torch:
 
 
 def compare(
-    shape: str, dtype: str, batch: int, rounds: int, steps: int, sample_batches, alternate: bool, remat: bool = False
+    shape: str,
+    dtype: str,
+    batch: int,
+    rounds: int,
+    steps: int,
+    sample_batches,
+    alternate: bool,
+    remat: bool = False,
+    unroll: bool = False,
 ) -> list[dict]:
     import jax
     import numpy as np
@@ -226,7 +240,8 @@ def compare(
 
     from xvla_jax.peers import torch_xvla
 
-    over = {"transformer": {"remat": remat}} if shape == "b" else {}
+    # shape a's stacks are 4 layers or fewer, unrolled anyway
+    over = {"transformer": {"remat": remat, "unroll_layers": unroll}} if shape == "b" else {}
     cfg = model_config(shape, dtype, **over)
     ref_cfg = model_config(shape, "float32")  # the reference runs fp32 (its CPU bf16 path is not what users run)
     model, params = torch_xvla.build(ref_cfg)
@@ -310,6 +325,7 @@ def compare(
             "dtype": dtype,
             "batch": batch,
             "remat": bool(cfg.transformer.remat),
+            "unroll_layers": bool(cfg.transformer.unroll_layers),
             "params": n_params,
             "ours_s": round(o, 4),
             "torch_s": round(t, 4),
@@ -392,7 +408,9 @@ def main():
         for dtype in filter(None, a.dtype.split(",")):
             batch = a.batch if shape == "a" else a.b_batch
             remat = a.b_remat == "on" or (a.b_remat == "auto" and batch > 1)
-            for r in compare(shape, dtype, batch, a.rounds, a.steps, sample_batches, shape == "a", remat):
+            for r in compare(
+                shape, dtype, batch, a.rounds, a.steps, sample_batches, shape == "a", remat, a.unroll_layers
+            ):
                 _emit(r, a.json)
 
 

@@ -613,18 +613,69 @@ def layers_sliced_once(module: nnx.Module):
         _presliced.reset(token)
 
 
+# Set by `unrolled_stacks` for the duration of a trace: deeper stacks run unrolled too.
+_unroll_all: contextvars.ContextVar[bool] = contextvars.ContextVar("unroll_all_stacks", default=False)
+
+
+@contextlib.contextmanager
+def unrolled_stacks(enabled: bool = True):
+    """Inside (when `enabled`): `scan_layers` runs stacks of any depth as a Python loop over per-layer slices that
+    one custom-VJP split makes (`unstack_layers`), not as a `lax.scan`. Same numbers; no scan bookkeeping, about
+    twice the compile time at the 0.9B shape (`transformer.unroll_layers`)."""
+    token = _unroll_all.set(bool(enabled) or _unroll_all.get())
+    try:
+        yield
+    finally:
+        _unroll_all.reset(token)
+
+
+def unstack_layers(xs, depth: int) -> list:
+    """The `depth` per-layer trees of the stacked tree `xs`. The floating leaves go through one custom VJP whose
+    backward stacks the layers' cotangents once: autodiff of `a[i]` would pad each layer's gradient to the whole
+    stack and add the `depth` padded copies. Other leaves (dropout keys, integer tables) are sliced plainly."""
+    leaves, tree = jax.tree.flatten(xs)
+    floating = [k for k, a in enumerate(leaves) if jnp.issubdtype(a.dtype, jnp.floating)]
+
+    @jax.custom_vjp
+    def split(*arrays):
+        return [[a[i] for a in arrays] for i in range(depth)]
+
+    def split_fwd(*arrays):
+        return split(*arrays), None
+
+    def split_bwd(_, cts):
+        return tuple(jnp.stack([cts[i][j] for i in range(depth)]) for j in range(len(cts[0])))
+
+    split.defvjp(split_fwd, split_bwd)
+    per_layer = split(*[leaves[k] for k in floating]) if floating else [[] for _ in range(depth)]
+    out = []
+    for i in range(depth):
+        row = [a[i] for a in leaves]
+        for j, k in enumerate(floating):
+            row[k] = per_layer[i][j]
+        out.append(jax.tree.unflatten(tree, row))
+    return out
+
+
 def scan_layers(body, x: jax.Array, xs, depth: int, last=None) -> jax.Array:
-    """`body(x, xs[i]) -> (x, _)` over stacked layers: a Python loop up to `UNROLL_MAX_DEPTH` layers, else `lax.scan`.
+    """`body(x, xs[i]) -> (x, _)` over stacked layers: a Python loop up to `UNROLL_MAX_DEPTH` layers (or any depth
+    inside `unrolled_stacks`), else `lax.scan`.
 
     A scan compiles one body whatever the depth (what 24 blocks need) but writes every residual of every
-    iteration into stacked buffers for the backward pass, one dynamic-update-slice kernel each; for a few layers
-    that bookkeeping costs more kernels, compile time and copies than the unrolled layers themselves. `last`
-    replaces `body` for the final layer of the Python loop (a scan runs `body` throughout).
+    iteration into stacked buffers for the backward pass, one dynamic-update-slice kernel each, and slices every
+    layer's weights out of their stacks (forward and backward) and copies each layer's weight gradient into a
+    zero-filled stack; for a few layers that bookkeeping costs more kernels, compile time and copies than the
+    unrolled layers themselves. `last` replaces `body` for the final layer of the Python loop (a scan runs `body`
+    throughout).
     """
     if depth <= UNROLL_MAX_DEPTH:
         for i in range(depth):
             f = last if (last is not None and i == depth - 1) else body
             x, _ = f(x, jax.tree.map(lambda a, i=i: a[i], xs))
+        return x
+    if _unroll_all.get():
+        for i, layer in enumerate(unstack_layers(xs, depth)):
+            x, _ = (last if (last is not None and i == depth - 1) else body)(x, layer)
         return x
     x, _ = jax.lax.scan(body, x, xs)
     return x

@@ -148,6 +148,10 @@ class XVLA(nnx.Module):
     # -- public API --
     def compute_loss(self, rng: jax.Array, batch: _batch.Batch, *, train: bool = True):
         """Flow-matching loss per sample `[b]` and a dict of per-sample loss parts."""
+        with layers.unrolled_stacks(self.cfg.transformer.unroll_layers):
+            return self._compute_loss(rng, batch, train=train)
+
+    def _compute_loss(self, rng: jax.Array, batch: _batch.Batch, *, train: bool):
         obs = batch.observation
         r_t, r_noise, r_enc, r_tf = jax.random.split(rng, 4)
         vl, aux, state = self.encode_observation(obs, train=train, rng=r_enc if train else None, with_state=True)
