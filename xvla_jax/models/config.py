@@ -79,9 +79,10 @@ class TransformerConfig:
     vl_dim: int = 1024  # width of the VL encoder's tokens (Florence-2 projection_dim)
     dropout: float = 0.1  # attention-probability, MLP hidden and MLP output dropout (reference: 0.1 each)
     remat: bool = False  # rematerialize each block (action transformer and VL encoder) in the backward pass
-    # Train-mode stacks deeper than 4 layers (action transformer, BART, DaViT stages) run unrolled over per-layer
-    # slices instead of lax.scan: the same numbers without the scan's slice and gradient-stack copies, about twice
-    # the compile at the 0.9B shape (docs/performance.md). Eval and sampling keep their own forms.
+    # In the loss (train and eval steps), stacks deeper than 4 layers (action transformer, BART, DaViT stages) run
+    # unrolled over per-layer slices instead of lax.scan: the same numbers without the scan's slice and
+    # gradient-stack copies, about twice the compile at the 0.9B shape (docs/performance.md). Sampling keeps its
+    # own form (`layers.layers_sliced_once`).
     unroll_layers: bool = False
 
     def __post_init__(self):
