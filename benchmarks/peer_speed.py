@@ -285,11 +285,13 @@ def compare(
         sample_peaks[name] = matmul_peak_flops()
         measure_sampling(name, side)
 
+    sample_reps = max(2 * steps, 6)  # alternating sampling calls per side
+
     def sampling_alternating(sides):  # both sides in memory: their calls interleaved, one peak for both
         peak = matmul_peak_flops()
         for b in sample_batches:
             made = {name: side.sampler(b) for name, side in sides.items()}
-            ts = alternate_timings({name: fn for name, (_, fn) in made.items()}, max(2 * steps, 6))
+            ts = alternate_timings({name: fn for name, (_, fn) in made.items()}, sample_reps)
             for name, (c, _) in made.items():
                 samp[(name, b)] = (c, _median(ts[name]))
             samp[("paired", b)] = paired_ratio(ts["ours"], ts["torch"])
@@ -303,7 +305,7 @@ def compare(
         sampling_alternating(sides)
     else:
         sampling_with_peak("ours", ours)
-    if not alternate:  # free our state before building the torch optimizer state (0.9B: memory)
+        # free our state before building the torch optimizer state (0.9B: memory)
         del sides, ours.state, ours
         gc.collect()
         model = torch_xvla.XVLA(ref_cfg)
@@ -371,7 +373,7 @@ def compare(
         )
         if alternate:
             ratio, won = samp[("paired", b)]
-            res[-1].update(paired_ratio=round(ratio, 3), ours_faster_in=f"{won} of {max(2 * steps, 6)}")
+            res[-1].update(paired_ratio=round(ratio, 3), ours_faster_in=f"{won} of {sample_reps}")
     return res
 
 

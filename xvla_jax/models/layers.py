@@ -668,16 +668,15 @@ def scan_layers(body, x: jax.Array, xs, depth: int, last=None) -> jax.Array:
     unrolled layers themselves. `last` replaces `body` for the final layer of the Python loop (a scan runs `body`
     throughout).
     """
+    if depth > UNROLL_MAX_DEPTH and not _unroll_all.get():
+        x, _ = jax.lax.scan(body, x, xs)
+        return x
     if depth <= UNROLL_MAX_DEPTH:
-        for i in range(depth):
-            f = last if (last is not None and i == depth - 1) else body
-            x, _ = f(x, jax.tree.map(lambda a, i=i: a[i], xs))
-        return x
-    if _unroll_all.get():
-        for i, layer in enumerate(unstack_layers(xs, depth)):
-            x, _ = (last if (last is not None and i == depth - 1) else body)(x, layer)
-        return x
-    x, _ = jax.lax.scan(body, x, xs)
+        per_layer = [jax.tree.map(lambda a, i=i: a[i], xs) for i in range(depth)]
+    else:
+        per_layer = unstack_layers(xs, depth)
+    for i, layer in enumerate(per_layer):
+        x, _ = (last if (last is not None and i == depth - 1) else body)(x, layer)
     return x
 
 
